@@ -1,0 +1,24 @@
+# The two commands a fresh machine needs: `make demo` and `make test` (each sets up .venv first).
+VENV ?= .venv
+OUT ?= out/demo
+
+.PHONY: setup demo test bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh $(VENV)
+	touch $@
+
+demo: setup
+	$(VENV)/bin/slam-pr simulate --world orchard --sensor vlp32 --laps 2 --out $(OUT)
+	$(VENV)/bin/slam-pr info $(OUT)/orchard_vlp32.bag
+
+test: setup
+	$(VENV)/bin/python -m pytest
+
+bench: setup
+	$(VENV)/bin/python scripts/bench_sim.py
+
+clean:
+	rm -rf out .pytest_cache

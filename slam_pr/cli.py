@@ -1,0 +1,180 @@
+"""The ``slam-pr`` command line. Heavy imports live inside the commands, so ``--help`` is instant.
+
+Errors in the input (bad bags, files, settings) print one clear line and exit with status 1;
+``--debug`` shows the full traceback instead.
+"""
+
+from __future__ import annotations
+
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(
+    name="slam-pr",
+    help="Loop closure for LiDAR SLAM in orchards, polytunnels and greenhouses.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+_state = {"debug": False}
+
+
+class World(str, Enum):
+    orchard = "orchard"
+    polytunnel = "polytunnel"
+    greenhouse = "greenhouse"
+
+
+class Sensor(str, Enum):
+    vlp32 = "vlp32"
+    os16 = "os16"
+    os64 = "os64"
+
+
+class BagFormat(str, Enum):
+    ros1 = "ros1"
+    ros2 = "ros2"
+    mcap = "mcap"
+
+
+class Gnss(str, Enum):
+    auto = "auto"
+    rtk = "rtk"
+    standalone = "standalone"
+    none = "none"
+
+
+def _version(value: bool) -> None:
+    if value:
+        from slam_pr import __version__
+
+        typer.echo(f"slam-pr {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    _state["debug"] = debug
+
+
+@app.command()
+def simulate(
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if missing)."),
+    world: World = typer.Option(World.orchard, "--world", "-w", help="Plantation to simulate."),
+    sensor: Sensor = typer.Option(Sensor.vlp32, "--sensor", "-s", help="LiDAR model."),
+    laps: int = typer.Option(2, "--laps", "-l", min=1, help="Serpentine laps; even laps run the rows the other way."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the world and of the noise."),
+    fmt: BagFormat = typer.Option(BagFormat.ros1, "--format", "-f", help="Bag format."),
+    gnss: Gnss = typer.Option(Gnss.auto, "--gnss", help="GNSS quality; auto = RTK outdoors, none in the greenhouse."),
+    rows: Optional[int] = typer.Option(None, "--rows", help="Driven rows (row segments); default per world."),
+    row_length: Optional[float] = typer.Option(None, "--row-length", help="m; default per world."),
+    row_spacing: Optional[float] = typer.Option(None, "--row-spacing", help="m; default per world."),
+    plant_spacing: Optional[float] = typer.Option(None, "--plant-spacing", help="m; default per world."),
+    max_scans: Optional[int] = typer.Option(None, "--max-scans", min=1, help="Stop after this many scans."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML SimConfig; flags given override it."),
+    horto: bool = typer.Option(False, "--horto", help="Also write the sequence in HORTO-3DLM layout (out/horto)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Simulate a horticultural LiDAR sequence and write it as a bag with ground truth."""
+    import click
+
+    from slam_pr.config_io import load_model
+    from slam_pr.progress import progress_bar
+    from slam_pr.sim.config import SimConfig
+    from slam_pr.sim.sequence import simulate as run
+
+    data = (load_model(SimConfig, config) if config else SimConfig()).model_dump()
+    ctx = click.get_current_context()
+    # Flags override the config file only where given; without a file every flag counts.
+    overrides = {
+        ("world", "kind"): ("world", world.value),
+        ("world", "rows"): ("rows", rows),
+        ("world", "row_length"): ("row_length", row_length),
+        ("world", "row_spacing"): ("row_spacing", row_spacing),
+        ("world", "plant_spacing"): ("plant_spacing", plant_spacing),
+        ("world", "seed"): ("seed", seed),
+        ("sensor", "name"): ("sensor", sensor.value),
+        ("trajectory", "laps"): ("laps", laps),
+        ("gnss", "mode"): ("gnss", gnss.value),
+        (None, "seed"): ("seed", seed),
+        (None, "format"): ("fmt", fmt.value),
+        (None, "max_scans"): ("max_scans", max_scans),
+    }
+    for (section, key), (param, value) in overrides.items():
+        if value is None or (config is not None and ctx.get_parameter_source(param) is click.core.ParameterSource.DEFAULT):
+            continue
+        (data if section is None else data[section])[key] = value
+    cfg = load_model(SimConfig, data, name=str(config) if config else "command line")
+    with progress_bar(f"simulate {cfg.world.kind}/{cfg.sensor.name}", enabled=not quiet) as update:
+        result = run(cfg, out, horto=horto, progress=update)
+    _print_summary("simulated", result.summary() | {"out": str(out)})
+
+
+@app.command()
+def info(
+    bag: list[Path] = typer.Argument(..., help="Bag file(s) (ROS 1 .bag, split bags) or a ROS 2 / mcap bag."),
+    topic: Optional[str] = typer.Option(None, "--topic", "-t", help="Point-cloud topic, if several."),
+) -> None:
+    """Topics, types, counts, duration, and the detected point-cloud topic of a bag."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from slam_pr.io.bag import bag_info
+
+    summary = bag_info(bag)
+    table = Table(title=", ".join(str(p) for p in bag), title_justify="left")
+    table.add_column("topic")
+    table.add_column("type")
+    table.add_column("messages", justify="right")
+    for t in summary.topics:
+        table.add_row(t.name, t.msgtype, str(t.count))
+    console = Console()
+    console.print(table)
+    console.print(f"duration: {summary.duration:.3f} s   start: {summary.start_ns} ns   end: {summary.end_ns} ns")
+    if topic is not None:
+        console.print(f"point-cloud topic: {topic} (given)")
+    elif summary.pointcloud_topic:
+        console.print(f"point-cloud topic: {summary.pointcloud_topic} (detected)")
+    elif summary.pointcloud_candidates:
+        console.print(f"point-cloud topic: several, choose with --topic: {', '.join(summary.pointcloud_candidates)}")
+    else:
+        console.print("point-cloud topic: none (no sensor_msgs/PointCloud2 topic)")
+
+
+def _print_summary(title: str, values: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=title, show_header=False, title_justify="left")
+    for k, v in values.items():
+        table.add_row(k.replace("_", " "), str(v))
+    Console().print(table)
+
+
+def main() -> None:
+    """Console entry point: run the app, turning known errors into one line and exit status 1."""
+    from pr_model.errors import PRModelError
+    from slam_pr.errors import SlamPrError
+
+    try:
+        app()
+    except (SlamPrError, PRModelError, OSError) as e:
+        if _state["debug"]:
+            raise
+        from rich.console import Console
+
+        message = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
+        Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, markup=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

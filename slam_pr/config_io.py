@@ -1,0 +1,37 @@
+"""Load pydantic settings from YAML or dicts, turning validation failures into ConfigError."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+from slam_pr.errors import ConfigError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def load_model(model: type[M], source: str | Path | dict, *, name: str | None = None) -> M:
+    """Validate ``source`` (a YAML file path or a dict) as ``model``. Unknown keys are errors.
+
+    ``name`` says where a dict came from, for the error message."""
+    name = name or (str(source) if not isinstance(source, dict) else "settings")
+    if isinstance(source, dict):
+        data = source
+    else:
+        path = Path(source)
+        try:
+            data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        except OSError as e:
+            raise ConfigError(f"{path}: cannot read config ({e.strerror})") from e
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: not valid YAML ({e})") from e
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: a config must be a mapping of sections")
+    try:
+        return model.model_validate(data)
+    except ValidationError as e:
+        problems = "; ".join(f"{'.'.join(str(p) for p in err['loc'])}: {err['msg']}" for err in e.errors())
+        raise ConfigError(f"{name}: invalid settings: {problems}") from e

@@ -1,0 +1,756 @@
+"""Reading bags: ROS 1 ``.bag`` (one or several split files), ROS 2 directories (sqlite3 or MCAP
+storage) and bare ``.mcap`` / ``.db3`` storage files, through rosbags' ``AnyReader``.
+
+Paths
+    A ``.bag`` file is ROS 1; a directory with ``metadata.yaml`` is ROS 2; a bare ``.mcap`` or
+    ``.db3`` file is read directly (rosbags 0.11.9 supports that; a ``.db3`` needs embedded type
+    definitions or falls back to ROS 2 Humble types). A directory without ``metadata.yaml``
+    holding exactly one ``.mcap`` or ``.db3`` (a recording that was killed) is read through that
+    file. ROS 1 and ROS 2 paths cannot be mixed. Several paths are merged in log-time order.
+
+Message indices
+    ``index`` in errors and in :attr:`BagReader.skipped` counts the messages on one topic from 0,
+    in the order they are read.
+
+Damage
+    Every problem becomes an :class:`~slam_pr.errors.InputError` naming file, topic and message
+    index where known. With ``skip_bad=True`` a bad message (undeserializable, undecodable, or a
+    header stamp not after the previous scan's) is skipped and recorded in
+    :attr:`BagReader.skipped`, and a ROS 1 or MCAP file that rosbags cannot open (cut short, or
+    missing its index because the recorder was killed) is scanned record by record up to the
+    damage; the messages lost after the damage cannot be counted and the file is listed in
+    ``skipped.damaged`` instead. When a bag that opened fails part way (a garbled chunk), its
+    remaining messages on the topic are counted as skipped. A damaged sqlite3 database cannot
+    be salvaged.
+"""
+
+from __future__ import annotations
+
+import bz2
+import heapq
+import mmap
+import struct
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any, NamedTuple
+
+from lz4.frame import decompress as lz4_decompress  # type: ignore[import-untyped]
+from rosbags.highlevel import AnyReader
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+from rosbags.typesys.msg import normalize_msgtype
+
+from slam_pr.errors import InputError
+from slam_pr.io.pointcloud2 import decode
+from slam_pr.scan import Scan
+
+try:  # rosbags depends on it below Python 3.14
+    from backports.zstd import decompress as zstd_decompress  # type: ignore[import-not-found]
+except ImportError:  # pragma: no cover
+    from compression.zstd import decompress as zstd_decompress  # type: ignore[import-not-found]
+
+POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
+
+PathsLike = str | Path | Sequence[str | Path]
+
+
+class SkippedMessage(NamedTuple):
+    """One message passed over with ``skip_bad=True``."""
+
+    topic: str
+    index: int
+    reason: str
+
+
+@dataclass
+class SkipLog:
+    """What ``skip_bad=True`` passed over.
+
+    Attributes:
+        messages: skipped messages, each (topic, index, reason), in the order met.
+        damaged: one line per file read only up to damage; what followed is not counted.
+    """
+
+    messages: list[SkippedMessage] = field(default_factory=list)
+    damaged: list[str] = field(default_factory=list)
+    _seen: set[tuple[str, int]] = field(default_factory=set, repr=False)
+
+    @property
+    def count(self) -> int:
+        """Number of skipped messages (not counting the unknown loss in damaged files)."""
+        return len(self.messages)
+
+    def add(self, topic: str, index: int, reason: str) -> None:
+        """Record a skipped message once, however often the topic is read."""
+        if (topic, index) not in self._seen:
+            self._seen.add((topic, index))
+            self.messages.append(SkippedMessage(topic, index, reason))
+
+
+@dataclass(frozen=True)
+class TopicSummary:
+    """One topic: name, ROS 2 style message type (``pkg/msg/Name``) and message count."""
+
+    name: str
+    msgtype: str
+    count: int
+
+
+@dataclass
+class BagInfo:
+    """Summary of a bag, for ``slam-pr info``. Times in nanoseconds since the epoch (log time)."""
+
+    paths: tuple[Path, ...]
+    storage: str
+    topics: list[TopicSummary]
+    start_ns: int | None
+    end_ns: int | None
+    pointcloud_topic: str | None
+    pointcloud_candidates: list[str]
+    damaged: list[str]
+
+    @property
+    def duration(self) -> float:
+        """Seconds from the first to the last message (0 for an empty bag)."""
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) * 1e-9
+
+    def format(self) -> str:
+        """Plain-text table of the summary."""
+        lines = [f"bag:      {', '.join(str(p) for p in self.paths)}", f"storage:  {self.storage}"]
+        if self.start_ns is not None and self.end_ns is not None:
+            lines.append(
+                f"time:     {self.start_ns * 1e-9:.3f} .. {self.end_ns * 1e-9:.3f} s "
+                f"({self.duration:.3f} s)"
+            )
+        name_w = max([len("topic")] + [len(t.name) for t in self.topics])
+        type_w = max([len("type")] + [len(t.msgtype) for t in self.topics])
+        lines.append(f"{'topic':<{name_w}}  {'type':<{type_w}}  {'count':>7}")
+        lines += [f"{t.name:<{name_w}}  {t.msgtype:<{type_w}}  {t.count:>7}" for t in self.topics]
+        if self.pointcloud_topic is not None:
+            lines.append(f"point cloud topic: {self.pointcloud_topic}")
+        elif self.pointcloud_candidates:
+            lines.append(f"point cloud topic: choose one of {', '.join(self.pointcloud_candidates)}")
+        else:
+            lines.append("point cloud topic: none")
+        lines += [f"damaged: {d}" for d in self.damaged]
+        return "\n".join(lines)
+
+    __str__ = format
+
+
+def open_bag(paths: PathsLike, *, topic: str | None = None, skip_bad: bool = False) -> BagReader:
+    """Open a bag for reading; see :class:`BagReader`. Use it as a context manager."""
+    return BagReader(paths, topic=topic, skip_bad=skip_bad)
+
+
+def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
+    """Summarise the topics, counts and time span of a bag without reading its messages."""
+    with BagReader(paths, skip_bad=skip_bad) as reader:
+        candidates = [n for n, t in reader.topics.items() if t == POINTCLOUD2]
+        return BagInfo(
+            paths=reader.paths,
+            storage=reader.storage,
+            topics=[TopicSummary(n, t, reader.counts[n]) for n, t in reader.topics.items()],
+            start_ns=reader.start_ns,
+            end_ns=reader.end_ns,
+            pointcloud_topic=candidates[0] if len(candidates) == 1 else None,
+            pointcloud_candidates=candidates,
+            damaged=list(reader.skipped.damaged),
+        )
+
+
+class BagReader:
+    """An open bag: its topics, the scans on its point-cloud topic, and raw access to any topic.
+
+    Args:
+        paths: one path or several (split ROS 1 bags); see the module docstring.
+        topic: the ``sensor_msgs/PointCloud2`` topic to read scans from; by default the only
+            one in the bag. Not needed when only :meth:`messages` is used.
+        skip_bad: skip bad messages and salvage damaged files instead of raising.
+
+    Attributes:
+        paths: the paths given. storage: ``"ros1"``, ``"ros2 sqlite3"`` or ``"ros2 mcap"``.
+        topics: topic name -> message type (``pkg/msg/Name``), sorted by name.
+        counts: topic name -> number of messages (intact ones, in a salvaged file).
+        start_ns, end_ns: log time of the first and last message (None if there are none).
+        skipped: what ``skip_bad`` passed over.
+
+    Raises:
+        InputError: a missing path, something that is not a bag, a damaged bag (without
+            ``skip_bad``), or a ``topic`` that is not a PointCloud2 topic of the bag.
+    """
+
+    def __init__(self, paths: PathsLike, *, topic: str | None = None, skip_bad: bool = False):
+        self.paths = _as_paths(paths)
+        self.skip_bad = skip_bad
+        self.skipped = SkipLog()
+        self.storage, resolved = _resolve(self.paths)
+        self._sources: list[_Source] = []
+        try:
+            for path in resolved:
+                self._sources.extend(_open_source(path, self.storage, skip_bad, self.skipped))
+        except BaseException:
+            self.close()
+            raise
+        self.topics, self.counts = _merge_topics(self._sources)
+        starts = [s.start_ns for s in self._sources if s.start_ns is not None]
+        ends = [s.end_ns for s in self._sources if s.end_ns is not None]
+        self.start_ns: int | None = min(starts) if starts else None
+        self.end_ns: int | None = max(ends) if ends else None
+        self._topic = topic
+        if topic is not None:
+            try:
+                self.require_topic(topic, [POINTCLOUD2])
+            except InputError:
+                self.close()
+                raise
+
+    @property
+    def name(self) -> str:
+        """The bag's name in messages: its path, or the first path and how many more."""
+        more = f" (+{len(self.paths) - 1} more)" if len(self.paths) > 1 else ""
+        return f"{self.paths[0]}{more}"
+
+    @property
+    def pointcloud_topic(self) -> str:
+        """The PointCloud2 topic scans are read from (given, or the only one in the bag).
+
+        Raises:
+            InputError: the bag has no PointCloud2 topic, or several and none was chosen.
+        """
+        if self._topic is not None:
+            return self._topic
+        candidates = [n for n, t in self.topics.items() if t == POINTCLOUD2]
+        if len(candidates) == 1:
+            return candidates[0]
+        if candidates:
+            raise InputError(
+                f"several {POINTCLOUD2} topics ({', '.join(candidates)}); choose one with a topic",
+                file=self.name,
+            )
+        raise InputError(
+            f"no {POINTCLOUD2} topic (topics: {_listing(self.topics)})", file=self.name
+        )
+
+    def __len__(self) -> int:
+        """Number of messages on the point-cloud topic (scans, before any is skipped)."""
+        return self.counts[self.pointcloud_topic]
+
+    def __iter__(self) -> Iterator[Scan]:
+        """Scans of the point-cloud topic in log-time order, each stamped after the last."""
+        topic = self.pointcloud_topic
+        previous: int | None = None
+        for index, _, msg, path in self._messages(topic):
+            try:
+                scan = decode(msg, file=str(path), topic=topic, index=index)
+                if previous is not None and scan.stamp_ns <= previous:
+                    raise InputError(
+                        f"header stamp {scan.stamp_ns} ns is not after the previous scan's "
+                        f"{previous} ns" + (" (duplicate)" if scan.stamp_ns == previous else ""),
+                        file=str(path), topic=topic, index=index,
+                    )
+            except InputError as err:
+                if not self.skip_bad:
+                    raise
+                self.skipped.add(topic, index, err.reason)
+                continue
+            previous = scan.stamp_ns
+            yield scan
+
+    def messages(self, topic: str) -> Iterator[tuple[int, int, Any]]:
+        """``(index, log_time_ns, message)`` for every message on ``topic``, in log-time order.
+
+        The log time is when the recorder received the message; header stamps are read by the
+        caller (see :mod:`slam_pr.io.reference`).
+        """
+        for index, log_time, msg, _ in self._messages(topic):
+            yield index, log_time, msg
+
+    def close(self) -> None:
+        """Close the underlying readers (also done on leaving a ``with`` block)."""
+        sources, self._sources = self._sources, []
+        for source in sources:
+            source.close()
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def require_topic(self, topic: str, msgtypes: Iterable[str] = ()) -> str:
+        """Check that ``topic`` exists, with one of ``msgtypes`` if any are given; return its type.
+
+        Raises:
+            InputError: naming the available topics, or the type the topic carries.
+        """
+        allowed = tuple(msgtypes)
+        if topic not in self.topics:
+            raise InputError(
+                f"no topic {topic} in the bag (topics: {_listing(self.topics)})", file=self.name
+            )
+        if allowed and self.topics[topic] not in allowed:
+            raise InputError(
+                f"carries {self.topics[topic]}, expected {' or '.join(allowed)}",
+                file=self.name, topic=topic,
+            )
+        return self.topics[topic]
+
+    def _messages(self, topic: str) -> Iterator[tuple[int, int, Any, Path]]:
+        """Merged, deserialized messages of one topic with their index and source path."""
+        self.require_topic(topic)
+        streams = [_guarded(i, s.raw(topic)) for i, s in enumerate(self._sources)]
+        delivered = [0] * len(self._sources)
+        index = 0
+        for log_time, i, raw, msgtype in heapq.merge(*streams, key=lambda item: item[0]):
+            source = self._sources[i]
+            if isinstance(raw, Exception):
+                expected = source.counts.get(topic, 0)
+                lost = max(expected - delivered[i], 1)
+                reason = f"bag unreadable from here on: {raw}"
+                if not self.skip_bad:
+                    raise InputError(reason, file=str(source.path), topic=topic, index=index) from raw
+                for k in range(lost):
+                    self.skipped.add(topic, index + k, reason)
+                index += lost
+                continue
+            delivered[i] += 1
+            try:
+                msg = source.deserialize(raw, msgtype)
+            except Exception as err:  # rosbags raises several types on malformed bytes
+                if not self.skip_bad:
+                    raise InputError(
+                        f"cannot deserialize {msgtype}: {err}",
+                        file=str(source.path), topic=topic, index=index,
+                    ) from err
+                self.skipped.add(topic, index, f"cannot deserialize {msgtype}: {err}")
+                index += 1
+                continue
+            yield index, log_time, msg, source.path
+            index += 1
+
+
+# --- sources: one opened file or directory ---------------------------------------------------
+
+
+class _Source:
+    """One bag file or ROS 2 directory: its topics and raw messages."""
+
+    path: Path
+    topics: dict[str, str]
+    counts: dict[str, int]
+    start_ns: int | None
+    end_ns: int | None
+
+    def raw(self, topic: str) -> Iterator[tuple[int, Any, str]]:
+        """(log_time_ns, serialized bytes, message type) of one topic, in log-time order."""
+        raise NotImplementedError
+
+    def deserialize(self, raw: Any, msgtype: str) -> Any:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release the file."""
+
+
+class _AnySource(_Source):
+    """A bag that rosbags' AnyReader opens."""
+
+    def __init__(self, path: Path, store: Stores) -> None:
+        self.path = path
+        self._reader = AnyReader([path], default_typestore=get_typestore(store))
+        self._reader.open()
+        self.topics = {n: t.msgtype or "(mixed types)" for n, t in self._reader.topics.items()}
+        self.counts = {n: t.msgcount for n, t in self._reader.topics.items()}
+        has = self._reader.message_count > 0
+        self.start_ns = self._reader.start_time if has else None
+        self.end_ns = self._reader.end_time - 1 if has else None  # rosbags: one past the last
+
+    def raw(self, topic: str) -> Iterator[tuple[int, Any, str]]:
+        conns = [c for c in self._reader.connections if c.topic == topic]
+        if not conns:
+            return
+        for conn, log_time, raw in self._reader.messages(connections=conns):
+            yield log_time, raw, conn.msgtype
+
+    def deserialize(self, raw: Any, msgtype: str) -> Any:
+        return self._reader.deserialize(raw, msgtype)
+
+    def close(self) -> None:
+        if self._reader.stack:
+            self._reader.close()
+
+
+class _Damage(Exception):
+    """A sequential scan hit a cut or malformed record at byte ``offset``."""
+
+    def __init__(self, offset: int, reason: str) -> None:
+        super().__init__(f"{reason} at byte {offset}")
+        self.offset = offset
+        self.reason = reason
+
+
+class _Conn(NamedTuple):
+    topic: str
+    msgtype: str
+    msgdef: str
+    fmt: str  # "msg" (ROS 1 / ros2msg text) or "idl"
+
+
+class _ScannedSource(_Source):
+    """A ROS 1 or MCAP file read record by record, up to its first damage.
+
+    Used when rosbags cannot open the file, which it needs whole (it reads the index at the end).
+    """
+
+    def __init__(self, path: Path, kind: str, why: str) -> None:
+        self.path = path
+        self.kind = kind
+        self._scan = _scan_ros1 if kind == "ros1" else _scan_mcap
+        conns: dict[int, _Conn] = {}
+        self.counts = {}
+        times: list[int] = []
+        self.damage: _Damage | None = None
+        try:
+            for event in self._scan(path):
+                if isinstance(event, tuple) and len(event) == 2:
+                    key, conn = event
+                    conns.setdefault(key, conn)
+                elif event[0] in conns:
+                    topic = conns[event[0]].topic
+                    self.counts[topic] = self.counts.get(topic, 0) + 1
+                    times.append(event[1])
+        except _Damage as damage:
+            self.damage = damage
+        self._conns = conns
+        self.topics = {c.topic: c.msgtype for c in conns.values()}
+        for topic in self.topics:
+            self.counts.setdefault(topic, 0)
+        self.start_ns = min(times) if times else None
+        self.end_ns = max(times) if times else None
+        size = path.stat().st_size
+        why = why.rstrip(".")
+        if self.damage is None:
+            self.summary = f"{why}; read by scanning all {size} bytes"
+        else:
+            self.summary = (
+                f"{why}; intact up to byte {self.damage.offset} of {size} "
+                f"({self.damage.reason}), the rest is lost"
+            )
+        self._typestore = _typestore_for(conns.values(), kind)
+
+    @property
+    def message_count(self) -> int:
+        return sum(self.counts.values())
+
+    def raw(self, topic: str) -> Iterator[tuple[int, Any, str]]:
+        keys = {k for k, c in self._conns.items() if c.topic == topic}
+        try:
+            for event in self._scan(self.path):
+                if len(event) == 3 and event[0] in keys:
+                    yield event[1], event[2], self._conns[event[0]].msgtype
+        except _Damage:
+            return  # reported once, when the file was opened
+
+    def deserialize(self, raw: Any, msgtype: str) -> Any:
+        if self.kind == "ros1":
+            return self._typestore.deserialize_ros1(raw, msgtype)
+        return self._typestore.deserialize_cdr(raw, msgtype)
+
+
+def _typestore_for(conns: Iterable[_Conn], kind: str) -> Any:
+    """Types from the definitions embedded in the file, falling back to the default store."""
+    default = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
+    types: dict[str, Any] = {}
+    for conn in conns:
+        try:
+            if conn.fmt == "idl":
+                types.update(get_types_from_idl(conn.msgdef))
+            elif conn.msgdef:
+                types.update(get_types_from_msg(conn.msgdef, conn.msgtype))
+        except Exception:  # an unparsable definition: the default store may still know it
+            continue
+    store = get_typestore(Stores.EMPTY)
+    store.register({**default.fielddefs, **types})
+    return store
+
+
+def _as_paths(paths: PathsLike) -> tuple[Path, ...]:
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    out = tuple(Path(p) for p in paths)
+    if not out:
+        raise InputError("no bag path given")
+    return out
+
+
+def _resolve(paths: tuple[Path, ...]) -> tuple[str, list[Path]]:
+    """Storage kind of the paths (``ros1``, ``ros2 sqlite3``, ``ros2 mcap``) and the paths to open."""
+    kinds, resolved = [], []
+    for path in paths:
+        if not path.exists():
+            raise InputError("no such file or directory", file=path)
+        if path.is_dir():
+            storage = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+            if not (path / "metadata.yaml").exists():
+                if len(storage) != 1:
+                    raise InputError(
+                        "not a ROS 2 bag directory (no metadata.yaml and not exactly one "
+                        ".mcap or .db3 file in it)", file=path,
+                    )
+                path = storage[0]
+            kind = "ros2 mcap" if any(p.suffix == ".mcap" for p in storage) else "ros2 sqlite3"
+        elif path.suffix == ".bag":
+            kind = "ros1"
+        elif path.suffix == ".mcap":
+            kind = "ros2 mcap"
+        elif path.suffix == ".db3":
+            kind = "ros2 sqlite3"
+        else:
+            raise InputError(
+                "not a bag: expected a .bag file, a .mcap or .db3 file, or a ROS 2 bag directory",
+                file=path,
+            )
+        kinds.append(kind)
+        resolved.append(path)
+    if len({k == "ros1" for k in kinds}) > 1:
+        raise InputError(f"cannot mix ROS 1 and ROS 2 bags: {', '.join(map(str, paths))}")
+    if len(set(kinds)) > 1:
+        raise InputError(f"cannot mix storage formats: {', '.join(map(str, paths))}")
+    return kinds[0], resolved
+
+
+def _open_source(path: Path, storage: str, skip_bad: bool, log: SkipLog) -> list[_Source]:
+    """Open one path with AnyReader, or scan its damaged ROS 1 / MCAP file(s)."""
+    store = Stores.ROS1_NOETIC if storage == "ros1" else Stores.ROS2_HUMBLE
+    try:
+        return [_AnySource(path, store)]
+    except Exception as err:  # rosbags' errors differ by format; all mean unreadable input
+        why = f"{type(err).__name__}: {err}" if not str(err) else str(err)
+        opened = err
+    if storage == "ros2 sqlite3":
+        raise InputError(f"cannot open bag: {why}", file=path) from opened
+    kind = "ros1" if storage == "ros1" else "mcap"
+    files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
+    scanned = [_ScannedSource(f, kind, why) for f in files]
+    if not any(s.message_count for s in scanned):
+        damage = next((s.damage for s in scanned if s.damage), None)
+        detail = f" ({damage.reason})" if damage else ""
+        raise InputError(f"cannot open bag: {why}{detail}", file=path) from opened
+    if not skip_bad:
+        worst = next((s for s in scanned if s.damage), scanned[0])
+        topic, index = _first_loss(worst)
+        raise InputError(
+            f"bag is damaged: {worst.summary}; read it with skip_bad to recover the "
+            f"{worst.message_count} intact messages", file=worst.path, topic=topic, index=index,
+        ) from opened
+    log.damaged.extend(f"{s.path}: {s.summary}" for s in scanned)
+    return list(scanned)
+
+
+def _first_loss(source: _ScannedSource) -> tuple[str | None, int | None]:
+    """Topic and index of the first lost message: the point-cloud topic if there is just one."""
+    clouds = [n for n, t in source.topics.items() if t == POINTCLOUD2]
+    if len(clouds) != 1 or source.damage is None:
+        return None, None
+    return clouds[0], source.counts[clouds[0]]
+
+
+def _merge_topics(sources: list[_Source]) -> tuple[dict[str, str], dict[str, int]]:
+    topics: dict[str, str] = {}
+    counts: dict[str, int] = {}
+    for source in sources:
+        for name, msgtype in source.topics.items():
+            if topics.setdefault(name, msgtype) != msgtype:
+                topics[name] = "(mixed types)"
+            counts[name] = counts.get(name, 0) + source.counts.get(name, 0)
+    order = sorted(topics)
+    return {n: topics[n] for n in order}, {n: counts[n] for n in order}
+
+
+def _guarded(
+    i: int, stream: Iterator[tuple[int, Any, str]]
+) -> Iterator[tuple[int, int, Any, str]]:
+    """Tag a source's messages with its number; turn a read failure into a final item."""
+    last = -1
+    try:
+        for log_time, raw, msgtype in stream:
+            last = log_time
+            yield log_time, i, raw, msgtype
+    except Exception as err:  # the storage failed mid-stream; the caller decides
+        yield last, i, err, ""
+
+
+def _listing(topics: dict[str, str]) -> str:
+    return ", ".join(f"{n} [{t}]" for n, t in topics.items()) or "none"
+
+
+# --- record scanners for damaged files ---------------------------------------------------------
+# Both yield ``(key, _Conn)`` for a connection / channel and ``(key, log_time_ns, raw)`` for a
+# message, and raise ``_Damage`` where the file stops making sense.
+
+_ROS1_MAGIC = b"#ROSBAG V2.0\n"
+_MCAP_MAGIC = b"\x89MCAP0\r\n"
+_ROS1_DECOMPRESS = {"bz2": bz2.decompress, "lz4": lz4_decompress}
+
+
+def _mapped(path: Path) -> Iterator[Any]:
+    """The file's bytes, memory-mapped (b"" for an empty file, which mmap refuses)."""
+    with path.open("rb") as f:
+        if path.stat().st_size == 0:
+            yield b""
+            return
+        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
+            yield buf
+
+
+def _scan_ros1(path: Path) -> Iterator[tuple]:
+    for buf in _mapped(path):
+        if buf[: len(_ROS1_MAGIC)] != _ROS1_MAGIC:
+            raise _Damage(0, "not a ROS 1 bag (no '#ROSBAG V2.0' line)")
+        for op, header, start, end, cut in _ros1_records(buf, len(_ROS1_MAGIC), len(buf), 0):
+            if op == 0x05:  # chunk
+                compression = header.get("compression", b"none").decode()
+                if compression == "none":
+                    inner, lo, hi, base = buf, start, end, 0
+                elif cut:
+                    raise _Damage(start, f"file ends inside a {compression} chunk")
+                else:
+                    try:
+                        inner = _ROS1_DECOMPRESS[compression](buf[start:end])
+                    except Exception as err:
+                        raise _Damage(start, f"cannot decompress {compression} chunk: {err}") from None
+                    lo, hi, base = 0, len(inner), start
+                for op2, h2, s2, e2, cut2 in _ros1_records(inner, lo, hi, base):
+                    if cut2:
+                        raise _Damage(base + s2, "record cut short")
+                    yield from _ros1_event(op2, h2, inner[s2:e2], base + s2)
+                if cut:
+                    raise _Damage(end, "file ends inside a chunk")
+            elif cut:
+                raise _Damage(start, "record cut short")
+            else:
+                yield from _ros1_event(op, header, buf[start:end], start)
+
+
+def _ros1_event(op: int, header: dict[str, bytes], data: bytes, at: int) -> Iterator[tuple]:
+    try:
+        if op == 0x07:  # connection
+            fields = _ros1_fields(data, 0, len(data), at)
+            (key,) = struct.unpack("<I", header["conn"])
+            yield key, _Conn(
+                header["topic"].decode(),
+                normalize_msgtype(fields["type"].decode()),
+                fields.get("message_definition", b"").decode(),
+                "msg",
+            )
+        elif op == 0x02:  # message data
+            (key,) = struct.unpack("<I", header["conn"])
+            sec, nsec = struct.unpack("<II", header["time"])
+            yield key, sec * 1_000_000_000 + nsec, bytes(data)
+    except (KeyError, struct.error, UnicodeDecodeError) as err:
+        raise _Damage(at, f"malformed record ({err})") from None
+
+
+def _ros1_records(buf: Any, pos: int, end: int, base: int) -> Iterator[tuple]:
+    """``(op, header, data_start, data_end, cut)`` per record; ``cut`` if data runs past ``end``."""
+    while pos < end:
+        if pos + 4 > end:
+            raise _Damage(base + pos, "record cut short")
+        (hlen,) = struct.unpack_from("<I", buf, pos)
+        hend = pos + 4 + hlen
+        if hend + 4 > end:
+            raise _Damage(base + pos, "record header cut short")
+        header = _ros1_fields(buf, pos + 4, hend, base)
+        (dlen,) = struct.unpack_from("<I", buf, hend)
+        if "op" not in header or len(header["op"]) != 1:
+            raise _Damage(base + pos, "record without an op code")
+        dstart, dend = hend + 4, hend + 4 + dlen
+        yield header["op"][0], header, dstart, min(dend, end), dend > end
+        pos = dend
+
+
+def _ros1_fields(buf: Any, pos: int, end: int, base: int) -> dict[str, bytes]:
+    fields: dict[str, bytes] = {}
+    while pos < end:
+        if pos + 4 > end:
+            raise _Damage(base + pos, "header field cut short")
+        (n,) = struct.unpack_from("<I", buf, pos)
+        item = bytes(buf[pos + 4 : pos + 4 + n])
+        name, sep, value = item.partition(b"=")
+        if not sep or pos + 4 + n > end:
+            raise _Damage(base + pos, "malformed header field")
+        fields[name.decode(errors="replace")] = value
+        pos += 4 + n
+    return fields
+
+
+def _scan_mcap(path: Path) -> Iterator[tuple]:
+    for buf in _mapped(path):
+        if buf[: len(_MCAP_MAGIC)] != _MCAP_MAGIC:
+            raise _Damage(0, "not an MCAP file (bad magic)")
+        yield from _mcap_records(buf, len(_MCAP_MAGIC), len(buf), 0, {})
+
+
+def _mcap_records(buf: Any, pos: int, end: int, base: int, schemas: dict) -> Iterator[tuple]:
+    while pos < end:
+        if pos + 9 > end:
+            raise _Damage(base + pos, "record cut short")
+        op = buf[pos]
+        (n,) = struct.unpack_from("<Q", buf, pos + 1)
+        start, stop = pos + 9, pos + 9 + n
+        cut = stop > end
+        if cut and op != 0x06:
+            raise _Damage(base + pos, "record cut short")
+        try:
+            if op in (0x02, 0x0F):  # footer, data end: the summary that follows repeats the data
+                return
+            if op == 0x03:  # schema
+                (sid,) = struct.unpack_from("<H", buf, start)
+                name, p = _mcap_str(buf, start + 2)
+                encoding, p = _mcap_str(buf, p)
+                (dlen,) = struct.unpack_from("<I", buf, p)
+                schemas[sid] = (name, encoding, bytes(buf[p + 4 : p + 4 + dlen]).decode())
+            elif op == 0x04:  # channel
+                cid, sid = struct.unpack_from("<HH", buf, start)
+                topic, p = _mcap_str(buf, start + 4)
+                name, encoding, text = schemas[sid]
+                yield cid, _Conn(topic, name, text, "idl" if encoding == "ros2idl" else "msg")
+            elif op == 0x05:  # message
+                cid, _, log_time = struct.unpack_from("<HIQ", buf, start)
+                yield cid, log_time, bytes(buf[start + 22 : stop])
+            elif op == 0x06:  # chunk
+                (size,) = struct.unpack_from("<Q", buf, start + 16)
+                compression, p = _mcap_str(buf, start + 28)
+                (clen,) = struct.unpack_from("<Q", buf, p)
+                records = buf[p + 8 : min(p + 8 + clen, end)]
+                if cut and compression:
+                    raise _Damage(base + pos, f"file ends inside a {compression} chunk")
+                if compression == "zstd":
+                    records = zstd_decompress(records)
+                elif compression == "lz4":
+                    records = lz4_decompress(records)
+                elif compression:
+                    raise ValueError(f"unknown chunk compression {compression!r}")
+                inner = memoryview(records) if isinstance(records, bytes) else records
+                yield from _mcap_records(inner, 0, len(inner), base + p + 8, schemas)
+                if cut:  # an uncompressed chunk was read up to the cut
+                    raise _Damage(base + end, "file ends inside a chunk")
+        except _Damage:
+            raise
+        except Exception as err:  # struct, key, decode or decompression errors
+            raise _Damage(base + pos, f"malformed record ({err})") from None
+        pos = stop
+
+
+def _mcap_str(buf: Any, pos: int) -> tuple[str, int]:
+    (n,) = struct.unpack_from("<I", buf, pos)
+    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n

@@ -1,0 +1,54 @@
+"""The scan: one LiDAR sweep as the rest of slam-pr sees it, whatever file it came from."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Scan:
+    """One LiDAR sweep.
+
+    Attributes:
+        points: (N, 3) float64, metres, in the sensor frame at the instant each point was
+            measured (that is, not deskewed).
+        times: (N,) float64 seconds relative to ``stamp_ns`` (may be negative when the stamp is
+            the end of the sweep), or None when the cloud carries no per-point time.
+        intensity: (N,) float32 in the sensor's own units, or None.
+        stamp_ns: ``header.stamp`` in nanoseconds since the epoch; the scan's time.
+        frame_id: ``header.frame_id``.
+    """
+
+    points: np.ndarray
+    times: np.ndarray | None
+    intensity: np.ndarray | None
+    stamp_ns: int
+    frame_id: str = ""
+
+    def __post_init__(self) -> None:
+        n = len(self.points)
+        if self.points.ndim != 2 or self.points.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {self.points.shape}")
+        for name in ("times", "intensity"):
+            value = getattr(self, name)
+            if value is not None and len(value) != n:
+                raise ValueError(f"{name} has {len(value)} values for {n} points")
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    @property
+    def stamp(self) -> float:
+        """``header.stamp`` in seconds (float; use ``stamp_ns`` for exact arithmetic)."""
+        return self.stamp_ns * 1e-9
+
+    def normalized_times(self) -> np.ndarray | None:
+        """Per-point times mapped to [0, 1] over the sweep, as KISS-ICP's deskewing expects."""
+        if self.times is None or len(self.times) == 0:
+            return None
+        t0, t1 = float(self.times.min()), float(self.times.max())
+        if t1 <= t0:
+            return None
+        return (self.times - t0) / (t1 - t0)

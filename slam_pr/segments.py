@@ -1,0 +1,133 @@
+"""Segments: the rows and headlands of a plantation, as polygons with ids.
+
+Place recognition is judged per segment (SPVSoAP3D, Sec. III): a loop candidate counts only if
+query and match lie in the same segment. Segments are stored as ``segments.json``:
+
+    {"frame": "world", "segments": [
+        {"id": 0, "name": "row_1", "kind": "row", "heading": 0.0, "polygon": [[x, y], ...]},
+        {"id": 4, "name": "headland_west", "kind": "headland", "heading": null, "polygon": [...]}]}
+
+Polygons are in metres in the named frame (``world`` for simulated data, ``enu`` or ``map``
+otherwise). A point inside several polygons takes the id of the last one, as HORTO-3DLM's boxes do.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from pr_model.atomic import atomic_write_text
+from slam_pr.errors import InputError
+
+OUTSIDE = -1
+"""Label of a position that lies in no segment (as in HORTO-3DLM's ``point_row_labels.pkl``)."""
+
+
+@dataclass
+class Segment:
+    """One row or headland: a simple polygon (K, 2) in metres, counter-clockwise or not."""
+
+    id: int
+    name: str
+    kind: Literal["row", "headland"]
+    polygon: np.ndarray
+    heading: float | None = None  # row direction in radians in the segment frame; None for headlands
+
+    def contains(self, xy: np.ndarray) -> np.ndarray:
+        """Boolean mask of the (N, 2) points inside the polygon (crossing-number test)."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        px, py = xy[:, 0:1], xy[:, 1:2]
+        x0, y0 = self.polygon[:, 0], self.polygon[:, 1]
+        x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
+        straddles = (y0 > py) != (y1 > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_cross = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+        return np.count_nonzero(straddles & (px < x_cross), axis=1) % 2 == 1
+
+
+@dataclass
+class Segments:
+    """The segments of one site, in one frame."""
+
+    segments: list[Segment]
+    frame: str = "world"
+    meta: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.segments)
+
+    def __iter__(self):
+        return iter(self.segments)
+
+    def by_id(self, segment_id: int) -> Segment:
+        for s in self.segments:
+            if s.id == segment_id:
+                return s
+        raise KeyError(segment_id)
+
+    def label(self, xy: np.ndarray) -> np.ndarray:
+        """Segment id of each (N, 2) position, ``OUTSIDE`` (-1) where none contains it."""
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        labels = np.full(len(xy), OUTSIDE, dtype=np.int64)
+        for s in self.segments:
+            labels[s.contains(xy)] = s.id
+        return labels
+
+    def to_dict(self) -> dict:
+        return {
+            "frame": self.frame,
+            **({"meta": self.meta} if self.meta else {}),
+            "segments": [
+                {
+                    "id": int(s.id),
+                    "name": s.name,
+                    "kind": s.kind,
+                    "heading": None if s.heading is None else float(s.heading),
+                    "polygon": np.round(s.polygon, 4).tolist(),
+                }
+                for s in self.segments
+            ],
+        }
+
+    def save(self, path: str | Path) -> None:
+        atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Segments":
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except OSError as e:
+            raise InputError(f"cannot read segments file ({e.strerror})", file=path) from e
+        except json.JSONDecodeError as e:
+            raise InputError(f"not valid JSON ({e})", file=path) from e
+        try:
+            segments = []
+            for i, s in enumerate(data["segments"]):
+                polygon = np.asarray(s["polygon"], dtype=np.float64)
+                if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
+                    raise ValueError(f"segment {i} polygon must be at least 3 [x, y] vertices")
+                kind = s.get("kind", "row")
+                if kind not in ("row", "headland"):
+                    raise ValueError(f"segment {i} kind must be 'row' or 'headland', not {kind!r}")
+                segments.append(
+                    Segment(
+                        id=int(s["id"]),
+                        name=str(s.get("name", f"S{s['id']}")),
+                        kind=kind,
+                        polygon=polygon,
+                        heading=None if s.get("heading") is None else float(s["heading"]),
+                    )
+                )
+            ids = [s.id for s in segments]
+            if len(set(ids)) != len(ids):
+                raise ValueError("segment ids are not unique")
+            if any(i < 0 for i in ids):
+                raise ValueError("segment ids must be >= 0 (-1 means outside every segment)")
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(f"malformed segments file: {e}", file=path) from e
+        return cls(segments, frame=str(data.get("frame", "world")), meta=dict(data.get("meta", {})))

@@ -1,0 +1,33 @@
+"""Shared fixtures: a small simulated orchard, built once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from slam_pr.sim.config import SimConfig, TrajectoryParams, WorldParams
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+
+
+def small_config(**overrides) -> SimConfig:
+    """Two 12 m rows, two laps: every row driven both ways in about 90 m of path."""
+    base = dict(world=WorldParams(kind="orchard", rows=2, row_length=12.0), trajectory=TrajectoryParams(laps=2))
+    return SimConfig(**{**base, **overrides})
+
+
+@pytest.fixture(scope="session")
+def small_sim():
+    from slam_pr.sim.sequence import Simulation
+
+    return Simulation(small_config())
+
+
+@pytest.fixture(scope="session")
+def small_bag(tmp_path_factory):
+    """A simulated ROS 1 bag of 30 scans with GNSS and ground truth, and its result."""
+    from slam_pr.sim.sequence import simulate
+
+    out = tmp_path_factory.mktemp("small_bag")
+    return simulate(small_config(max_scans=30), out)

@@ -1,0 +1,67 @@
+"""The command line: instant help, clear one-line errors with a non-zero exit, no tracebacks."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import yaml
+
+
+def run_cli(*args: str, cwd=None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "slam_pr.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_help_imports_nothing_heavy():
+    code = (
+        "import sys; import slam_pr.cli as c; "
+        "heavy = [m for m in ('open3d', 'torch', 'rosbags', 'kiss_icp', 'gtsam', 'matplotlib') if m in sys.modules]; "
+        "print(heavy)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    assert run_cli("--help").returncode == 0
+
+
+def test_simulate_then_info(tmp_path):
+    out = tmp_path / "run"
+    res = run_cli("simulate", "--out", str(out), "--rows", "2", "--row-length", "10", "--max-scans", "5", "--quiet")
+    assert res.returncode == 0, res.stderr
+    bag = out / "orchard_vlp32.bag"
+    assert bag.is_file() and (out / "ground_truth.tum").is_file()
+    info = run_cli("info", str(bag))
+    assert info.returncode == 0, info.stderr
+    assert "/points" in info.stdout and "sensor_msgs/msg/PointCloud2" in info.stdout and "(detected)" in info.stdout
+
+
+def test_config_file_and_flags(tmp_path):
+    cfg = tmp_path / "sim.yaml"
+    cfg.write_text(yaml.safe_dump({"world": {"kind": "polytunnel", "rows": 2, "row_length": 8.0}, "max_scans": 3}))
+    res = run_cli("simulate", "--config", str(cfg), "--sensor", "os16", "--out", str(tmp_path / "o"), "-q")
+    assert res.returncode == 0, res.stderr
+    saved = yaml.safe_load((tmp_path / "o" / "simulation.yaml").read_text())["config"]
+    assert saved["world"]["kind"] == "polytunnel" and saved["sensor"]["name"] == "os16" and saved["max_scans"] == 3
+
+
+def test_unknown_config_key_is_an_error(tmp_path):
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text("world:\n  kind: orchard\n  row_lenght: 20\n")
+    res = run_cli("simulate", "--config", str(cfg), "--out", str(tmp_path / "o"))
+    assert res.returncode == 1
+    assert "row_lenght" in res.stderr and "Traceback" not in res.stderr
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_corrupt_bag_gives_one_clear_line(tmp_path):
+    bag = tmp_path / "broken.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 8)
+    res = run_cli("info", str(bag))
+    assert res.returncode == 1
+    assert "broken.bag" in res.stderr and "Traceback" not in res.stderr
+    debug = run_cli("--debug", "info", str(bag))
+    assert debug.returncode != 0 and "Traceback" in debug.stderr
+
+
+def test_missing_file(tmp_path):
+    res = run_cli("info", str(tmp_path / "nope.bag"))
+    assert res.returncode == 1 and "nope.bag" in res.stderr and "Traceback" not in res.stderr

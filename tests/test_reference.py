@@ -1,0 +1,145 @@
+"""Reference poses (Odometry, TF) and NavSatFix records read back from every bag format."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_pr.errors import InputError
+from slam_pr.geometry import matrix_to_quat, pose_matrix, rpy_to_matrix
+from slam_pr.io.bag import open_bag
+from slam_pr.io.bag_writer import BagWriter
+from slam_pr.io.reference import read_navsatfix, read_odometry, read_tf
+
+FORMATS = ["ros1", "ros2", "mcap"]
+T0 = 1_700_000_000_000_000_000
+DT = 50_000_000
+
+
+def bag_path(tmp_path: Path, fmt: str) -> Path:
+    return tmp_path / ("ref.bag" if fmt == "ros1" else "ref")
+
+
+def random_poses(n: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    rot = rpy_to_matrix(*rng.uniform(-np.pi, np.pi, (3, n)))
+    return pose_matrix(rng.uniform(-100, 100, (n, 3)), rot)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_odometry_tf_and_fixes_round_trip(tmp_path, fmt):
+    path = bag_path(tmp_path, fmt)
+    poses = random_poses(6)
+    other = random_poses(6, seed=1)
+    cov = np.array([[0.04, 0.001, 0.0], [0.001, 0.05, 0.0], [0.0, 0.0, 0.2]])
+    fixes = [  # (lat, lon, alt, status) ; the no-fix and NaN ones are to be left out
+        (44.123456789, 7.987654321, 310.25, 2),
+        (44.123457, 7.987655, 310.5, -1),
+        (44.123458, 7.987656, 310.75, 0),
+        (float("nan"), 7.9, 300.0, 0),
+        (44.123459, 7.987657, 311.0, 1),
+    ]
+    with BagWriter(path, fmt) as bag:
+        for k in range(6):
+            stamp = T0 + k * DT
+            bag.write_odometry("/gt/odom", stamp, "map", "base_link", poses[k],
+                               twist=np.arange(6.0), pose_covariance=np.eye(6) * 0.01)
+            bag.write_tf("/tf", stamp, "/map", "base_link", poses[k])
+            bag.write_tf("/tf", stamp, "base_link", "os_sensor", other[k])  # another edge
+            bag.write_tf("/tf", stamp + 1, "base_link", "map", other[k])  # the inverse edge
+        for k, (lat, lon, alt, status) in enumerate(fixes):
+            bag.write_navsatfix("/gps/fix", T0 + k * DT, "gps", lat, lon, alt, cov * (k + 1), status)
+
+    with open_bag(path) as reader:
+        stamps, got = read_odometry(reader, "/gt/odom")
+        assert stamps.dtype == np.int64
+        np.testing.assert_array_equal(stamps, T0 + DT * np.arange(6))
+        np.testing.assert_allclose(got, poses, atol=1e-12)
+
+        stamps, got = read_tf(reader, "map", "base_link")
+        np.testing.assert_array_equal(stamps, T0 + DT * np.arange(6))
+        np.testing.assert_allclose(got, poses, atol=1e-12)
+        _, got = read_tf(reader, "base_link", "/os_sensor")
+        np.testing.assert_allclose(got, other, atol=1e-12)
+        with pytest.raises(InputError, match="no transform from os_sensor to map"):
+            read_tf(reader, "os_sensor", "map")
+
+        gnss = read_navsatfix(reader, "/gps/fix")
+        keep = [0, 2, 4]
+        assert len(gnss) == 3 and gnss.dropped == 2 and gnss.frame_id == "gps"
+        np.testing.assert_array_equal(gnss.stamps_ns, T0 + DT * np.array(keep))
+        np.testing.assert_array_equal(gnss.lat, [fixes[k][0] for k in keep])
+        np.testing.assert_array_equal(gnss.lon, [fixes[k][1] for k in keep])
+        np.testing.assert_array_equal(gnss.alt, [fixes[k][2] for k in keep])
+        np.testing.assert_array_equal(gnss.status, [2, 0, 1])
+        np.testing.assert_array_equal(gnss.covariance, [cov * (k + 1) for k in keep])
+        np.testing.assert_array_equal(gnss.covariance_type, [2, 2, 2])
+
+
+def test_tf_messages_with_several_transforms(tmp_path):
+    path = tmp_path / "tf.bag"
+    poses = random_poses(3)
+    with BagWriter(path, "ros1") as bag:
+        t = bag.typestore.types
+        for k in range(3):
+            stamp = T0 + k * DT
+            sec, nsec = divmod(stamp, 10**9)
+
+            def stamped(parent, child, pose):
+                header = t["std_msgs/msg/Header"](seq=k, stamp=t["builtin_interfaces/msg/Time"](
+                    sec=sec, nanosec=nsec), frame_id=parent)
+                q = matrix_to_quat(pose[:3, :3])
+                return t["geometry_msgs/msg/TransformStamped"](
+                    header=header, child_frame_id=child, transform=t["geometry_msgs/msg/Transform"](
+                        translation=t["geometry_msgs/msg/Vector3"](*pose[:3, 3]),
+                        rotation=t["geometry_msgs/msg/Quaternion"](*q)))
+
+            msg = t["tf2_msgs/msg/TFMessage"](transforms=[
+                stamped("odom", "base_link", np.eye(4)), stamped("map", "odom", poses[k])])
+            bag.write_message("/tf", msg, stamp)
+    with open_bag(path) as reader:
+        stamps, got = read_tf(reader, "map", "odom")
+    np.testing.assert_array_equal(stamps, T0 + DT * np.arange(3))
+    np.testing.assert_allclose(got, poses, atol=1e-12)
+
+
+def test_unknown_topic_and_wrong_type(tmp_path):
+    path = tmp_path / "r.bag"
+    with BagWriter(path, "ros1") as bag:
+        bag.write_odometry("/odom", T0, "map", "base", np.eye(4))
+        bag.write_navsatfix("/fix", T0, "gps", 1.0, 2.0, 3.0, np.eye(3), 0)
+    with open_bag(path) as reader:
+        with pytest.raises(InputError, match=r"no topic /gt .*/fix \[sensor_msgs/msg/NavSatFix\]"):
+            read_odometry(reader, "/gt")
+        with pytest.raises(InputError, match="topic /fix: carries sensor_msgs/msg/NavSatFix, "
+                                             "expected nav_msgs/msg/Odometry"):
+            read_odometry(reader, "/fix")
+        with pytest.raises(InputError, match="expected sensor_msgs/msg/NavSatFix"):
+            read_navsatfix(reader, "/odom")
+        with pytest.raises(InputError, match="no topic /tf"):
+            read_tf(reader, "map", "base")
+
+
+def test_non_increasing_stamps_raise_or_are_skipped(tmp_path):
+    path = tmp_path / "r.bag"
+    stamps = [T0, T0 + DT, T0 + DT, T0 + 3 * DT, T0 + 2 * DT, T0 + 4 * DT]
+    with BagWriter(path, "ros1") as bag:
+        for k, stamp in enumerate(stamps):
+            # log time keeps increasing, as when a driver stamps badly
+            log = T0 + k * DT
+            bag.write_odometry("/odom", stamp, "map", "base", np.eye(4), log_time_ns=log)
+            bag.write_navsatfix("/fix", stamp, "gps", 1.0, 2.0, 3.0, np.eye(3), 0, log_time_ns=log)
+    with open_bag(path) as reader:
+        with pytest.raises(InputError, match=r"topic /odom, message 2: header stamp .* repeats"):
+            read_odometry(reader, "/odom")
+        with pytest.raises(InputError, match=r"topic /fix, message 2:"):
+            read_navsatfix(reader, "/fix")
+    with open_bag(path, skip_bad=True) as reader:
+        got, _ = read_odometry(reader, "/odom")
+        np.testing.assert_array_equal(got, [T0, T0 + DT, T0 + 3 * DT, T0 + 4 * DT])
+        assert len(read_navsatfix(reader, "/fix")) == 4
+        assert sorted((m.topic, m.index) for m in reader.skipped.messages) == [
+            ("/fix", 2), ("/fix", 4), ("/odom", 2), ("/odom", 4)]
+        assert "is before" in reader.skipped.messages[1].reason

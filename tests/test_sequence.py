@@ -1,0 +1,74 @@
+"""simulate -> bag (each format) -> read back gives identical points, times, poses and fixes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pr_model.horto import read_sequence
+from slam_pr.io.bag import open_bag
+from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
+from slam_pr.io.reference import read_navsatfix, read_odometry
+from slam_pr.io.tum import read_tum
+from slam_pr.segments import Segments
+from slam_pr.sim.config import SensorParams
+from slam_pr.sim.sequence import Simulation, simulate
+from tests.conftest import small_config
+
+
+@pytest.mark.parametrize(("fmt", "sensor"), [("ros1", "vlp32"), ("ros2", "os16"), ("mcap", "os64")])
+def test_round_trip_through_each_bag_format(tmp_path, fmt, sensor):
+    cfg = small_config(format=fmt, sensor=SensorParams(name=sensor), max_scans=6)
+    result = simulate(cfg, tmp_path)
+    sim = Simulation(cfg)  # same seeds: the same sweeps again, for comparison
+    expected = list(sim.sweeps())
+    with open_bag(result.bag) as bag:
+        assert bag.pointcloud_topic == "/points"
+        scans = list(bag)
+        stamps, poses = read_odometry(bag, "/ground_truth")
+        fixes = read_navsatfix(bag, "/gnss")
+    assert len(scans) == len(expected) == 6
+    for got, want in zip(scans, expected):
+        rec = want.records.reshape(-1)
+        rec = rec[np.isfinite(rec["x"])]
+        assert got.stamp_ns == want.stamp_ns
+        np.testing.assert_array_equal(got.points, np.stack([rec["x"], rec["y"], rec["z"]], 1).astype(np.float64))
+        np.testing.assert_array_equal(got.intensity, rec["intensity"])
+        t = rec["time"].astype(np.float64) if sensor == "vlp32" else rec["t"].astype(np.float64) * 1e-9
+        np.testing.assert_allclose(got.times, t, atol=1e-9)
+    np.testing.assert_array_equal(stamps, sim.stamps_ns)
+    np.testing.assert_allclose(poses, sim.poses, atol=1e-9)
+    tum_stamps, tum_poses = read_tum(tmp_path / "ground_truth.tum")
+    np.testing.assert_array_equal(tum_stamps, sim.stamps_ns)
+    np.testing.assert_allclose(tum_poses, sim.poses, atol=1e-6)
+    datum = GeodeticDatum(*sim.world.datum)
+    enu = geodetic_to_enu(fixes.lat, fixes.lon, fixes.alt, datum)
+    keep = sim.fixes.stamps_ns + (sim.stamps_ns[0] - sim.lidar.stamp_offsets_ns(1)[0]) <= sim.stamps_ns[-1]
+    np.testing.assert_allclose(enu, sim.fixes.enu[keep], atol=1e-4)
+
+
+def test_outputs_beside_the_bag(small_bag):
+    out = small_bag.out_dir
+    for name in ("ground_truth.tum", "segments.json", "simulation.yaml"):
+        assert (out / name).is_file()
+    segments = Segments.load(out / "segments.json")
+    assert [s.kind for s in segments].count("headland") == 2
+    import yaml
+
+    record = yaml.safe_load((out / "simulation.yaml").read_text())
+    assert record["config"]["world"]["rows"] == 2  # resolved values, enough to reproduce the run
+    assert record["derived"]["scans"] == small_bag.num_scans == 30
+    assert not list(out.glob(".*tmp*"))  # no temporary left behind
+
+
+def test_horto_export_has_true_poses_and_segment_labels(tmp_path):
+    cfg = small_config(max_scans=12)
+    simulate(cfg, tmp_path, horto=True)
+    seq = read_sequence(tmp_path / "horto")
+    sim = Simulation(cfg)
+    assert len(seq) == 12
+    np.testing.assert_allclose(seq.poses, sim.poses, atol=1e-5)
+    np.testing.assert_array_equal(seq.labels, sim.world.segments.label(sim.poses[:, :2, 3]))
+    np.testing.assert_array_equal(seq.timestamps, sim.stamps_ns)
+    cloud = seq.read_scan(5)
+    assert cloud.shape[1] == 4 and len(cloud) > 10000
