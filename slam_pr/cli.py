@@ -121,32 +121,12 @@ def simulate(
 @app.command()
 def info(
     bag: list[Path] = typer.Argument(..., help="Bag file(s) (ROS 1 .bag, split bags) or a ROS 2 / mcap bag."),
-    topic: Optional[str] = typer.Option(None, "--topic", "-t", help="Point-cloud topic, if several."),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Summarise what can be read of a damaged bag."),
 ) -> None:
     """Topics, types, counts, duration, and the detected point-cloud topic of a bag."""
-    from rich.console import Console
-    from rich.table import Table
-
     from slam_pr.io.bag import bag_info
 
-    summary = bag_info(bag)
-    table = Table(title=", ".join(str(p) for p in bag), title_justify="left")
-    table.add_column("topic")
-    table.add_column("type")
-    table.add_column("messages", justify="right")
-    for t in summary.topics:
-        table.add_row(t.name, t.msgtype, str(t.count))
-    console = Console()
-    console.print(table)
-    console.print(f"duration: {summary.duration:.3f} s   start: {summary.start_ns} ns   end: {summary.end_ns} ns")
-    if topic is not None:
-        console.print(f"point-cloud topic: {topic} (given)")
-    elif summary.pointcloud_topic:
-        console.print(f"point-cloud topic: {summary.pointcloud_topic} (detected)")
-    elif summary.pointcloud_candidates:
-        console.print(f"point-cloud topic: several, choose with --topic: {', '.join(summary.pointcloud_candidates)}")
-    else:
-        console.print("point-cloud topic: none (no sensor_msgs/PointCloud2 topic)")
+    typer.echo(bag_info(bag, skip_bad=skip_bad).format())
 
 
 def _print_summary(title: str, values: dict) -> None:

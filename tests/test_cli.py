@@ -31,7 +31,7 @@ def test_simulate_then_info(tmp_path):
     assert bag.is_file() and (out / "ground_truth.tum").is_file()
     info = run_cli("info", str(bag))
     assert info.returncode == 0, info.stderr
-    assert "/points" in info.stdout and "sensor_msgs/msg/PointCloud2" in info.stdout and "(detected)" in info.stdout
+    assert "sensor_msgs/msg/PointCloud2" in info.stdout and "point cloud topic: /points" in info.stdout
 
 
 def test_config_file_and_flags(tmp_path):

@@ -193,4 +193,25 @@ def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, pro
         },
     }
     atomic_write_text(out_dir / "simulation.yaml", yaml.safe_dump(record, sort_keys=False))
+    _plot_overview(sim, out_dir / "overview.png")
     return result
+
+
+def _plot_overview(sim: Simulation, path: Path) -> None:
+    from slam_pr.plots import plot_site
+    from slam_pr.sim.mesh import material_id
+
+    mesh = sim.world.mesh
+    leaf = mesh.materials == material_id("leaf")
+    solid = ~leaf & ~np.isin(mesh.materials, [material_id("ground"), material_id("grass"), material_id("concrete")])
+    foliage = mesh.vertices[mesh.faces[leaf][:, 0], :2]
+    cfg = sim.config
+    plot_site(
+        path,
+        sim.world.segments,
+        sim.poses[:, :2, 3],
+        foliage_xy=foliage[:: max(1, len(foliage) // 60000)],
+        solids=mesh.vertices[mesh.faces[solid]][:, :, :2],
+        gnss_xy=None if sim.fixes is None else sim.fixes.enu[:, :2],
+        title=f"{cfg.world.kind}, {cfg.sensor.name}, {cfg.trajectory.laps} laps, seed {cfg.seed}: {sim.num_scans} scans",
+    )
