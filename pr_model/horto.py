@@ -23,8 +23,9 @@ Decisions where the dataset leaves room:
   neither converts nor checks the frame: it reads the first three numbers of each line (a line of
   two gets altitude 0, as the dataset's own loader does) and writes what it is given. Writers in
   this project that have no UTM converter write local ENU metres of a stated datum instead.
-* ``positions.txt`` in the published dataset is already in the row frame of :class:`RowBoxes`
-  (see there); the writer takes the translations of ``poses`` as they come.
+* ``positions.txt`` in the published dataset is already in the row frame of
+  :class:`pr_model.row_boxes.RowBoxes` (see there); the writer takes the translations of
+  ``poses`` as they come.
 
 Every ``.pkl`` is read with :mod:`pr_model.safe_pickle`, never with ``pickle.load``.
 """
@@ -459,98 +460,3 @@ def write_sequence(
                 tmp / EVAL_DIR / (name if name.endswith(".pkl") else f"{name}.pkl"),
             )
     return read_sequence(root)
-
-
-# --- row segments ------------------------------------------------------------------------------
-
-
-@dataclass
-class RowBoxes:
-    """Segments in HORTO-3DLM's row-segment form: axis-aligned boxes in a per-sequence row frame.
-
-    The row frame of a trajectory (x, y in metres, any fixed frame: UTM, ENU, odometry) is made,
-    as the dataset does, by (1) rotating every position by ``angle_deg`` (counter-clockwise
-    positive) about the trajectory's 2-D centroid, then (2) translating so the rotated first
-    position is the origin. The two steps together equal ``R(angle) @ (p - p_first)``: the
-    centroid drops out. Boxes ``[xmin, xmax, ymin, ymax]`` are in metres in that frame and are
-    half-open (``xmin <= x < xmax``, ``ymin <= y < ymax``). Each box gives its id (``ids[k]``, by
-    default its index ``k``) to the positions inside it, later boxes overwriting earlier ones;
-    positions in no box get -1.
-
-    The published ``positions.txt`` files are already in their row frame, so label them with
-    :meth:`label_in_frame` (or with ``angle_deg=0``, which is the same for a path starting at 0).
-    """
-
-    angle_deg: float
-    boxes: np.ndarray
-    ids: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        self.angle_deg = float(self.angle_deg)
-        self.boxes = np.asarray(self.boxes, dtype=np.float64).reshape(-1, 4)
-        if np.any(self.boxes[:, 0] > self.boxes[:, 1]) or np.any(self.boxes[:, 2] > self.boxes[:, 3]):
-            raise ValueError("each box must be [xmin, xmax, ymin, ymax] with min <= max")
-        if self.ids is not None:
-            self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
-            if len(self.ids) != len(self.boxes):
-                raise ValueError(f"{len(self.ids)} ids for {len(self.boxes)} boxes")
-            if np.any(self.ids < 0):
-                raise ValueError("segment ids must be >= 0 (-1 means outside every segment)")
-
-    @property
-    def segment_ids(self) -> np.ndarray:
-        """(K,) id of each box."""
-        return np.arange(len(self.boxes)) if self.ids is None else self.ids
-
-    def frame_transform(self, positions: np.ndarray) -> np.ndarray:
-        """3x3 homogeneous 2-D transform from the positions' frame into the row frame.
-
-        ``positions`` must be the whole trajectory in order: its centroid and first position
-        define the frame.
-        """
-        xy = np.asarray(positions, dtype=np.float64)[:, :2]
-        theta = np.radians(self.angle_deg)
-        rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-        centroid = xy.mean(axis=0)
-        first = rot @ (xy[0] - centroid) + centroid
-        t = np.eye(3)
-        t[:2, :2] = rot
-        t[:2, 2] = centroid - rot @ centroid - first
-        return t
-
-    def to_frame(self, positions: np.ndarray) -> np.ndarray:
-        """(N, 2) row-frame coordinates of the (N, 2 or 3) trajectory ``positions``."""
-        t = self.frame_transform(positions)
-        return np.asarray(positions, dtype=np.float64)[:, :2] @ t[:2, :2].T + t[:2, 2]
-
-    def label_in_frame(self, xy: np.ndarray) -> np.ndarray:
-        """(N,) int64 segment id of (N, >=2) points already in the row frame, -1 outside."""
-        xy = np.asarray(xy, dtype=np.float64).reshape(len(xy), -1)
-        labels = np.full(len(xy), OUTSIDE, dtype=np.int64)
-        x, y = xy[:, 0], xy[:, 1]
-        for (x0, x1, y0, y1), sid in zip(self.boxes, self.segment_ids):
-            labels[(x >= x0) & (x < x1) & (y >= y0) & (y < y1)] = sid
-        return labels
-
-    def label(self, positions: np.ndarray) -> np.ndarray:
-        """(N,) int64 segment id of each position of the trajectory, -1 outside every box."""
-        if len(positions) == 0:
-            return np.zeros(0, dtype=np.int64)
-        return self.label_in_frame(self.to_frame(positions))
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-friendly form: ``{"angle_deg": a, "boxes": [[xmin, xmax, ymin, ymax], ...], "ids": [...]}``."""
-        out: dict[str, Any] = {"angle_deg": self.angle_deg, "boxes": self.boxes.tolist()}
-        if self.ids is not None:
-            out["ids"] = self.ids.tolist()
-        return out
-
-    @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> RowBoxes:
-        """Inverse of :meth:`to_dict`; also takes the reference code's ``{"angle", "rows"}``."""
-        try:
-            angle = data["angle_deg"] if "angle_deg" in data else data["angle"]
-            boxes = data["boxes"] if "boxes" in data else data["rows"]
-            return cls(float(angle), np.asarray(boxes, dtype=np.float64), data.get("ids"))
-        except (KeyError, TypeError, ValueError) as e:
-            raise DatasetError(f"malformed row boxes ({type(e).__name__}: {e})") from e

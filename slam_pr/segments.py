@@ -21,10 +21,9 @@ from typing import Literal
 import numpy as np
 
 from pr_model.atomic import atomic_write_text
+from pr_model.horto import OUTSIDE  # the label of a position in no segment
+from pr_model.row_boxes import RowBoxes
 from slam_pr.errors import InputError
-
-OUTSIDE = -1
-"""Label of a position that lies in no segment (as in HORTO-3DLM's ``point_row_labels.pkl``)."""
 
 
 @dataclass
@@ -76,6 +75,23 @@ class Segments:
         for s in self.segments:
             labels[s.contains(xy)] = s.id
         return labels
+
+    def to_row_boxes(self, positions: np.ndarray) -> RowBoxes:
+        """These segments in HORTO-3DLM's row-segment form for the trajectory ``positions``
+        ((N, 2|3), this frame): the row frame turns the rows' heading onto x and puts the first
+        position at the origin. Every segment must be a rectangle in that frame."""
+        heading = next((s.heading for s in self.segments if s.heading is not None), 0.0)
+        frame = RowBoxes(-np.degrees(heading), np.zeros((0, 4)))
+        t = frame.frame_transform(positions)
+        boxes = []
+        for s in self.segments:
+            corners = s.polygon @ t[:2, :2].T + t[:2, 2]
+            lo, hi = corners.min(axis=0), corners.max(axis=0)
+            on_edge = np.isclose(corners, lo, atol=1e-6) | np.isclose(corners, hi, atol=1e-6)
+            if len(corners) != 4 or not on_edge.all():
+                raise ValueError(f"segment {s.name} is not a rectangle along the rows; HORTO boxes cannot hold it")
+            boxes.append([lo[0], hi[0], lo[1], hi[1]])
+        return RowBoxes(frame.angle_deg, np.array(boxes), np.array([s.id for s in self.segments]))
 
     def to_dict(self) -> dict:
         return {

@@ -16,7 +16,6 @@ import pytest
 from pr_model.errors import DatasetError
 from pr_model.horto import (
     LoopGroundTruth,
-    RowBoxes,
     Triplets,
     eval_name,
     read_eval,
@@ -27,6 +26,7 @@ from pr_model.horto import (
     triplet_name,
     write_sequence,
 )
+from pr_model.row_boxes import RowBoxes
 from pr_model.safe_pickle import safe_dump, safe_load, safe_loads
 
 N = 6

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -10,7 +12,8 @@ from slam_pr.io.bag import open_bag
 from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
 from slam_pr.io.reference import read_navsatfix, read_odometry
 from slam_pr.io.tum import read_tum
-from slam_pr.segments import Segments
+from pr_model.row_boxes import RowBoxes
+from slam_pr.segments import Segment, Segments
 from slam_pr.sim.config import SensorParams
 from slam_pr.sim.sequence import Simulation, simulate
 from tests.conftest import small_config
@@ -72,3 +75,19 @@ def test_horto_export_has_true_poses_and_segment_labels(tmp_path):
     np.testing.assert_array_equal(seq.timestamps, sim.stamps_ns)
     cloud = seq.read_scan(5)
     assert cloud.shape[1] == 4 and len(cloud) > 10000
+    # The segments in HORTO's row-box form label the path exactly as the polygons do.
+    boxes = RowBoxes.from_dict(json.loads((tmp_path / "horto" / "row_boxes.json").read_text()))
+    np.testing.assert_array_equal(boxes.label(seq.positions), seq.labels)
+
+
+def test_row_boxes_of_a_turned_site_label_like_the_polygons():
+    """A site whose rows run north-east: the row frame turns them onto x and boxes still fit."""
+    world = Simulation(small_config(max_scans=1)).world
+    theta = np.radians(35.0)
+    rot = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    turned = Segments(
+        [Segment(s.id, s.name, s.kind, s.polygon @ rot.T, None if s.heading is None else theta) for s in world.segments]
+    )
+    rng = np.random.default_rng(0)
+    path = rng.uniform([-10, -5], [25, 10], (2000, 2)) @ rot.T
+    np.testing.assert_array_equal(turned.to_row_boxes(path).label(path), turned.label(path))

@@ -18,37 +18,28 @@ Damage
     header stamp not after the previous scan's) is skipped and recorded in
     :attr:`BagReader.skipped`, and a ROS 1 or MCAP file that rosbags cannot open (cut short, or
     missing its index because the recorder was killed) is scanned record by record up to the
-    damage; the messages lost after the damage cannot be counted and the file is listed in
-    ``skipped.damaged`` instead. When a bag that opened fails part way (a garbled chunk), its
-    remaining messages on the topic are counted as skipped. A damaged sqlite3 database cannot
-    be salvaged.
+    damage (:mod:`slam_pr.io.salvage`); the messages lost after the damage cannot be counted
+    and the file is listed in ``skipped.damaged`` instead. When a bag that opened fails part
+    way (a garbled chunk), its remaining messages on the topic are counted as skipped. A
+    damaged sqlite3 database cannot be salvaged.
 """
 
 from __future__ import annotations
 
-import bz2
 import heapq
-import mmap
-import struct
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, Protocol
 
-from lz4.frame import decompress as lz4_decompress  # type: ignore[import-untyped]
 from rosbags.highlevel import AnyReader
-from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
-from rosbags.typesys.msg import normalize_msgtype
+from rosbags.typesys import Stores, get_typestore
 
 from slam_pr.errors import InputError
 from slam_pr.io.pointcloud2 import decode
+from slam_pr.io.salvage import ScannedSource
 from slam_pr.scan import Scan
-
-try:  # rosbags depends on it below Python 3.14
-    from backports.zstd import decompress as zstd_decompress  # type: ignore[import-not-found]
-except ImportError:  # pragma: no cover
-    from compression.zstd import decompress as zstd_decompress  # type: ignore[import-not-found]
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
 
@@ -149,7 +140,7 @@ def open_bag(paths: PathsLike, *, topic: str | None = None, skip_bad: bool = Fal
 def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
     """Summarise the topics, counts and time span of a bag without reading its messages."""
     with BagReader(paths, skip_bad=skip_bad) as reader:
-        candidates = [n for n, t in reader.topics.items() if t == POINTCLOUD2]
+        candidates = _pointcloud_topics(reader.topics)
         return BagInfo(
             paths=reader.paths,
             storage=reader.storage,
@@ -223,7 +214,7 @@ class BagReader:
         """
         if self._topic is not None:
             return self._topic
-        candidates = [n for n, t in self.topics.items() if t == POINTCLOUD2]
+        candidates = _pointcloud_topics(self.topics)
         if len(candidates) == 1:
             return candidates[0]
         if candidates:
@@ -341,8 +332,8 @@ class BagReader:
 # --- sources: one opened file or directory ---------------------------------------------------
 
 
-class _Source:
-    """One bag file or ROS 2 directory: its topics and raw messages."""
+class _Source(Protocol):
+    """One bag file or ROS 2 directory: its topics and raw messages (or a salvaged file)."""
 
     path: Path
     topics: dict[str, str]
@@ -352,16 +343,15 @@ class _Source:
 
     def raw(self, topic: str) -> Iterator[tuple[int, Any, str]]:
         """(log_time_ns, serialized bytes, message type) of one topic, in log-time order."""
-        raise NotImplementedError
 
     def deserialize(self, raw: Any, msgtype: str) -> Any:
-        raise NotImplementedError
+        """The message that ``raw`` holds."""
 
     def close(self) -> None:
         """Release the file."""
 
 
-class _AnySource(_Source):
+class _AnySource:
     """A bag that rosbags' AnyReader opens."""
 
     def __init__(self, path: Path, store: Stores) -> None:
@@ -387,100 +377,6 @@ class _AnySource(_Source):
     def close(self) -> None:
         if self._reader.stack:
             self._reader.close()
-
-
-class _Damage(Exception):
-    """A sequential scan hit a cut or malformed record at byte ``offset``."""
-
-    def __init__(self, offset: int, reason: str) -> None:
-        super().__init__(f"{reason} at byte {offset}")
-        self.offset = offset
-        self.reason = reason
-
-
-class _Conn(NamedTuple):
-    topic: str
-    msgtype: str
-    msgdef: str
-    fmt: str  # "msg" (ROS 1 / ros2msg text) or "idl"
-
-
-class _ScannedSource(_Source):
-    """A ROS 1 or MCAP file read record by record, up to its first damage.
-
-    Used when rosbags cannot open the file, which it needs whole (it reads the index at the end).
-    """
-
-    def __init__(self, path: Path, kind: str, why: str) -> None:
-        self.path = path
-        self.kind = kind
-        self._scan = _scan_ros1 if kind == "ros1" else _scan_mcap
-        conns: dict[int, _Conn] = {}
-        self.counts = {}
-        times: list[int] = []
-        self.damage: _Damage | None = None
-        try:
-            for event in self._scan(path):
-                if isinstance(event, tuple) and len(event) == 2:
-                    key, conn = event
-                    conns.setdefault(key, conn)
-                elif event[0] in conns:
-                    topic = conns[event[0]].topic
-                    self.counts[topic] = self.counts.get(topic, 0) + 1
-                    times.append(event[1])
-        except _Damage as damage:
-            self.damage = damage
-        self._conns = conns
-        self.topics = {c.topic: c.msgtype for c in conns.values()}
-        for topic in self.topics:
-            self.counts.setdefault(topic, 0)
-        self.start_ns = min(times) if times else None
-        self.end_ns = max(times) if times else None
-        size = path.stat().st_size
-        why = why.rstrip(".")
-        if self.damage is None:
-            self.summary = f"{why}; read by scanning all {size} bytes"
-        else:
-            self.summary = (
-                f"{why}; intact up to byte {self.damage.offset} of {size} "
-                f"({self.damage.reason}), the rest is lost"
-            )
-        self._typestore = _typestore_for(conns.values(), kind)
-
-    @property
-    def message_count(self) -> int:
-        return sum(self.counts.values())
-
-    def raw(self, topic: str) -> Iterator[tuple[int, Any, str]]:
-        keys = {k for k, c in self._conns.items() if c.topic == topic}
-        try:
-            for event in self._scan(self.path):
-                if len(event) == 3 and event[0] in keys:
-                    yield event[1], event[2], self._conns[event[0]].msgtype
-        except _Damage:
-            return  # reported once, when the file was opened
-
-    def deserialize(self, raw: Any, msgtype: str) -> Any:
-        if self.kind == "ros1":
-            return self._typestore.deserialize_ros1(raw, msgtype)
-        return self._typestore.deserialize_cdr(raw, msgtype)
-
-
-def _typestore_for(conns: Iterable[_Conn], kind: str) -> Any:
-    """Types from the definitions embedded in the file, falling back to the default store."""
-    default = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
-    types: dict[str, Any] = {}
-    for conn in conns:
-        try:
-            if conn.fmt == "idl":
-                types.update(get_types_from_idl(conn.msgdef))
-            elif conn.msgdef:
-                types.update(get_types_from_msg(conn.msgdef, conn.msgtype))
-        except Exception:  # an unparsable definition: the default store may still know it
-            continue
-    store = get_typestore(Stores.EMPTY)
-    store.register({**default.fielddefs, **types})
-    return store
 
 
 def _as_paths(paths: PathsLike) -> tuple[Path, ...]:
@@ -540,7 +436,7 @@ def _open_source(path: Path, storage: str, skip_bad: bool, log: SkipLog) -> list
         raise InputError(f"cannot open bag: {why}", file=path) from opened
     kind = "ros1" if storage == "ros1" else "mcap"
     files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
-    scanned = [_ScannedSource(f, kind, why) for f in files]
+    scanned = [ScannedSource(f, kind, why) for f in files]
     if not any(s.message_count for s in scanned):
         damage = next((s.damage for s in scanned if s.damage), None)
         detail = f" ({damage.reason})" if damage else ""
@@ -556,9 +452,9 @@ def _open_source(path: Path, storage: str, skip_bad: bool, log: SkipLog) -> list
     return list(scanned)
 
 
-def _first_loss(source: _ScannedSource) -> tuple[str | None, int | None]:
+def _first_loss(source: ScannedSource) -> tuple[str | None, int | None]:
     """Topic and index of the first lost message: the point-cloud topic if there is just one."""
-    clouds = [n for n, t in source.topics.items() if t == POINTCLOUD2]
+    clouds = _pointcloud_topics(source.topics)
     if len(clouds) != 1 or source.damage is None:
         return None, None
     return clouds[0], source.counts[clouds[0]]
@@ -589,168 +485,9 @@ def _guarded(
         yield last, i, err, ""
 
 
+def _pointcloud_topics(topics: dict[str, str]) -> list[str]:
+    return [n for n, t in topics.items() if t == POINTCLOUD2]
+
+
 def _listing(topics: dict[str, str]) -> str:
     return ", ".join(f"{n} [{t}]" for n, t in topics.items()) or "none"
-
-
-# --- record scanners for damaged files ---------------------------------------------------------
-# Both yield ``(key, _Conn)`` for a connection / channel and ``(key, log_time_ns, raw)`` for a
-# message, and raise ``_Damage`` where the file stops making sense.
-
-_ROS1_MAGIC = b"#ROSBAG V2.0\n"
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
-_ROS1_DECOMPRESS = {"bz2": bz2.decompress, "lz4": lz4_decompress}
-
-
-def _mapped(path: Path) -> Iterator[Any]:
-    """The file's bytes, memory-mapped (b"" for an empty file, which mmap refuses)."""
-    with path.open("rb") as f:
-        if path.stat().st_size == 0:
-            yield b""
-            return
-        with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as buf:
-            yield buf
-
-
-def _scan_ros1(path: Path) -> Iterator[tuple]:
-    for buf in _mapped(path):
-        if buf[: len(_ROS1_MAGIC)] != _ROS1_MAGIC:
-            raise _Damage(0, "not a ROS 1 bag (no '#ROSBAG V2.0' line)")
-        for op, header, start, end, cut in _ros1_records(buf, len(_ROS1_MAGIC), len(buf), 0):
-            if op == 0x05:  # chunk
-                compression = header.get("compression", b"none").decode()
-                if compression == "none":
-                    inner, lo, hi, base = buf, start, end, 0
-                elif cut:
-                    raise _Damage(start, f"file ends inside a {compression} chunk")
-                else:
-                    try:
-                        inner = _ROS1_DECOMPRESS[compression](buf[start:end])
-                    except Exception as err:
-                        raise _Damage(start, f"cannot decompress {compression} chunk: {err}") from None
-                    lo, hi, base = 0, len(inner), start
-                for op2, h2, s2, e2, cut2 in _ros1_records(inner, lo, hi, base):
-                    if cut2:
-                        raise _Damage(base + s2, "record cut short")
-                    yield from _ros1_event(op2, h2, inner[s2:e2], base + s2)
-                if cut:
-                    raise _Damage(end, "file ends inside a chunk")
-            elif cut:
-                raise _Damage(start, "record cut short")
-            else:
-                yield from _ros1_event(op, header, buf[start:end], start)
-
-
-def _ros1_event(op: int, header: dict[str, bytes], data: bytes, at: int) -> Iterator[tuple]:
-    try:
-        if op == 0x07:  # connection
-            fields = _ros1_fields(data, 0, len(data), at)
-            (key,) = struct.unpack("<I", header["conn"])
-            yield key, _Conn(
-                header["topic"].decode(),
-                normalize_msgtype(fields["type"].decode()),
-                fields.get("message_definition", b"").decode(),
-                "msg",
-            )
-        elif op == 0x02:  # message data
-            (key,) = struct.unpack("<I", header["conn"])
-            sec, nsec = struct.unpack("<II", header["time"])
-            yield key, sec * 1_000_000_000 + nsec, bytes(data)
-    except (KeyError, struct.error, UnicodeDecodeError) as err:
-        raise _Damage(at, f"malformed record ({err})") from None
-
-
-def _ros1_records(buf: Any, pos: int, end: int, base: int) -> Iterator[tuple]:
-    """``(op, header, data_start, data_end, cut)`` per record; ``cut`` if data runs past ``end``."""
-    while pos < end:
-        if pos + 4 > end:
-            raise _Damage(base + pos, "record cut short")
-        (hlen,) = struct.unpack_from("<I", buf, pos)
-        hend = pos + 4 + hlen
-        if hend + 4 > end:
-            raise _Damage(base + pos, "record header cut short")
-        header = _ros1_fields(buf, pos + 4, hend, base)
-        (dlen,) = struct.unpack_from("<I", buf, hend)
-        if "op" not in header or len(header["op"]) != 1:
-            raise _Damage(base + pos, "record without an op code")
-        dstart, dend = hend + 4, hend + 4 + dlen
-        yield header["op"][0], header, dstart, min(dend, end), dend > end
-        pos = dend
-
-
-def _ros1_fields(buf: Any, pos: int, end: int, base: int) -> dict[str, bytes]:
-    fields: dict[str, bytes] = {}
-    while pos < end:
-        if pos + 4 > end:
-            raise _Damage(base + pos, "header field cut short")
-        (n,) = struct.unpack_from("<I", buf, pos)
-        item = bytes(buf[pos + 4 : pos + 4 + n])
-        name, sep, value = item.partition(b"=")
-        if not sep or pos + 4 + n > end:
-            raise _Damage(base + pos, "malformed header field")
-        fields[name.decode(errors="replace")] = value
-        pos += 4 + n
-    return fields
-
-
-def _scan_mcap(path: Path) -> Iterator[tuple]:
-    for buf in _mapped(path):
-        if buf[: len(_MCAP_MAGIC)] != _MCAP_MAGIC:
-            raise _Damage(0, "not an MCAP file (bad magic)")
-        yield from _mcap_records(buf, len(_MCAP_MAGIC), len(buf), 0, {})
-
-
-def _mcap_records(buf: Any, pos: int, end: int, base: int, schemas: dict) -> Iterator[tuple]:
-    while pos < end:
-        if pos + 9 > end:
-            raise _Damage(base + pos, "record cut short")
-        op = buf[pos]
-        (n,) = struct.unpack_from("<Q", buf, pos + 1)
-        start, stop = pos + 9, pos + 9 + n
-        cut = stop > end
-        if cut and op != 0x06:
-            raise _Damage(base + pos, "record cut short")
-        try:
-            if op in (0x02, 0x0F):  # footer, data end: the summary that follows repeats the data
-                return
-            if op == 0x03:  # schema
-                (sid,) = struct.unpack_from("<H", buf, start)
-                name, p = _mcap_str(buf, start + 2)
-                encoding, p = _mcap_str(buf, p)
-                (dlen,) = struct.unpack_from("<I", buf, p)
-                schemas[sid] = (name, encoding, bytes(buf[p + 4 : p + 4 + dlen]).decode())
-            elif op == 0x04:  # channel
-                cid, sid = struct.unpack_from("<HH", buf, start)
-                topic, p = _mcap_str(buf, start + 4)
-                name, encoding, text = schemas[sid]
-                yield cid, _Conn(topic, name, text, "idl" if encoding == "ros2idl" else "msg")
-            elif op == 0x05:  # message
-                cid, _, log_time = struct.unpack_from("<HIQ", buf, start)
-                yield cid, log_time, bytes(buf[start + 22 : stop])
-            elif op == 0x06:  # chunk
-                (size,) = struct.unpack_from("<Q", buf, start + 16)
-                compression, p = _mcap_str(buf, start + 28)
-                (clen,) = struct.unpack_from("<Q", buf, p)
-                records = buf[p + 8 : min(p + 8 + clen, end)]
-                if cut and compression:
-                    raise _Damage(base + pos, f"file ends inside a {compression} chunk")
-                if compression == "zstd":
-                    records = zstd_decompress(records)
-                elif compression == "lz4":
-                    records = lz4_decompress(records)
-                elif compression:
-                    raise ValueError(f"unknown chunk compression {compression!r}")
-                inner = memoryview(records) if isinstance(records, bytes) else records
-                yield from _mcap_records(inner, 0, len(inner), base + p + 8, schemas)
-                if cut:  # an uncompressed chunk was read up to the cut
-                    raise _Damage(base + end, "file ends inside a chunk")
-        except _Damage:
-            raise
-        except Exception as err:  # struct, key, decode or decompression errors
-            raise _Damage(base + pos, f"malformed record ({err})") from None
-        pos = stop
-
-
-def _mcap_str(buf: Any, pos: int) -> tuple[str, int]:
-    (n,) = struct.unpack_from("<I", buf, pos)
-    return bytes(buf[pos + 4 : pos + 4 + n]).decode(), pos + 4 + n

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+import json
 from pathlib import Path
 
 import numpy as np
@@ -165,6 +166,8 @@ def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, pro
                 out_dir / "horto", (scan.deskewed() for scan in scans), sim.poses, timestamps=sim.stamps_ns,
                 labels=sim.world.segments.label(sim.poses[:, :2, 3]), gps=gps, overwrite=True,
             )
+            boxes = sim.world.segments.to_row_boxes(sim.poses[:, :3, 3])
+            atomic_write_text(out_dir / "horto" / "row_boxes.json", json.dumps(boxes.to_dict(), indent=1) + "\n")
         else:
             for _ in scans:
                 pass
