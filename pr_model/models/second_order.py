@@ -1,0 +1,114 @@
+"""Second-order aggregation of per-point features into one descriptor per cloud.
+
+SPVSoAP3D (paper Fig. 2), with the paper's symbols:
+
+- stage 2, :class:`SecondOrderAveragePooling`: F-bar = (1/M) sum_i f_i f_i^T, per cloud (not
+  centred). Pooled with a scatter over each cloud's own points, so a descriptor never depends
+  on the other clouds in the batch (the reference code averaged over the zero-padded batch).
+- stage 3, :class:`LogEuclidean`: F-bar^e = U log(S) U^T from ``eigh`` of F-bar + eps I, with the
+  eigenvalues clamped at eps, for a stable forward and backward (the reference used an SVD
+  without epsilon).
+- stage 4, :class:`PowerNorm`: F-bar^r = sign(v) |v|^h element-wise, h trainable and kept in
+  [0, 1] by a sigmoid parametrisation, initialised at 0.75 (the reference's clamp was a no-op).
+- stage 5, :class:`Head`: flatten c^2 -> Linear(c^2, d) -> L2 = D.
+
+LOGG3D-Net's aggregation is here too: :class:`SecondOrderMaxPooling` (element-wise max of
+f f^T) and :class:`MatrixPower` (U S^p U^T, p = 0.5, in float64).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _outer(feats: torch.Tensor) -> torch.Tensor:
+    """(M, c) -> (M, c*c) flattened outer products f f^T."""
+    return (feats[:, :, None] * feats[:, None, :]).reshape(len(feats), -1)
+
+
+class SecondOrderAveragePooling(nn.Module):
+    """Stage 2: (M, c) features with (M,) cloud indices -> (B, c, c) mean outer products."""
+
+    def forward(self, feats: torch.Tensor, batch: torch.Tensor, num_clouds: int) -> torch.Tensor:
+        c = feats.shape[1]
+        outer = _outer(feats)
+        total = outer.new_zeros(num_clouds, c * c).index_add_(0, batch, outer)
+        count = torch.bincount(batch, minlength=num_clouds).clamp(min=1).to(outer.dtype)
+        return (total / count[:, None]).reshape(num_clouds, c, c)
+
+
+class SecondOrderMaxPooling(nn.Module):
+    """LOGG3D-Net's aggregation: element-wise max of f f^T over each cloud's points."""
+
+    def forward(self, feats: torch.Tensor, batch: torch.Tensor, num_clouds: int) -> torch.Tensor:
+        c = feats.shape[1]
+        outer = _outer(feats)
+        init = outer.new_full((num_clouds, c * c), float("-inf"))
+        pooled = init.scatter_reduce(0, batch[:, None].expand_as(outer), outer, reduce="amax", include_self=True)
+        return pooled.reshape(num_clouds, c, c)
+
+
+def _symmetric_function(mat: torch.Tensor, fn, eps: float, dtype: torch.dtype) -> torch.Tensor:
+    """U fn(max(S, eps)) U^T for symmetric (B, c, c) ``mat``, computed in ``dtype``."""
+    work = mat.to(dtype)
+    work = 0.5 * (work + work.transpose(-1, -2))
+    eye = torch.eye(work.shape[-1], dtype=dtype, device=work.device)
+    s, u = torch.linalg.eigh(work + eps * eye)
+    return ((u * fn(s.clamp(min=eps))[..., None, :]) @ u.transpose(-1, -2)).to(mat.dtype)
+
+
+class LogEuclidean(nn.Module):
+    """Stage 3: matrix logarithm of the (symmetric, positive semi-definite) F-bar."""
+
+    def __init__(self, eps: float = 1e-6) -> None:
+        super().__init__()
+        self.eps = eps
+
+    def forward(self, mat: torch.Tensor) -> torch.Tensor:
+        return _symmetric_function(mat, torch.log, self.eps, torch.float64)
+
+
+class MatrixPower(nn.Module):
+    """U S^p U^T (LOGG3D-Net uses p = 0.5, in float64)."""
+
+    def __init__(self, power: float = 0.5, eps: float = 1e-10) -> None:
+        super().__init__()
+        self.power, self.eps = power, eps
+
+    def forward(self, mat: torch.Tensor) -> torch.Tensor:
+        return _symmetric_function(mat, lambda s: s.pow(self.power), self.eps, torch.float64)
+
+
+class PowerNorm(nn.Module):
+    """Stage 4: sign(v) |v|^h with h = sigmoid(theta) in (0, 1), initialised at ``h0``."""
+
+    def __init__(self, h0: float = 0.75, eps: float = 1e-8) -> None:
+        super().__init__()
+        self.theta = nn.Parameter(torch.tensor(math.log(h0 / (1.0 - h0))))
+        self.eps = eps
+
+    @property
+    def h(self) -> torch.Tensor:
+        return torch.sigmoid(self.theta)
+
+    def forward(self, v: torch.Tensor) -> torch.Tensor:
+        # eps keeps the gradient finite at v = 0, where |v|^h has an infinite slope for h < 1.
+        return torch.sign(v) * ((v.abs() + self.eps).pow(self.h) - self.eps**self.h)
+
+
+class Head(nn.Module):
+    """Stage 5: flatten (B, c, c) -> Linear(c^2, d) (optional) -> L2 normalise = descriptor D."""
+
+    def __init__(self, c: int, d: int | None) -> None:
+        super().__init__()
+        self.fc = nn.Linear(c * c, d) if d is not None else None
+
+    def forward(self, mat: torch.Tensor) -> torch.Tensor:
+        v = mat.reshape(len(mat), -1)
+        if self.fc is not None:
+            v = self.fc(v)
+        return F.normalize(v, dim=1)

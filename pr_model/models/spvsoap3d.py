@@ -1,0 +1,135 @@
+"""SPVSoAP3D (the paper's model) and LOGG3D-Net (its closest baseline), on one SPVCNN backbone.
+
+Input pipeline (both): ``num_points`` (10 000) points sampled without replacement
+(deterministically at test time), voxelised at ``voxel_size`` (0.1 m) with one point per voxel,
+coordinates shifted to start at 0 per cloud. Features are normalised, unlike the reference
+(raw metric x y z and raw intensity): x y z / ``xyz_scale`` (30 m) and intensity / its 99th
+percentile in the cloud (clipped at 1.5), which makes Velodyne (0-255) and Ouster (photon
+counts) intensities comparable.
+
+SPVSoAP3D = SPVCNN (F) -> second-order average pooling (F-bar) -> Log-Euclidean (F-bar^e) ->
+power normalisation (F-bar^r) -> FC + L2 (D). ``fc``, ``log`` and ``pn`` switch stages off for
+the paper's ablation; with all three off the descriptor is the L2-normalised flattened F-bar.
+LOGG3D-Net (as the paper ran it) = SPVCNN -> second-order max pooling -> matrix power 0.5 ->
+flatten -> L2, no FC.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from pr_model.data.sampling import sample_indices
+from pr_model.models.base import PlaceRecognitionModel, as_cloud
+from pr_model.models.second_order import (
+    Head,
+    LogEuclidean,
+    MatrixPower,
+    PowerNorm,
+    SecondOrderAveragePooling,
+    SecondOrderMaxPooling,
+)
+from pr_model.models.spvcnn import SPVCNN
+from pr_model.sparse import SparseTensor, batch_sparse, sparse_quantize
+
+
+class _VoxelModel(PlaceRecognitionModel):
+    """Shared input pipeline of the SPVCNN-based models."""
+
+    def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, **config: Any) -> None:
+        super().__init__(num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, **config)
+        self.num_points, self.voxel_size, self.xyz_scale = num_points, voxel_size, xyz_scale
+
+    def preprocess(self, points: np.ndarray, *, train: bool = False, rng: np.random.Generator | None = None):
+        pts = as_cloud(points)
+        pts = pts[sample_indices(len(pts), self.num_points, rng if train else None)]
+        coords, _, first = sparse_quantize(pts[:, :3], self.voxel_size)
+        coords = coords - coords.min(axis=0)
+        rep = pts[first]
+        scale = np.percentile(rep[:, 3], 99) if len(rep) else 0.0
+        intensity = np.clip(rep[:, 3] / scale, 0.0, 1.5) if scale > 0 else np.zeros(len(rep), np.float32)
+        feats = np.concatenate([rep[:, :3] / self.xyz_scale, intensity[:, None]], axis=1).astype(np.float32)
+        return torch.from_numpy(coords), torch.from_numpy(feats)
+
+    def collate(self, items: Sequence[Any]) -> SparseTensor:
+        return batch_sparse(list(items))
+
+    def to_device(self, batch: SparseTensor, device: torch.device) -> SparseTensor:
+        return batch if batch.feats.device == device else batch.to(device)
+
+
+class SPVSoAP3D(_VoxelModel):
+    name = "spvsoap3d"
+
+    def __init__(
+        self,
+        cr: float = 0.64,
+        c: int = 16,
+        d: int = 256,
+        fc: bool = True,
+        log: bool = True,
+        pn: bool = True,
+        pn_init: float = 0.75,
+        log_eps: float = 1e-6,
+        dropout: float = 0.3,
+        num_points: int = 10_000,
+        voxel_size: float = 0.1,
+        xyz_scale: float = 30.0,
+    ) -> None:
+        super().__init__(
+            num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, cr=cr, c=c, d=d, fc=fc, log=log,
+            pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout,
+        )
+        self.backbone = SPVCNN(cr=cr, in_channels=4, out_channels=c, dropout=dropout)  # F
+        self.pool = SecondOrderAveragePooling()  # F-bar
+        self.log = LogEuclidean(log_eps) if log else nn.Identity()  # F-bar^e
+        self.pn = PowerNorm(pn_init) if pn else nn.Identity()  # F-bar^r
+        self.head = Head(c, d if fc else None)  # D
+        self._dim = d if fc else c * c
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self._dim
+
+    def forward(self, batch: SparseTensor) -> torch.Tensor:
+        feats, index = self.backbone(batch)
+        mat = self.pool(feats, index, int(index.max()) + 1)
+        return self.head(self.pn(self.log(mat)))
+
+
+class LOGG3D(_VoxelModel):
+    name = "logg3d"
+
+    def __init__(
+        self,
+        cr: float = 0.64,
+        c: int = 16,
+        power: float = 0.5,
+        dropout: float = 0.3,
+        num_points: int = 10_000,
+        voxel_size: float = 0.1,
+        xyz_scale: float = 30.0,
+    ) -> None:
+        super().__init__(
+            num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, cr=cr, c=c, power=power, dropout=dropout
+        )
+        self.backbone = SPVCNN(cr=cr, in_channels=4, out_channels=c, dropout=dropout)
+        self.pool = SecondOrderMaxPooling()
+        self.power = MatrixPower(power)
+        self.head = Head(c, None)
+        self._dim = c * c
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self._dim
+
+    def forward(self, batch: SparseTensor) -> torch.Tensor:
+        feats, index = self.backbone(batch)
+        mat = self.pool(feats, index, int(index.max()) + 1)
+        # The max of outer products need not be positive semi-definite: the power acts on the
+        # clamped eigenvalues, as a float64 symmetric function.
+        return self.head(self.power(mat))

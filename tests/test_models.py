@@ -1,0 +1,81 @@
+"""The model registry, SPVSoAP3D's ablation switches, and checkpoints."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pr_model.checkpoint import load_checkpoint, load_model, save_checkpoint
+from pr_model.errors import DatasetError, PRModelError
+from pr_model.models import REGISTRY, build_model
+
+TINY = dict(cr=0.16, num_points=1500)
+
+
+def cloud(seed: int, n: int = 3000) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    xyz = rng.normal(0, 1, (n, 3)) * [8.0, 4.0, 1.0]
+    return np.concatenate([xyz, rng.uniform(0, 255, (n, 1))], 1).astype(np.float32)
+
+
+def test_registry_builds_every_model_and_rejects_unknown_settings():
+    assert {"spvsoap3d", "logg3d", "pointnetvlad", "overlap_transformer", "scancontext"} <= set(REGISTRY)
+    with pytest.raises(PRModelError, match="no setting"):
+        build_model("spvsoap3d", cr=0.32, chanel_ratio=1.0)
+    with pytest.raises(PRModelError, match="unknown model"):
+        build_model("minkloc")
+
+
+@pytest.mark.parametrize(("flags", "dim"), [({}, 256), ({"fc": False}, 256), ({"fc": False, "log": False, "pn": False}, 256)])
+def test_ablation_flags_switch_stages(flags, dim):
+    model = build_model("spvsoap3d", **TINY, **flags)
+    assert model.describe(cloud(0)).shape == (dim,)
+    assert hasattr(model.pn, "theta") == flags.get("pn", True)
+
+
+@pytest.mark.parametrize("name", ["spvsoap3d", "logg3d"])
+def test_descriptor_is_unit_norm_deterministic_and_batch_independent(name):
+    torch.manual_seed(0)
+    model = build_model(name, **TINY)
+    a, b = cloud(1), cloud(2, 5000)
+    alone = model.describe(a)
+    together = model.describe_batch([b, a])
+    np.testing.assert_allclose(np.linalg.norm(alone), 1.0, rtol=1e-5)
+    np.testing.assert_allclose(together[1], alone, atol=1e-5)
+    np.testing.assert_array_equal(model.describe(a), alone)
+
+
+def test_bad_clouds_give_defined_behaviour():
+    model = build_model("spvsoap3d", **TINY)
+    with pytest.raises(ValueError, match="empty"):
+        model.describe(np.zeros((0, 4), np.float32))
+    small = cloud(3, 200)  # fewer points than the sample size: all points are used
+    with_nan = np.concatenate([small, np.full((5, 4), np.nan, np.float32)])
+    np.testing.assert_allclose(model.describe(with_nan), model.describe(small), atol=1e-6)
+
+
+def test_checkpoint_round_trip_with_weights_only(tmp_path):
+    torch.manual_seed(0)
+    model = build_model("spvsoap3d", **TINY, d=64)
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, model, epoch=3, meta={"note": "test"})
+    again = load_model(path)
+    assert again.config == model.config and again.meta == {"note": "test"}
+    np.testing.assert_allclose(again.describe(cloud(4)), model.eval().describe(cloud(4)), atol=1e-6)
+
+
+def test_foreign_or_unsafe_checkpoint_is_refused(tmp_path):
+    bad = tmp_path / "evil.pt"
+
+    class Payload:
+        def __reduce__(self):
+            return (print, ("unpickled!",))
+
+    torch.save({"format": 1, "model": "spvsoap3d", "state_dict": {}, "x": Payload()}, bad)
+    with pytest.raises(DatasetError, match="not a loadable checkpoint"):
+        load_checkpoint(bad)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(2)}, other)
+    with pytest.raises(DatasetError, match="not a pr_model checkpoint"):
+        load_checkpoint(other)
