@@ -22,6 +22,15 @@ from pr_model.sparse import (
     voxelize,
 )
 
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """These are small problems: one thread is faster, and immune to a busy machine."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 D = 8  # dense grid side, in voxels of the finest grid
 
 
@@ -86,7 +95,7 @@ def test_batch_sparse_concatenates_clouds_without_padding():
 # -- convolution vs dense ------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kernel_size, dilation", [(3, 1), (3, 2), (2, 1), (1, 1), (5, 1)])
+@pytest.mark.parametrize("kernel_size, dilation", [(3, 1), (3, 2), (3, 3), (2, 1), (1, 1), (5, 1)])
 def test_submanifold_conv_equals_dense_conv_at_the_input_voxels(kernel_size, dilation):
     x = random_sparse(0)
     conv = SparseConv3d(3, 5, kernel_size, dilation=dilation, bias=True).double()
@@ -99,12 +108,12 @@ def test_submanifold_conv_equals_dense_conv_at_the_input_voxels(kernel_size, dil
     torch.testing.assert_close(y.feats, sample(ref, x.coords, 1))
 
 
-@pytest.mark.parametrize("kernel_size", [2, 3])
+@pytest.mark.parametrize("kernel_size, dilation", [(2, 1), (3, 1), (3, 2)])
 @pytest.mark.parametrize("in_stride", [1, 2])
-def test_strided_conv_equals_dense_strided_conv_at_the_output_voxels(kernel_size, in_stride):
+def test_strided_conv_equals_dense_strided_conv_at_the_output_voxels(kernel_size, dilation, in_stride):
     fine = random_sparse(1, side=D)
     fine = SparseTensor(fine.coords * torch.tensor([1, in_stride, in_stride, in_stride]), fine.feats, in_stride)
-    conv = SparseConv3d(3, 4, kernel_size, stride=2).double()
+    conv = SparseConv3d(3, 4, kernel_size, stride=2, dilation=dilation).double()
     y = conv(fine)
     assert y.stride == 2 * in_stride
     expected = torch.unique(
@@ -112,7 +121,8 @@ def test_strided_conv_equals_dense_strided_conv_at_the_output_voxels(kernel_size
         dim=0,
     )
     assert torch.equal(y.coords, expected)  # unique floor(c / 2s) * 2s, sorted by (b, x, y, z)
-    ref = F.conv3d(to_dense(fine, D), conv_weight(conv), stride=2, padding=(kernel_size - 1) // 2)
+    p = (kernel_size - 1) // 2 * dilation
+    ref = F.conv3d(to_dense(fine, D), conv_weight(conv), stride=2, padding=p, dilation=dilation)
     torch.testing.assert_close(y.feats, sample(ref, y.coords, 2 * in_stride))
 
 
@@ -185,6 +195,28 @@ def test_kernel_maps_are_built_once_per_coordinate_set_and_reused():
     assert up.kernel_map(z)[0] is down.kernel_map(y)[0].transposed()
 
 
+def test_dense_grid_and_sorted_key_lookups_build_the_same_kernel_maps(monkeypatch):
+    from pr_model.sparse.kernel_map import CoordinateTable, build_submanifold_map
+
+    x = random_sparse(12, side=10)
+    grid = build_submanifold_map(CoordinateTable(x.coords), 3)
+    assert CoordinateTable(x.coords)._use_grid(10_000)  # small box: the dense grid is used
+    monkeypatch.setattr(CoordinateTable, "DENSE_MAX_CELLS", 0)
+    table = CoordinateTable(x.coords)
+    search = build_submanifold_map(table, 3)
+    assert table._grid is None
+    assert grid.segments == search.segments
+    assert torch.equal(grid.in_idx, search.in_idx) and torch.equal(grid.out_idx, search.out_idx)
+    q = torch.tensor([[0, -1, 0, 0], [5, 0, 0, 0], [0, 100, 0, 0], [0, 0, 0, -3]])
+    assert table.lookup(q).tolist() == [-1, -1, -1, -1]  # outside the box: absent, never aliased
+
+
+def test_duplicate_voxels_are_refused():
+    x = SparseTensor(torch.tensor([[0, 1, 2, 3], [0, 1, 2, 3]]), torch.ones(2, 1))
+    with pytest.raises(ValueError, match="duplicate"):
+        SparseConv3d(1, 1)(x)
+
+
 def test_kernel_offsets_are_x_major_and_centred():
     off = kernel_offsets(3)
     assert off.shape == (27, 3) and off[0].tolist() == [-1, -1, -1] and off[1].tolist() == [-1, -1, 0]
@@ -222,15 +254,29 @@ def test_voxelize_is_the_mean_of_the_points_in_each_voxel():
 
 def test_point_voxel_round_trip_at_voxel_centres_is_exact():
     x = random_sparse(9, channels=4, dtype=torch.float32)
+    centres = voxel_centres(x)  # knows it is x's voxels: the identity without a look-up
+    general = PointTensor(centres.feats, centres.pos, centres.batch)  # the same points, looked up
+    for pts in (centres, general):
+        for mode in ("nearest", "trilinear"):
+            back = devoxelize(x, pts, mode)
+            assert torch.equal(back, x.feats)
+            assert torch.equal(voxelize(pts.replace(back), x).feats, x.feats)
+    # points off the centres: nearest still returns their own voxel
+    off = PointTensor(x.feats, x.coords[:, 1:] + torch.rand(len(x), 3), x.batch)
+    assert torch.equal(devoxelize(x, off, "nearest"), x.feats)
+
+
+def test_devoxelize_at_a_coarse_stride_reads_the_voxel_each_point_fell_into():
+    x = random_sparse(13, channels=2, dtype=torch.float32)
     pts = voxel_centres(x)
-    for mode in ("nearest", "trilinear"):
-        back = devoxelize(x, pts, mode)
-        assert torch.equal(back, x.feats)
-        assert torch.equal(voxelize(pts.replace(back), x).feats, x.feats)
-    # also through the general path: a few extra points inside occupied voxels
-    extra = PointTensor(x.feats[:5] * 0 + 1, x.coords[:5, 1:] + 0.25, x.batch[:5])
-    both = PointTensor(torch.cat([pts.feats, extra.feats]), torch.cat([pts.pos, extra.pos]), torch.cat([pts.batch, extra.batch]))
-    assert torch.equal(devoxelize(x, both, "nearest")[: len(x)], x.feats)
+    coarse = SparseConv3d(2, 3, 2, stride=2)(x)
+    near = devoxelize(coarse, pts, "nearest")
+    own = torch.div(x.coords[:, 1:], 2, rounding_mode="floor") * 2
+    rows = coarse.cache.table(2).lookup(torch.cat([x.batch[:, None], own], 1))
+    assert torch.equal(near, coarse.feats[rows])
+    avg = voxelize(pts, coarse)  # mean of the fine voxels in each coarse one
+    expected = torch.zeros(len(coarse), 2).index_add_(0, rows, x.feats) / torch.bincount(rows)[:, None]
+    torch.testing.assert_close(avg.feats, expected)
 
 
 def test_trilinear_devoxelize_reproduces_a_linear_field_between_coarse_voxel_centres():

@@ -10,6 +10,11 @@ Channels are ``int(cr * c)`` for c in 32, 32, 64, 128, 256, 256, 128, 96, 96; at
 cr = 0.64: 20, 20, 40, 81, 163, 163, 81, 61, 61. The head is a bias-carrying ``Linear(61 -> c)``
 without activation; c = 16 in the paper.
 
+Differences from the reference implementation (torchsparse), none of which changes the layer
+list: the 1x1 shortcut convolution is an ``nn.Linear`` without bias (the same map); trilinear
+devoxelization places a coarse voxel's feature at its cell centre rather than its min corner
+(see :mod:`pr_model.sparse.point_voxel`).
+
 Input: a :class:`~pr_model.sparse.SparseTensor` at stride 1 of a batch of voxelised clouds,
 features (N, in_channels) (x, y, z, intensity in the reference). Output: features F (N, c) and
 the batch index (N,) of each row, row i belonging to input voxel i, for per-cloud pooling. A

@@ -1,7 +1,8 @@
 """Coordinate hashing and kernel maps for sparse 3-D convolution, in plain PyTorch.
 
 A coordinate set is hashed by linearising each ``[batch, x, y, z]`` row to one int64 key inside
-the set's bounding box and sorting the keys; a neighbour is found with ``torch.searchsorted``.
+the set's (padded) bounding box; a neighbour is found with ``torch.searchsorted`` in the sorted
+keys, or by indexing a dense grid of the box where that is small (the coarse strides).
 A *kernel map* lists, for every kernel offset, the (input row, output row) pairs it connects, so a
 convolution is gather -> matmul -> ``index_add_`` per offset. Maps are built once per coordinate
 set and kept in a :class:`CoordinateCache` that every tensor derived from the same input batch
@@ -72,6 +73,8 @@ class CoordinateTable:
         self.mult = torch.tensor(self._mult_list, device=dev)
         self.keys = ((units - self.lo) * self.mult).sum(dim=1)  # (N,) key of each row
         self.sorted_keys, self.order = torch.sort(self.keys)
+        if self.n > 1 and bool((self.sorted_keys[1:] == self.sorted_keys[:-1]).any()):
+            raise ValueError("duplicate voxel coordinates: voxelise each cloud first (sparse_quantize)")
         self._grid: Tensor | None = None
 
     def delta(self, offset_cells: Tensor) -> Tensor:
@@ -174,16 +177,21 @@ class KernelMap:
         return self._transposed
 
 
+def _segments(offsets: list[int], counts: list[int], start: int = 0) -> list[tuple[int, int, int]]:
+    """``(offset, a, b)`` for consecutive blocks of ``counts`` pairs, empty blocks left out."""
+    segments, a = [], start
+    for k, c in zip(offsets, counts):
+        if c:
+            segments.append((k, a, a + c))
+        a += c
+    return segments
+
+
 def _group_pairs(in_idx: Tensor, out_idx: Tensor, offset_id: Tensor, kernel_volume: int) -> tuple[Tensor, Tensor, list]:
     """Sort pairs by offset (stable, so each offset keeps output order) and list the segments."""
     order = torch.argsort(offset_id, stable=True)
     counts = torch.bincount(offset_id, minlength=kernel_volume).tolist()
-    segments, a = [], 0
-    for k, c in enumerate(counts):
-        if c:
-            segments.append((k, a, a + c))
-        a += c
-    return in_idx[order], out_idx[order], segments
+    return in_idx[order], out_idx[order], _segments(list(range(kernel_volume)), counts)
 
 
 def build_submanifold_map(table: CoordinateTable, kernel_size: int, dilation: int = 1) -> KernelMap:
@@ -205,14 +213,9 @@ def build_submanifold_map(table: CoordinateTable, kernel_size: int, dilation: in
     hit = nbr >= 0
     j, o = hit.nonzero(as_tuple=True)  # row-major: grouped by searched offset, outputs ascending
     i = nbr[j, o]
-    counts = hit.sum(dim=1).tolist()
-    segments, a = [], 0
-    for k, c in zip(searched, counts):
-        if c:
-            segments.append((k, a, a + c))
-        a += c
+    segments = _segments(searched, hit.sum(dim=1).tolist())
     if odd:  # offset -d: the same pairs with input and output swapped
-        segments += [(K - 1 - k, a + sa, a + sb) for k, sa, sb in segments]
+        segments += [(K - 1 - k, a + i.numel(), b + i.numel()) for k, a, b in segments]
         i, o = torch.cat([i, o]), torch.cat([o, i])
     return KernelMap(i, o, segments, n, n, K, identity=centre)
 
@@ -271,12 +274,7 @@ def build_strided_map(
     hit = nbr >= 0
     offset_id, out_idx = hit.nonzero(as_tuple=True)  # row-major: grouped by offset already
     in_idx = nbr[offset_id, out_idx]
-    counts = torch.bincount(offset_id, minlength=K).tolist()
-    segments, a = [], 0
-    for k, c in enumerate(counts):
-        if c:
-            segments.append((k, a, a + c))
-        a += c
+    segments = _segments(list(range(K)), torch.bincount(offset_id, minlength=K).tolist())
     return KernelMap(in_idx, out_idx, segments, in_coords.shape[0], out_coords.shape[0], K)
 
 

@@ -11,12 +11,15 @@ corner ``v``, which shifts coarse interpolation by half a coarse cell towards -x
   or trilinearly from the 8 voxels whose centres surround it (``"trilinear"``; absent voxels
   get weight 0 and the rest are renormalised).
 
-Index maps are cached in the SparseTensor's cache per (stride, mode, point set), so the three
-fusions of SPVCNN look each stride up once. Where a map is the identity (one point per voxel
-at its centre, SPVCNN's ``pres = vres``) the transfer returns the features unchanged.
+Each transfer is a sparse (CSR) matrix, built once and cached in the SparseTensor's cache per
+(stride, mode, point set), so the three fusions of SPVCNN look each stride up once. Where it is
+the identity (one point per voxel at its centre, SPVCNN's ``pres = vres``) the features are
+returned unchanged. Gradients flow to the features (not to the positions).
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 from torch import Tensor
@@ -50,18 +53,45 @@ class PointTensor:
 def voxel_centres(x: SparseTensor) -> PointTensor:
     """One point per voxel of ``x`` at its cell centre, carrying its features (SPVCNN with
     point resolution = voxel resolution)."""
-    pos = x.coords[:, 1:].to(x.feats.dtype if x.feats.is_floating_point() else torch.float32) + 0.5 * x.stride
+    dtype = torch.float64 if x.feats.dtype == torch.float64 else torch.float32  # never bf16/fp16 positions
+    pos = x.coords[:, 1:].to(dtype) + 0.5 * x.stride
     return PointTensor(x.feats, pos, x.batch, source=(x.cache, x.stride))
 
 
-class _PointMap:
-    """Cached point -> voxel rows (N, P) and weights; ``identity`` when point i is voxel i alone."""
+class _Transfer:
+    """A cached linear map between points and voxels: ``out = matrix @ feats`` with a sparse
+    CSR ``matrix`` (rows = outputs), or the identity. One sparse matmul reads each source row
+    from cache and writes each output once, where gather -> weight -> index_add would stream a
+    (pairs x channels) intermediate (8 x slower for trilinear at stride 16)."""
 
-    __slots__ = ("pos", "point_idx", "voxel_idx", "weight", "counts", "identity")
+    __slots__ = ("pos", "matrix", "identity")
 
-    def __init__(self, pos, point_idx, voxel_idx, weight, counts, identity):
-        self.pos, self.point_idx, self.voxel_idx, self.weight = pos, point_idx, voxel_idx, weight
-        self.counts, self.identity = counts, identity
+    def __init__(self, pos: Tensor, matrix: Tensor | None) -> None:
+        self.pos, self.matrix, self.identity = pos, matrix, matrix is None
+
+    def __call__(self, feats: Tensor) -> Tensor:
+        if self.identity:
+            return feats
+        a = self.matrix
+        if a.dtype != feats.dtype:
+            a = a.to(feats.dtype)
+        # sparse matmul kernels lack reduced precision on CPU: keep it out of autocast
+        with torch.autocast(feats.device.type, enabled=False):
+            return a @ feats
+
+
+def _csr(rows: Tensor, cols: Tensor, values: Tensor, shape: tuple[int, int]) -> Tensor | None:
+    """CSR matrix of entries sorted by row; None when it is the identity."""
+    n_rows, n_cols = shape
+    if n_rows == n_cols and rows.numel() == n_rows:
+        ar = torch.arange(n_rows, device=rows.device)
+        if bool(((rows == ar) & (cols == ar) & (values == 1)).all()):
+            return None
+    crow = torch.zeros(n_rows + 1, dtype=torch.long, device=rows.device)
+    crow[1:] = torch.bincount(rows, minlength=n_rows).cumsum(0)
+    with warnings.catch_warnings():  # "sparse CSR support is in beta": matmul with it is stable
+        warnings.simplefilter("ignore", UserWarning)
+        return torch.sparse_csr_tensor(crow, cols, values, shape, check_invariants=False)
 
 
 def _own_voxels(x: SparseTensor, points: PointTensor) -> Tensor:
@@ -75,22 +105,24 @@ def _from_voxels_of(x: SparseTensor, points: PointTensor) -> bool:
     return points.source is not None and points.source[0] is x.cache and points.source[1] == x.stride
 
 
-def _is_identity(idx: Tensor, n_voxels: int) -> bool:
-    return idx.numel() == n_voxels and bool((idx == torch.arange(n_voxels, device=idx.device)).all())
-
-
-def _voxelize_map(x: SparseTensor, points: PointTensor) -> _PointMap:
-    key = ("voxelize", x.stride, id(points.pos))
+def _cached(x: SparseTensor, points: PointTensor, key: tuple, build) -> _Transfer:
+    key = key + (id(points.pos),)
     m = x.cache.extra.get(key)
-    if m is None or m.pos is not points.pos:
-        idx = _own_voxels(x, points)
-        rows = torch.arange(len(points), device=idx.device)
-        hit = idx >= 0
-        point_idx, voxel_idx = rows[hit], idx[hit]
-        counts = torch.bincount(voxel_idx, minlength=len(x)).clamp_(min=1)
-        m = _PointMap(points.pos, point_idx, voxel_idx, None, counts, _is_identity(idx, len(x)))
+    if m is None or m.pos is not points.pos:  # the entry holds pos, so its id cannot be reused
+        m = _Transfer(points.pos, build())
         x.cache.extra[key] = m
     return m
+
+
+def _voxelize_matrix(x: SparseTensor, points: PointTensor) -> Tensor | None:
+    idx = _own_voxels(x, points)
+    hit = idx >= 0
+    voxel = idx[hit]
+    order = torch.argsort(voxel, stable=True)
+    voxel, point = voxel[order], hit.nonzero().squeeze(1)[order]
+    counts = torch.bincount(voxel, minlength=len(x))
+    values = 1.0 / counts[voxel].to(points.pos.dtype)
+    return _csr(voxel, point, values, (len(x), len(points)))
 
 
 def voxelize(points: PointTensor, x: SparseTensor) -> SparseTensor:
@@ -101,47 +133,33 @@ def voxelize(points: PointTensor, x: SparseTensor) -> SparseTensor:
     """
     if _from_voxels_of(x, points):
         return x.replace(points.feats)
-    m = _voxelize_map(x, points)
-    if m.identity:
-        return x.replace(points.feats)
-    f = points.feats
-    out = f.new_zeros((len(x), f.shape[1])).index_add_(0, m.voxel_idx, f.index_select(0, m.point_idx))
-    return x.replace(out / m.counts.unsqueeze(1).to(out.dtype))
+    m = _cached(x, points, ("voxelize", x.stride), lambda: _voxelize_matrix(x, points))
+    return x.replace(m(points.feats))
 
 
-def _devoxelize_map(x: SparseTensor, points: PointTensor, mode: str) -> _PointMap:
-    key = ("devoxelize", x.stride, mode, id(points.pos))
-    m = x.cache.extra.get(key)
-    if m is not None and m.pos is points.pos:
-        return m
-    n = len(points)
-    rows = torch.arange(n, device=points.pos.device)
-    if mode == "nearest":
-        idx = _own_voxels(x, points)
-        hit = idx >= 0
-        m = _PointMap(points.pos, rows[hit], idx[hit], None, None, _is_identity(idx, len(x)))
-    elif mode == "trilinear":
-        s = x.stride
-        table = x.cache.table(s)
-        u = points.pos / s - 0.5  # in coarse cells, relative to voxel centres
-        lo = torch.floor(u)
-        frac = u - lo
-        key, ok = table.cell_keys(points.batch, lo.long(), reach=1)
-        bits = torch.tensor([[(c >> (2 - a)) & 1 for a in range(3)] for c in range(8)], device=lo.device)  # (8, 3)
-        idx = table.find_valid(key[:, None] + table.delta(bits)[None, :], ok[:, None].expand(n, 8))  # (N, 8)
-        wx, wy, wz = (torch.stack([1 - frac[:, a], frac[:, a]], dim=1) for a in range(3))  # (N, 2) each
-        w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(n, 8)
-        w = w.masked_fill_(idx < 0, 0)
-        w = w / w.sum(dim=1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
-        keep = w > 0
-        point_idx = rows[:, None].expand(n, 8)[keep]
-        voxel_idx, weight = idx[keep], w[keep]
-        identity = _is_identity(point_idx, n) and _is_identity(voxel_idx, len(x)) and bool((weight == 1).all())
-        m = _PointMap(points.pos, point_idx, voxel_idx, weight, None, identity)
-    else:
-        raise ValueError(f"mode must be 'nearest' or 'trilinear', got {mode!r}")
-    x.cache.extra[key] = m
-    return m
+def _nearest_matrix(x: SparseTensor, points: PointTensor) -> Tensor | None:
+    idx = _own_voxels(x, points)
+    hit = idx >= 0
+    rows = hit.nonzero().squeeze(1)
+    return _csr(rows, idx[hit], torch.ones(rows.numel(), dtype=points.pos.dtype, device=rows.device), (len(points), len(x)))
+
+
+def _trilinear_matrix(x: SparseTensor, points: PointTensor) -> Tensor | None:
+    n, s = len(points), x.stride
+    table = x.cache.table(s)
+    u = points.pos / s - 0.5  # in cells of stride s, relative to voxel centres
+    lo = torch.floor(u)
+    frac = u - lo
+    key, ok = table.cell_keys(points.batch, lo.long(), reach=1)
+    bits = torch.tensor([[(c >> (2 - a)) & 1 for a in range(3)] for c in range(8)], device=lo.device)  # (8, 3) x-major
+    idx = table.find_valid(key[:, None] + table.delta(bits)[None, :], ok[:, None].expand(n, 8))  # (N, 8)
+    wx, wy, wz = (torch.stack([1 - frac[:, a], frac[:, a]], dim=1) for a in range(3))  # (N, 2) each
+    w = (wx[:, :, None, None] * wy[:, None, :, None] * wz[:, None, None, :]).reshape(n, 8)
+    w = w.masked_fill_(idx < 0, 0)
+    w = w / w.sum(dim=1, keepdim=True).clamp_min(torch.finfo(w.dtype).tiny)
+    keep = w > 0
+    rows = torch.arange(n, device=lo.device)[:, None].expand(n, 8)[keep]  # row-major: sorted by point
+    return _csr(rows, idx[keep], w[keep], (n, len(x)))
 
 
 def devoxelize(x: SparseTensor, points: PointTensor, mode: str = "trilinear") -> Tensor:
@@ -149,10 +167,10 @@ def devoxelize(x: SparseTensor, points: PointTensor, mode: str = "trilinear") ->
     voxel of ``x`` around it."""
     if _from_voxels_of(x, points):
         return x.feats
-    m = _devoxelize_map(x, points, mode)
-    if m.identity:
-        return x.feats
-    g = x.feats.index_select(0, m.voxel_idx)
-    if m.weight is not None:
-        g = g * m.weight.unsqueeze(1).to(g.dtype)
-    return g.new_zeros((len(points), x.feats.shape[1])).index_add_(0, m.point_idx, g)
+    if mode == "nearest":
+        m = _cached(x, points, ("nearest", x.stride), lambda: _nearest_matrix(x, points))
+    elif mode == "trilinear":
+        m = _cached(x, points, ("trilinear", x.stride), lambda: _trilinear_matrix(x, points))
+    else:
+        raise ValueError(f"mode must be 'nearest' or 'trilinear', got {mode!r}")
+    return m(x.feats)

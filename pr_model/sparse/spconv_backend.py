@@ -48,7 +48,8 @@ def to_spconv(x: SparseTensor):
     idx[:, 1:] = torch.div(idx[:, 1:], x.stride, rounding_mode="floor")
     if bool((idx[:, 1:] < 0).any()):
         raise ValueError("spconv needs non-negative indices; shift the cloud by a multiple of 16 first")
-    shape = (idx[:, 1:].max(0).values + 1).tolist()
+    # a multiple of 16 per axis, so spconv's strided outputs (floor((D - k) / s) + 1) keep every cell
+    shape = ((idx[:, 1:].max(0).values // 16 + 1) * 16).tolist()
     return spconv.SparseConvTensor(x.feats, idx.int(), shape, int(idx[:, 0].max()) + 1)
 
 

@@ -1,0 +1,213 @@
+"""The ``pr-model`` command line: train, evaluate, cross-validate and describe HORTO-3DLM sequences.
+
+Heavy imports (torch, the models) live inside the commands, so ``--help`` is instant. Errors in
+the input (bad folders, files, settings, clouds) print one red line and exit with status 1;
+``--debug`` shows the full traceback instead. Multi-GPU training:
+``torchrun --nproc_per_node 4 -m pr_model.cli train DATA... --out DIR``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from enum import Enum
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+app = typer.Typer(
+    name="pr-model",
+    help="LiDAR place recognition (SPVSoAP3D and baselines) on HORTO-3DLM-layout sequences.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+_state = {"debug": False}
+
+
+class Mode(str, Enum):
+    lazy = "lazy"
+    batch_hard = "batch_hard"
+
+
+def _main_rank() -> bool:
+    return int(os.environ.get("RANK", "0")) == 0
+
+
+def _echo(text: str) -> None:
+    if _main_rank():
+        from rich.console import Console
+
+        Console().print(text, highlight=False)
+
+
+@app.callback()
+def _root(debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors.")) -> None:
+    _state["debug"] = debug
+
+
+@app.command()
+def train(
+    data: list[Path] = typer.Argument(..., help="Training sequence folders (HORTO-3DLM layout)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Run folder: checkpoints, history.json, train_config.yaml."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="TrainConfig YAML (see dump-config)."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="Model name (spvsoap3d, logg3d, pointnetvlad, ...)."),
+    assignments: list[str] = typer.Option([], "--set", "-s", help="key=value override; model_config.cr=0.32 reaches the model."),
+    epochs: Optional[int] = typer.Option(None, "--epochs", "-e", min=1, help="Number of epochs."),
+    mode: Optional[Mode] = typer.Option(None, "--mode", help="lazy (the paper's tuples) or batch_hard (in-batch negatives)."),
+    resume: bool = typer.Option(False, "--resume", "-r", help="Continue from OUT/last.pt (same config; --epochs may grow)."),
+) -> None:
+    """Train a model; validation on held-out segments of the training sequences."""
+    from pr_model.train.config import TrainConfig, apply_assignments, read_yaml
+
+    if config is not None:
+        base = read_yaml(config) or {}
+    elif resume and (out / "train_config.yaml").is_file():
+        base = read_yaml(out / "train_config.yaml") or {}
+    else:
+        base = {}
+    if not isinstance(base, dict):
+        raise _error(f"{config}: expected a mapping of settings")
+    if model is not None:
+        base["model"] = model
+    base = apply_assignments(base, list(assignments))
+    if epochs is not None:
+        base["epochs"] = epochs
+    if mode is not None:
+        base["mode"] = mode.value
+    cfg = TrainConfig.parse(base, str(config) if config else "settings")
+
+    from pr_model.train.trainer import train as run
+
+    result = run(cfg, data, out, resume=resume, progress=True)
+    best = "-" if result.best_recall is None else f"{result.best_recall:.3f}"
+    _echo(f"trained {cfg.model} for {result.epochs} epochs; best validation recall@1 {best}; checkpoint {result.checkpoint}")
+
+
+def _load(checkpoint: Optional[Path], model: Optional[str], device: str):
+    from pr_model.models import build_model, model_class
+    from pr_model.train.trainer import resolve_device
+
+    if (checkpoint is None) == (model is None):
+        raise _error("give exactly one of --checkpoint CKPT or --model NAME")
+    if checkpoint is not None:
+        from pr_model.checkpoint import load_model
+
+        return load_model(checkpoint, resolve_device(device))
+    if model_class(model).trainable:
+        raise _error(f"model {model!r} is learned: evaluate a trained --checkpoint (only hand-crafted models run untrained)")
+    return build_model(model)
+
+
+def _error(message: str):
+    from pr_model.errors import PRModelError
+
+    return PRModelError(message)
+
+
+@app.command()
+def evaluate(
+    data: list[Path] = typer.Argument(..., help="Sequence folders to evaluate on."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for evaluation.json and the sweep PNGs."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-k", help="A trained checkpoint (.pt)."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="A hand-crafted model instead (scancontext)."),
+    r_th: float = typer.Option(10.0, "--r-th", help="m; a retrieved scan within r_th in the same segment is a hit."),
+    window: int = typer.Option(100, "--window", help="scans; the database of query q is scans < q - window."),
+    sweep: bool = typer.Option(False, "--sweep", help="Also sweep r_th from 1 m to the segment length (Fig. 5)."),
+    batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:1, ..."),
+) -> None:
+    """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
+    from pr_model.eval.protocol import describe_sequence, evaluate_sequence, plot_range_sweep, range_sweep, write_json
+    from pr_model.horto import read_sequence
+    from pr_model.train.data import sequence_name
+
+    net = _load(checkpoint, model, device)
+    label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
+    report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
+              "r_th": r_th, "window": window, "sequences": {}}
+    for path in data:
+        name = sequence_name(path)
+        seq = read_sequence(path)
+        desc = describe_sequence(net, seq, batch_size, progress=True)
+        res = evaluate_sequence(net, seq, r_th, window, descriptors=desc)
+        if sweep:
+            res["sweep"] = range_sweep(net, seq, window=window, descriptors=desc)
+            png = plot_range_sweep({label: res["sweep"]}, out / f"range_sweep_{name}.png", title=name)
+            res["sweep_png"] = str(png)
+        report["sequences"][name] = res
+        _echo(f"{name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  ({res['queries']} queries)")
+    write_json(out / "evaluation.json", report)
+    _echo(f"wrote {out / 'evaluation.json'}")
+
+
+@app.command("cross-validate")
+def cross_validate(
+    data: list[Path] = typer.Argument(..., help="All sequence folders; each is held out once."),
+    config: Path = typer.Option(..., "--config", "-c", help="YAML with 'models' (name: TrainConfig or {checkpoint: PATH}), r_th, window."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder for folds/, results.csv, results.md."),
+    batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass when describing."),
+) -> None:
+    """Leave-one-out cross-validation (paper Table III); reruns skip the folds already done."""
+    from pr_model.eval.protocol import cross_validate as run
+    from pr_model.train.config import CrossValidationConfig
+
+    cv = CrossValidationConfig.from_yaml(config)
+    result = run(dict(cv.models), data, out, r_th=cv.r_th, window=cv.window, batch_size=batch_size, progress=True)
+    if _main_rank():
+        typer.echo(result["markdown"].read_text(encoding="utf-8"))
+
+
+@app.command()
+def describe(
+    data: Path = typer.Argument(..., help="One sequence folder."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output .npy: (N, d) float32, one row per scan."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-k", help="A trained checkpoint (.pt)."),
+    model: Optional[str] = typer.Option(None, "--model", "-m", help="A hand-crafted model instead (scancontext)."),
+    batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:1, ..."),
+) -> None:
+    """Descriptors of every scan of a sequence, as a .npy array."""
+    import numpy as np
+
+    from pr_model.atomic import atomic_path
+    from pr_model.eval.protocol import describe_sequence
+
+    net = _load(checkpoint, model, device)
+    desc = describe_sequence(net, data, batch_size, progress=True)
+    with atomic_path(out) as tmp, open(tmp, "wb") as f:
+        np.save(f, desc)
+    _echo(f"wrote {out}: {desc.shape[0]} x {desc.shape[1]} descriptors")
+
+
+@app.command("dump-config")
+def dump_config(model: str = typer.Option("spvsoap3d", "--model", "-m", help="Model whose defaults to include.")) -> None:
+    """Print a complete training config (YAML) with the model's default settings."""
+    from pr_model.models import model_parameters
+    from pr_model.train.config import TrainConfig
+
+    cfg = TrainConfig.parse({"model": model, "model_config": model_parameters(model)})
+    typer.echo(cfg.to_yaml(), nl=False)
+
+
+def main() -> None:
+    """Console entry point: known errors become one red line on stderr and exit status 1."""
+    try:
+        app()
+    except Exception as e:  # noqa: BLE001 - filtered just below
+        from pr_model.errors import PRModelError
+
+        if _state["debug"] or not isinstance(e, (PRModelError, ValueError, OSError)):
+            raise
+        from rich.console import Console
+        from rich.markup import escape
+
+        message = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
+        Console(stderr=True).print(f"[bold red]error:[/] {escape(message)}", highlight=False, markup=True, soft_wrap=True)
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    main()

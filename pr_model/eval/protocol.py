@@ -1,0 +1,392 @@
+"""The paper's evaluation protocol: recall@1 and recall@1% per sequence (Table III), the range
+sweep of Fig. 5, and leave-one-out cross-validation over sequences.
+
+Queries, database and hits are those of :mod:`pr_model.eval.metrics`: the queries of a sequence
+at threshold r_th are its scans with a same-segment scan within r_th (2-D) among the scans more
+than ``window`` (100) earlier (:func:`pr_model.data.tuples.loop_ground_truth`), computed from
+``positions.txt`` and ``point_row_labels.pkl`` (not read from ``eval/``, so that every r_th
+of the sweep uses one definition). A sequence without labels is taken as one segment.
+Models with the default Euclidean ``distance`` are ranked by
+:func:`~pr_model.eval.metrics.earlier_topk_euclidean`; others (Scan Context's yaw-shift
+distance) through their own ``rank`` (:func:`~pr_model.eval.metrics.earlier_topk`).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pr_model.atomic import atomic_path, atomic_write_text
+from pr_model.data.tuples import loop_ground_truth
+from pr_model.eval.metrics import earlier_topk, earlier_topk_euclidean, one_percent_k, recall_at, true_revisit
+from pr_model.horto import HortoSequence, read_sequence
+
+ProgressFn = Callable[[int, int], None]
+"""progress(done, total) while describing a sequence."""
+
+
+def _as_sequence(seq: HortoSequence | str | Path) -> HortoSequence:
+    return seq if isinstance(seq, HortoSequence) else read_sequence(seq)
+
+
+def sequence_labels(seq: HortoSequence) -> np.ndarray:
+    """Segment labels, or one segment (0) for every scan when the sequence has none."""
+    return seq.labels if seq.labels is not None else np.zeros(len(seq), np.int64)
+
+
+def uses_euclidean(model) -> bool:
+    """True when the model keeps the default Euclidean descriptor distance and ranking."""
+    from pr_model.models.base import PlaceRecognitionModel
+
+    cls = type(model)
+    return cls.distance is PlaceRecognitionModel.distance and cls.rank is PlaceRecognitionModel.rank
+
+
+# --- descriptors ------------------------------------------------------------------------------
+
+
+def describe_sequence(model, seq: HortoSequence | str | Path, batch_size: int = 16,
+                      progress: bool | ProgressFn | None = None, *, indices: Sequence[int] | None = None) -> np.ndarray:
+    """(N, d) float32 descriptors of every scan (or of ``indices``, in that order), in eval mode.
+
+    ``progress``: True for a rich progress bar, or a callable(done, total)."""
+    seq = _as_sequence(seq)
+    idx = np.arange(len(seq)) if indices is None else np.asarray(indices, np.int64)
+    out = []
+    bar = _Bar(progress, f"describing {seq.root.name}", len(idx))
+    with bar:
+        for start in range(0, len(idx), batch_size):
+            chunk = idx[start : start + batch_size]
+            out.append(model.describe_batch([seq.read_scan(int(i)) for i in chunk], batch_size=len(chunk)))
+            bar.advance(len(chunk))
+    if not out:
+        return np.zeros((0, model.descriptor_dim), np.float32)
+    return np.concatenate(out).astype(np.float32, copy=False)
+
+
+class _Bar:
+    """A rich progress bar, a callback, or nothing."""
+
+    def __init__(self, progress: bool | ProgressFn | None, label: str, total: int) -> None:
+        self.fn = progress if callable(progress) else None
+        self.rich = None
+        if progress is True:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self.rich = Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
+        self.total, self.done = total, 0
+
+    def __enter__(self) -> _Bar:
+        if self.rich is not None:
+            self.rich.start()
+            self.task = self.rich.add_task("", total=self.total)
+        return self
+
+    def advance(self, n: int) -> None:
+        self.done += n
+        if self.rich is not None:
+            self.rich.update(self.task, completed=self.done)
+        if self.fn is not None:
+            self.fn(self.done, self.total)
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.rich is not None:
+            self.rich.stop()
+
+
+# --- one sequence -----------------------------------------------------------------------------
+
+
+def _topk(model, desc: np.ndarray, rows: np.ndarray, n: int, k: int, window: int, queries: np.ndarray) -> np.ndarray:
+    """(n, k) top-k database scans (original indices) for ``queries``; ``desc[r]`` is the
+    descriptor of scan ``rows[r]``, and only described scans can be retrieved."""
+    if uses_euclidean(model) and np.array_equal(rows, np.arange(len(rows))):
+        # Scans 0 .. m-1 described: the database of every query is inside them.
+        out = np.full((n, k), -1, np.int64)
+        out[: len(rows)] = earlier_topk_euclidean(desc, k, window)
+        return out
+    row_of = np.full(n, -1, np.int64)
+    row_of[rows] = np.arange(len(rows))
+
+    def rank(q: int, end: int, kk: int) -> np.ndarray:
+        db = rows[rows < end]
+        if len(db) == 0:
+            return np.zeros(0, np.int64)
+        idx, _ = model.rank(desc[row_of[q]][None], desc[row_of[db]], kk)
+        return db[idx[0]]
+
+    return earlier_topk(rank, n, k, window, queries.tolist())
+
+
+def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0, window: int = 100,
+                      ks: Sequence[int] = (1, 5, 10), *, queries: Sequence[int] | None = None, stride: int = 1,
+                      descriptors: np.ndarray | None = None, batch_size: int = 16,
+                      progress: bool | ProgressFn | None = None) -> dict[str, Any]:
+    """recall@1, recall@1% and recall@k for ``ks`` of ``model`` on one sequence.
+
+    Args:
+        r_th: m; a retrieved scan is a true revisit within r_th (2-D) in the query's segment.
+        window: scans; the database of query q is the scans with index < q - window.
+        queries: restrict the queries to these scans (they must also satisfy the definition).
+        stride: describe only every ``stride``-th database scan (validation on a budget): a query
+            is kept only if a true revisit remains among them, and its 1 % is of the described
+            database. With 1 (the default) this is exactly :func:`~pr_model.eval.metrics.recall_at`.
+        descriptors: (N, d) descriptors of every scan, if already computed.
+
+    Returns a dict with ``recall@1``, ``recall@1%``, ``recall@<k>``, ``queries`` (count),
+    ``scans``, ``r_th``, ``window``.
+    """
+    seq = _as_sequence(seq)
+    n = len(seq)
+    labels, positions = sequence_labels(seq), seq.positions
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    q_all = loop_ground_truth(positions, labels, r_th, window).anchors
+    q = q_all if queries is None else np.intersect1d(q_all, np.asarray(queries, np.int64))
+    ks = sorted({int(k) for k in ks})
+    result: dict[str, Any] = {"scans": n, "r_th": float(r_th), "window": int(window), "labels": seq.labels is not None}
+    if len(q) == 0:
+        result.update({**{f"recall@{k}": math.nan for k in ks}, "recall@1%": math.nan, "queries": 0})
+        return result
+    last_db = int(q.max()) - window
+    if stride == 1:
+        rows = np.arange(n if queries is None else int(q.max()) + 1)
+    else:
+        rows = np.union1d(np.arange(0, max(last_db, 0), stride), q)
+    if descriptors is not None:
+        desc = np.asarray(descriptors)[rows]
+    else:
+        desc = describe_sequence(model, seq, batch_size, progress, indices=rows)
+    if stride == 1:
+        k_max = max(max(ks), one_percent_k(n, window))
+        topk = _topk(model, desc, rows, n, k_max, window, q)
+        rec = recall_at(topk, q, positions, labels, r_th, ks, window)
+    else:
+        db_sizes = np.searchsorted(rows, q - window)  # described scans with index < q - window
+        keep = np.array([true_revisit(positions, labels, int(qq), rows[:m], r_th).any() for qq, m in zip(q, db_sizes)])
+        q, db_sizes = q[keep], db_sizes[keep]
+        if len(q) == 0:
+            result.update({**{f"recall@{k}": math.nan for k in ks}, "recall@1%": math.nan, "queries": 0})
+            return result
+        k1 = np.maximum(1, np.round(0.01 * db_sizes).astype(int))
+        topk = _topk(model, desc, rows, n, max(max(ks), int(k1.max())), window, q)
+        hits = {str(k): 0 for k in ks} | {"1%": 0}
+        for qq, kk in zip(q, k1):
+            ok = true_revisit(positions, labels, int(qq), topk[qq], r_th)
+            first = int(np.argmax(ok)) if ok.any() else None
+            for k in ks:
+                hits[str(k)] += first is not None and first < k
+            hits["1%"] += first is not None and first < kk
+        rec = {key: v / len(q) for key, v in hits.items()}
+    result.update({f"recall@{k}": float(v) for k, v in rec.items()})
+    result["queries"] = int(len(q))
+    result["stride"] = int(stride)
+    return result
+
+
+# --- range sweep (Fig. 5) ---------------------------------------------------------------------
+
+
+def segment_length(positions: np.ndarray, labels: np.ndarray) -> float:
+    """m; the longest segment extent: the largest 2-D bounding-box diagonal of a segment's scans."""
+    xy = np.asarray(positions, dtype=np.float64)[:, :2]
+    best = 0.0
+    for s in np.unique(labels[labels >= 0]):
+        pts = xy[labels == s]
+        best = max(best, float(np.linalg.norm(pts.max(0) - pts.min(0))))
+    return best
+
+
+def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] | None = None, window: int = 100, *,
+                steps: int = 20, descriptors: np.ndarray | None = None, batch_size: int = 16,
+                progress: bool | ProgressFn | None = None) -> dict[str, Any]:
+    """recall@1 and recall@10 as r_th goes from 1 m to the segment length (``steps`` values),
+    from one description and one ranking of the sequence. The query set grows with r_th."""
+    seq = _as_sequence(seq)
+    n = len(seq)
+    labels, positions = sequence_labels(seq), seq.positions
+    length = segment_length(positions, labels)
+    if r_ths is None:
+        r_ths = np.unique(np.round(np.linspace(1.0, max(1.0, length), steps), 2))
+    r_ths = [float(r) for r in r_ths]
+    desc = describe_sequence(model, seq, batch_size, progress) if descriptors is None else np.asarray(descriptors)
+    k = max(10, one_percent_k(n, window))
+    q_max = loop_ground_truth(positions, labels, max(r_ths), window).anchors
+    topk = _topk(model, desc, np.arange(n), n, k, window, q_max)
+    out: dict[str, Any] = {"r_th": r_ths, "recall@1": [], "recall@10": [], "queries": [], "segment_length": length,
+                           "window": int(window)}
+    for r in r_ths:
+        q = loop_ground_truth(positions, labels, r, window).anchors
+        rec = recall_at(topk, q, positions, labels, r, (1, 10), window)
+        out["recall@1"].append(float(rec["1"]))
+        out["recall@10"].append(float(rec["10"]))
+        out["queries"].append(int(len(q)))
+    return out
+
+
+def plot_range_sweep(results: Mapping[str, Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
+    """PNG of recall@1 and recall@10 against r_th (paper Fig. 5), one line per model."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4), dpi=120)
+    axes = fig.subplots(1, 2, sharey=True)
+    for ax, key in zip(axes, ("recall@1", "recall@10")):
+        for name, sweep in results.items():
+            ax.plot(sweep["r_th"], sweep[key], marker="o", markersize=3, label=name)
+        ax.set_xlabel("r_th (m)")
+        ax.set_title(key)
+        ax.set_ylim(0, 1.02)
+        ax.grid(True, alpha=0.3)
+    axes[0].set_ylabel("recall")
+    axes[1].legend(loc="lower right")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
+    return path
+
+
+# --- leave-one-out cross-validation (Table III) -----------------------------------------------
+
+
+def _json_safe(value: Any) -> Any:
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {str(k): _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (np.integer, np.floating)):
+        return _json_safe(value.item())
+    return value
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Atomic, standard JSON (NaN written as null)."""
+    atomic_write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
+
+
+def _fmt(v: Any) -> str:
+    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
+
+
+def results_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]], sequences: Sequence[str]) -> tuple[str, str]:
+    """(CSV, Markdown) of Table III: a row per model, R@1 and R@1% per sequence, then their MEAN
+    over the sequences evaluated. ``results[model][sequence]`` holds recall@1 and recall@1%."""
+    header = ["model"] + [f"{s} {m}" for s in [*sequences, "MEAN"] for m in ("R@1", "R@1%")]
+    rows = []
+    for model, per_seq in results.items():
+        vals = [(per_seq.get(s, {}).get("recall@1"), per_seq.get(s, {}).get("recall@1%")) for s in sequences]
+        means = []
+        for j in (0, 1):
+            xs = [v[j] for v in vals if v[j] is not None and math.isfinite(v[j])]
+            means.append(float(np.mean(xs)) if xs else None)
+        rows.append((model, [*vals, tuple(means)]))
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    for model, vals in rows:
+        writer.writerow([model] + ["" if x is None or not math.isfinite(x) else f"{x:.4f}" for v in vals for x in v])
+    md = ["| Model | " + " | ".join(f"{s} R@1 / R@1%" for s in [*sequences, "MEAN"]) + " |",
+          "|---|" + "---|" * (len(sequences) + 1)]
+    for model, vals in rows:
+        md.append(f"| {model} | " + " | ".join(f"{_fmt(a)} / {_fmt(b)}" for a, b in vals) + " |")
+    return buf.getvalue(), "\n".join(md) + "\n"
+
+
+def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], out_dir: str | Path, *,
+                   r_th: float = 10.0, window: int = 100, batch_size: int = 16,
+                   progress: bool | Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
+    """Leave-one-out over ``sequences``: each trainable model is trained (:func:`~pr_model.train.trainer.train`)
+    on all sequences but one and evaluated on that one; hand-crafted models (``trainable=False``,
+    e.g. Scan Context) and checkpoints are evaluated on every sequence as they are.
+
+    ``models`` maps a row name to a :class:`~pr_model.train.config.TrainConfig`, a
+    :class:`~pr_model.train.config.CheckpointEntry` or a checkpoint path. Writes, in ``out_dir``:
+    ``folds/<sequence>/<model>/`` (the training run and ``evaluation.json``), and
+    ``results.csv``, ``results.md``, ``results.json`` (Table III, rows = models, R@1 / R@1% per
+    held-out sequence and their MEAN), all atomically and after every fold. A fold whose
+    ``evaluation.json`` exists for the same settings is not recomputed; an interrupted training
+    run is resumed from its ``last.pt``.
+    """
+    from pr_model.checkpoint import load_model
+    from pr_model.errors import PRModelError
+    from pr_model.models import model_class
+    from pr_model.train.config import CheckpointEntry, TrainConfig
+    from pr_model.train.data import sequence_name
+    from pr_model.train.trainer import resolve_device, train
+
+    out_dir = Path(out_dir)
+    paths = [Path(s) for s in sequences]
+    names = [sequence_name(p) for p in paths]
+    if len(set(names)) != len(names):
+        raise PRModelError(f"sequence names must differ (they name the table's columns): {', '.join(names)}")
+    if len(paths) < 2 and any(isinstance(m, TrainConfig) and model_class(m.model).trainable for m in models.values()):
+        raise PRModelError("leave-one-out training needs at least two sequences")
+    entries: dict[str, Any] = {}
+    for name, m in models.items():
+        entries[name] = CheckpointEntry(checkpoint=Path(m)) if isinstance(m, (str, Path)) else m
+    results: dict[str, dict[str, Any]] = {name: {} for name in entries}
+
+    def notify(**event: Any) -> None:
+        if callable(progress):
+            progress(event)
+
+    def write_tables() -> None:
+        csv_text, md_text = results_table(results, names)
+        atomic_write_text(out_dir / "results.csv", csv_text)
+        atomic_write_text(out_dir / "results.md", md_text)
+        write_json(out_dir / "results.json", {"sequences": names, "r_th": r_th, "window": window, "results": results})
+
+    for held, held_name in zip(paths, names):
+        train_on = [p for p in paths if p != held]
+        for name, entry in entries.items():
+            fold = out_dir / "folds" / held_name / name
+            settings = {"entry": entry.model_dump(mode="json", by_alias=True), "train_on": [str(p) for p in train_on],
+                        "r_th": r_th, "window": window}
+            cached = fold / "evaluation.json"
+            if cached.is_file():
+                previous = json.loads(cached.read_text(encoding="utf-8"))
+                if previous.get("settings") == _json_safe(settings):
+                    results[name][held_name] = previous["evaluation"]
+                    notify(event="cached", model=name, sequence=held_name)
+                    continue
+                raise PRModelError(f"{fold}: holds a result of other settings; use another output folder")
+            notify(event="fold", model=name, sequence=held_name)
+            if isinstance(entry, CheckpointEntry):
+                model = load_model(entry.checkpoint, resolve_device("auto"))
+                trained = None
+            elif not model_class(entry.model).trainable:
+                model = entry.build_model()
+                trained = None
+            else:
+                run = fold / "train"
+                trained = train(entry, train_on, run, resume=(run / "last.pt").is_file(), progress=progress)
+                model = load_model(trained.checkpoint, resolve_device(entry.device))
+            evaluation = evaluate_sequence(model, held, r_th, window, batch_size=batch_size,
+                                           progress=True if progress is True else None)
+            if trained is not None:
+                evaluation["checkpoint"] = str(trained.checkpoint)
+            write_json(cached, {"settings": settings, "evaluation": evaluation})
+            results[name][held_name] = _json_safe(evaluation)
+            write_tables()
+    write_tables()
+    return {"sequences": names, "results": results, "csv": out_dir / "results.csv", "markdown": out_dir / "results.md"}
+
+
+__all__ = [
+    "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep", "range_sweep", "results_table",
+    "segment_length", "uses_euclidean", "write_json",
+]

@@ -1,0 +1,1 @@
+"""Training: losses, tuple datasets and the training loop."""

@@ -1,0 +1,317 @@
+"""Training data from HORTO-3DLM-layout sequence folders: tuples, the validation split, batches.
+
+Tuples. Each sequence uses its shipped ``triplet/<name>.pkl`` when ``name`` is the file name of
+the requested parameters (``TupleParams.file_name()``, e.g. ``ground_truth_ar0.5m_nr10m_pr2m.pkl``),
+else tuples are built from ``positions.txt`` and ``point_row_labels.pkl`` with
+:func:`pr_model.data.tuples.build_triplets` (the paper's three constraints). Segment labels are
+required: without them no negative (another segment) can be told apart.
+
+Validation split (no test sequence is ever used). In each training sequence a fraction
+``val_fraction`` of its segments is held out: ``round(fraction * S)`` of its S segments, at least
+one when S >= 3, and never more than S - 2 (training needs two segments left, because a
+negative lies in another segment); none when the fraction is 0. Held-out segments are drawn
+with the run's seed, preferring segments that hold validation queries. Then:
+
+- a tuple whose anchor OR positive lies in a held-out segment is not trained on, and negatives
+  in held-out segments are dropped from the tuples that remain (a tuple left without negatives
+  is dropped), so no held-out cloud is ever seen in training;
+- validation queries are the loop-ground-truth queries (a same-segment scan within ``val_r_th``
+  among the scans more than ``revisit_gap`` earlier) that lie in held-out segments; the database
+  of query q is every scan of that sequence with index < q - revisit_gap, as in
+  :mod:`pr_model.eval.metrics` (it holds training-segment scans too: the query must not retrieve
+  them, and in deployment it would not be able to avoid them either).
+
+Batches. :class:`TupleDataset` returns the preprocessed clouds of one tuple (anchor, positive,
+and in lazy mode ``num_negatives`` negatives) after augmentation (rotation about z by a random
+multiple of 90 degrees, drawn independently per cloud), with the segment label and 2-D position
+of each cloud. :class:`TupleCollate` stacks all clouds of a batch into ONE model batch, ordered
+anchors (B), positives (B), negatives (B x K, tuple by tuple), so the network runs once per step.
+:class:`TupleBatchSampler` draws every batch from one sequence, because positions and segment
+ids are only comparable within a sequence: the in-batch negatives of ``batch_hard`` mode are the
+other clouds of the batch in another segment AND farther than ``neg_radius`` (:func:`negative_mask`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset, Sampler
+
+from pr_model.data.tuples import TupleParams, build_triplets, loop_ground_truth
+from pr_model.errors import DatasetError
+from pr_model.horto import HortoSequence, Triplets, read_sequence, read_triplets
+
+
+def sequence_name(path: str | Path) -> str:
+    """The sequence's name: its folder, or the folder above ``extracted/``."""
+    path = Path(path).resolve()
+    return path.parent.name if path.name == "extracted" else path.name
+
+
+@dataclass(frozen=True)
+class TrainTuple:
+    """One training tuple, as scan indices into sequence ``seq`` of :class:`TrainingData`."""
+
+    seq: int
+    anchor: int
+    positive: int
+    """The closest positive (2-D) outside the held-out segments."""
+    negatives: np.ndarray
+
+
+@dataclass
+class TrainingSequence:
+    """A training sequence after the split."""
+
+    name: str
+    seq: HortoSequence
+    labels: np.ndarray
+    triplets: Triplets
+    tuple_source: str
+    val_segments: np.ndarray
+    val_queries: np.ndarray
+    tuples: list[TrainTuple] = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        segments = np.unique(self.labels[self.labels >= 0])
+        return {
+            "name": self.name, "path": str(self.seq.root), "scans": len(self.seq), "segments": segments.tolist(),
+            "val_segments": self.val_segments.tolist(), "tuples_total": int(len(self.triplets.anchors)),
+            "tuples_train": len(self.tuples), "val_queries": int(len(self.val_queries)), "tuple_source": self.tuple_source,
+        }
+
+
+@dataclass
+class TrainingData:
+    sequences: list[TrainingSequence]
+
+    @property
+    def tuples(self) -> list[TrainTuple]:
+        return [t for s in self.sequences for t in s.tuples]
+
+    def summary(self) -> list[dict[str, Any]]:
+        return [s.summary() for s in self.sequences]
+
+
+# --- loading and the split ------------------------------------------------------------------
+
+
+def sequence_labels(seq: HortoSequence) -> np.ndarray:
+    if seq.labels is None:
+        raise DatasetError(
+            f"{seq.root}: no point_row_labels.pkl; training needs segment labels (negatives lie in another segment)"
+        )
+    return seq.labels
+
+
+def sequence_tuples(seq: HortoSequence, params: TupleParams) -> tuple[Triplets, str]:
+    """The shipped tuples when their file matches ``params``, else built ones; and where from."""
+    name = params.file_name()
+    if name in seq.triplet_files():
+        return read_triplets(seq, name), f"triplet/{name}"
+    return build_triplets(seq.positions, sequence_labels(seq), params), "built"
+
+
+def validation_segment_count(num_segments: int, fraction: float) -> int:
+    """How many of ``num_segments`` segments are held out (see the module docstring)."""
+    if fraction <= 0 or num_segments < 3:
+        return 0
+    return int(min(max(1, round(fraction * num_segments)), num_segments - 2))
+
+
+def choose_validation_segments(labels: np.ndarray, query_labels: np.ndarray, fraction: float,
+                               rng: np.random.Generator) -> np.ndarray:
+    """Sorted held-out segment ids; segments holding validation queries are preferred."""
+    segments = np.unique(labels[labels >= 0])
+    count = validation_segment_count(len(segments), fraction)
+    if count == 0:
+        return np.zeros(0, np.int64)
+    with_queries = np.intersect1d(segments, query_labels)
+    without = np.setdiff1d(segments, with_queries)
+    order = np.concatenate([rng.permutation(with_queries), rng.permutation(without)])
+    return np.sort(order[:count]).astype(np.int64)
+
+
+def split_tuples(index: int, triplets: Triplets, positions: np.ndarray, labels: np.ndarray,
+                 val_segments: np.ndarray) -> list[TrainTuple]:
+    """Training tuples with no cloud in ``val_segments`` (see the module docstring)."""
+    xy = np.asarray(positions, dtype=np.float64)[:, :2]
+    usable = (labels >= 0) & ~np.isin(labels, val_segments)
+    out = []
+    for a, pos, neg in zip(triplets.anchors, triplets.positives, triplets.negatives):
+        if not usable[a]:
+            continue
+        pos = pos[usable[pos]]
+        neg = neg[usable[neg]]
+        if len(pos) == 0 or len(neg) == 0:
+            continue
+        closest = pos[np.argmin(np.linalg.norm(xy[pos] - xy[a], axis=1))]
+        out.append(TrainTuple(index, int(a), int(closest), np.asarray(neg, np.int64)))
+    return out
+
+
+def load_training_data(data_dirs: Sequence[str | Path], params: TupleParams, *, val_fraction: float = 0.2,
+                       val_r_th: float = 10.0, seed: int = 0) -> TrainingData:
+    """Open each sequence, get its tuples and split its segments into training and validation."""
+    sequences = []
+    for index, path in enumerate(data_dirs):
+        seq = read_sequence(path)
+        labels = sequence_labels(seq)
+        triplets, source = sequence_tuples(seq, params)
+        queries = loop_ground_truth(seq.positions, labels, val_r_th, params.revisit_gap).anchors
+        # The split of a sequence depends on the seed and its position in the list only.
+        rng = np.random.default_rng([seed, index])
+        val_segments = choose_validation_segments(labels, labels[queries], val_fraction, rng)
+        val_queries = queries[np.isin(labels[queries], val_segments)]
+        ts = TrainingSequence(sequence_name(path), seq, labels, triplets, source, val_segments, val_queries)
+        ts.tuples = split_tuples(index, triplets, seq.positions, labels, val_segments)
+        sequences.append(ts)
+    return TrainingData(sequences)
+
+
+# --- dataset, sampler, collate ----------------------------------------------------------------
+
+
+def rotate_z90(points: np.ndarray, quarter_turns: int) -> np.ndarray:
+    """The cloud turned about z by ``quarter_turns`` x 90 degrees (exact: a swap of x and y)."""
+    k = int(quarter_turns) % 4
+    if k == 0:
+        return points
+    out = points.copy()
+    x, y = points[:, 0], points[:, 1]
+    out[:, 0], out[:, 1] = {1: (-y, x), 2: (-x, -y), 3: (y, -x)}[k]
+    return out
+
+
+class TupleDataset(Dataset):
+    """Item i = the preprocessed clouds of tuple i and their metadata.
+
+    Randomness (negative draw, rotation, the model's point sampling) comes from a generator
+    seeded by (seed, epoch, i), so an epoch is the same with any number of workers and after a
+    resume. Call :meth:`set_epoch` before each epoch.
+    """
+
+    def __init__(self, data: TrainingData, model, *, lazy: bool, num_negatives: int, augment_rotation: bool,
+                 seed: int = 0) -> None:
+        self.data, self.model = data, model
+        self.tuples = data.tuples
+        self.lazy, self.num_negatives = lazy, num_negatives
+        self.augment_rotation, self.seed = augment_rotation, seed
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.tuples)
+
+    def negatives_of(self, t: TrainTuple, rng: np.random.Generator) -> np.ndarray:
+        """``num_negatives`` of the tuple's negatives: a random subset, repeated when it has fewer
+        (the hardest of them counts, so a repeat changes nothing)."""
+        k, pool = self.num_negatives, t.negatives
+        return rng.choice(pool, k, replace=len(pool) < k)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        t = self.tuples[i]
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        scans = [t.anchor, t.positive]
+        if self.lazy:
+            scans += self.negatives_of(t, rng).tolist()
+        s = self.data.sequences[t.seq]
+        items = []
+        for j in scans:
+            points = s.seq.read_scan(j)
+            if self.augment_rotation:
+                points = rotate_z90(points, rng.integers(4))
+            items.append(self.model.preprocess(points, train=True, rng=rng))
+        idx = np.asarray(scans, np.int64)
+        return {"items": items, "seq": t.seq, "labels": s.labels[idx], "xy": s.seq.positions[idx, :2]}
+
+
+class TupleBatchSampler(Sampler[list[int]]):
+    """Batches of ``batch_size`` tuple indices, each from ONE sequence, in a random order per epoch.
+
+    ``max_tuples`` caps the tuples drawn per epoch (a random subset). Under torchrun each rank
+    takes every ``world_size``-th batch; the list is padded by repetition to a multiple of
+    ``world_size`` so that every rank takes the same number of steps (DDP needs that).
+    """
+
+    def __init__(self, tuple_seqs: Sequence[int], batch_size: int, *, seed: int = 0, max_tuples: int | None = None,
+                 rank: int = 0, world_size: int = 1) -> None:
+        self.tuple_seqs = np.asarray(tuple_seqs, np.int64)
+        self.batch_size, self.seed, self.max_tuples = batch_size, seed, max_tuples
+        self.rank, self.world_size = rank, world_size
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def plan(self, epoch: int) -> list[list[int]]:
+        rng = np.random.default_rng([self.seed, epoch, 7])
+        chosen = rng.permutation(len(self.tuple_seqs))
+        if self.max_tuples is not None:
+            chosen = chosen[: self.max_tuples]
+        batches = []
+        for s in np.unique(self.tuple_seqs[chosen]):
+            mine = chosen[self.tuple_seqs[chosen] == s]
+            batches += [mine[i : i + self.batch_size].tolist() for i in range(0, len(mine), self.batch_size)]
+        batches = [batches[i] for i in rng.permutation(len(batches))]
+        if self.world_size > 1 and batches:
+            total = math.ceil(len(batches) / self.world_size) * self.world_size
+            batches = (batches * math.ceil(total / len(batches)))[:total]
+            batches = batches[self.rank :: self.world_size]
+        return batches
+
+    def __iter__(self) -> Iterator[list[int]]:
+        return iter(self.plan(self.epoch))
+
+    def __len__(self) -> int:
+        return len(self.plan(self.epoch))
+
+
+class TupleCollate:
+    """Items -> one model batch: ``{"clouds", "size" (B), "negatives" (K), "seq", "labels", "xy"}``.
+
+    ``clouds`` are ordered anchors, positives, then the K negatives of each tuple in turn;
+    ``seq``, ``labels`` and ``xy`` (m, 2-D) are per cloud in the same order.
+    """
+
+    def __init__(self, model) -> None:
+        self.model = model
+
+    def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
+        b = len(items)
+        k = len(items[0]["items"]) - 2
+        order = [(i, 0) for i in range(b)] + [(i, 1) for i in range(b)] + [(i, 2 + j) for i in range(b) for j in range(k)]
+        return {
+            "clouds": self.model.collate([items[i]["items"][c] for i, c in order]),
+            "size": b,
+            "negatives": k,
+            "seq": torch.tensor([items[i]["seq"] for i, _ in order], dtype=torch.long),
+            "labels": torch.tensor(np.array([items[i]["labels"][c] for i, c in order]), dtype=torch.long),
+            "xy": torch.tensor(np.array([items[i]["xy"][c] for i, c in order]), dtype=torch.float64),
+        }
+
+
+def negative_mask(batch: dict[str, Any], neg_radius: float) -> torch.Tensor:
+    """(B, 2B) True where cloud j of [anchors; positives] is a valid negative of anchor i: same
+    sequence, both in a segment, different segments and farther than ``neg_radius`` (2-D)."""
+    b = batch["size"]
+    seq, labels, xy = batch["seq"][: 2 * b], batch["labels"][: 2 * b], batch["xy"][: 2 * b]
+    far = torch.cdist(xy[:b], xy) > neg_radius
+    other = labels[:b, None] != labels[None, :]
+    same_seq = seq[:b, None] == seq[None, :]
+    return far & other & same_seq & (labels[None, :] >= 0) & (labels[:b, None] >= 0)
+
+
+__all__ = [
+    "TrainTuple", "TrainingData", "TrainingSequence", "TupleBatchSampler", "TupleCollate", "TupleDataset",
+    "choose_validation_segments", "load_training_data", "negative_mask", "rotate_z90", "sequence_name",
+    "sequence_tuples", "split_tuples", "validation_segment_count",
+]

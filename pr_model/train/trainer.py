@@ -1,0 +1,352 @@
+"""The training loop: tuples -> one batched forward -> triplet loss -> AdamW, with validation on
+held-out segments of the training sequences and resumable checkpoints.
+
+Validation differs from the reference on purpose. The reference validated every epoch on the
+held-out TEST sequence and kept the checkpoint that scored best there, so its reported test
+recall was selected on the test data (a leak). Here validation uses only the training
+sequences: a fraction of each one's segments is held out (no cloud of them is trained on, see
+:mod:`pr_model.train.data`) and recall@1 / recall@1% are measured on their loop queries against
+the whole earlier sequence. ``best.pt`` is chosen by that validation recall@1; the test
+sequence is touched only by the evaluation (:mod:`pr_model.eval.protocol`).
+
+Modes. ``lazy`` is the paper's LazyTriplet: each tuple is an anchor, its closest positive and
+``num_negatives`` (20) negatives, and only the hardest negative counts (2 + 20 forwards per
+tuple). ``batch_hard`` is a cheaper variant: a step holds ``batch_size`` (anchor, positive) pairs
+from one sequence and the hardest negative of each anchor is taken among the other clouds of the
+step that are valid negatives (another segment and farther than ``neg_radius``): 2 forwards per
+tuple, but the negatives are whatever else the batch holds, not 20 chosen per tuple.
+
+Output folder: ``train_config.yaml`` (the full config), ``history.json`` (per epoch: loss, the
+validation recalls, seconds, tuples/s), ``last.pt`` (every ``checkpoint_every`` epochs and after
+the last, with the optimiser state, for ``resume=True``) and ``best.pt``; all written atomically.
+
+Multi-GPU: under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised (NCCL on
+CUDA, gloo on CPU), each rank trains on every ``world_size``-th batch (DDP averages the
+gradients; ``batch_size`` is per rank), and only rank 0 validates and writes files.
+BatchNorm statistics stay per rank (no SyncBatchNorm).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pr_model.atomic import atomic_write_text
+from pr_model.checkpoint import load_checkpoint, save_checkpoint
+from pr_model.errors import PRModelError
+from pr_model.train.config import TrainConfig
+
+RESUMABLE = ("epochs", "device", "workers", "checkpoint_every")
+"""Settings that may change when a run is resumed (to train longer or elsewhere)."""
+
+Progress = Callable[[dict[str, Any]], None]
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    last_checkpoint: Path
+    best_checkpoint: Path | None
+    """``best.pt``, or None when there was no validation query (then use ``last_checkpoint``)."""
+    epochs: int
+    """Epochs completed, in total over all resumes."""
+    best_recall: float | None
+    history: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def checkpoint(self) -> Path:
+        """The checkpoint to use: best by validation recall@1, else the last."""
+        return self.best_checkpoint if self.best_checkpoint is not None else self.last_checkpoint
+
+
+def resolve_device(setting: str = "auto", local_rank: int | None = None) -> torch.device:
+    """``auto``: CUDA when available, else CPU; under torchrun CUDA means the rank's own GPU."""
+    if setting == "auto":
+        setting = "cuda" if torch.cuda.is_available() else "cpu"
+    device = torch.device(setting)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise PRModelError(f"device {setting!r} requested but CUDA is not available")
+        if device.index is None:
+            device = torch.device("cuda", local_rank or 0)
+    return device
+
+
+@dataclass
+class _Dist:
+    rank: int = 0
+    world: int = 1
+    device: torch.device = torch.device("cpu")
+    owned: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def _init_distributed(device_setting: str) -> _Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return _Dist(device=resolve_device(device_setting))
+    import torch.distributed as dist
+
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    device = resolve_device(device_setting, local_rank)
+    owned = not dist.is_initialized()
+    if owned:
+        if device.type == "cuda":
+            torch.cuda.set_device(device)
+        # Rank 0 validates while the others wait at a barrier: allow long validations.
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=timedelta(hours=2))
+    return _Dist(dist.get_rank(), dist.get_world_size(), device, owned)
+
+
+def _json_safe(value: Any) -> Any:
+    from pr_model.eval.protocol import _json_safe as safe
+
+    return safe(value)
+
+
+def _write_json(path: Path, data: Any) -> None:
+    import json
+
+    atomic_write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
+
+
+def _check_resume(config: TrainConfig, saved: dict[str, Any], source: Path) -> None:
+    now, before = config.to_dict(), dict(saved)
+    diff = sorted(k for k in set(now) | set(before) if k not in RESUMABLE and now.get(k) != before.get(k))
+    if diff:
+        detail = ", ".join(f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in diff)
+        raise PRModelError(f"{source}: cannot resume with a different config ({detail}); only "
+                           f"{', '.join(RESUMABLE)} may change")
+
+
+class _Display:
+    """Rich progress bar (``progress=True``), callback, or nothing; only on rank 0."""
+
+    def __init__(self, progress: bool | Progress | None, enabled: bool) -> None:
+        self.fn = progress if (callable(progress) and enabled) else None
+        self.bar = None
+        if progress is True and enabled:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self.bar = Progress(
+                TextColumn("epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(),
+                TextColumn("loss {task.fields[loss]}"), TextColumn("val R@1 {task.fields[val]}"), TimeElapsedColumn(),
+            )
+            self.task = None
+        self.val = "-"
+
+    def __enter__(self) -> _Display:
+        if self.bar is not None:
+            self.bar.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+    def epoch_start(self, epoch: int, epochs: int, steps: int) -> None:
+        if self.bar is not None:
+            if self.task is not None:
+                self.bar.remove_task(self.task)
+            self.task = self.bar.add_task("", total=steps, epoch=f"{epoch}/{epochs}", loss="-", val=self.val)
+
+    def step(self, epoch: int, step: int, steps: int, loss: float) -> None:
+        if self.bar is not None:
+            self.bar.update(self.task, completed=step, loss=f"{loss:.4f}")
+        if self.fn is not None:
+            self.fn({"event": "step", "epoch": epoch, "step": step, "steps": steps, "loss": loss})
+
+    def epoch_end(self, entry: dict[str, Any]) -> None:
+        r1 = entry.get("val", {}).get("recall@1")
+        self.val = "-" if r1 is None or not math.isfinite(r1) else f"{r1:.3f}"
+        if self.bar is not None:
+            self.bar.update(self.task, val=self.val)
+            self.bar.console.print(
+                f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, val R@1 {self.val}, "
+                f"{entry['tuples_per_s']:.1f} tuples/s", highlight=False)
+        if self.fn is not None:
+            self.fn({"event": "epoch", **entry})
+
+
+def validate(model, data, config: TrainConfig, batch_size: int) -> dict[str, Any]:
+    """Validation recall@1 and recall@1% pooled over the held-out queries of all sequences."""
+    from pr_model.eval.protocol import evaluate_sequence
+
+    per_seq, hits1, hits1p, total = {}, 0.0, 0.0, 0
+    for s in data.sequences:
+        if len(s.val_queries) == 0:
+            continue
+        r = evaluate_sequence(model, s.seq, config.val_r_th, config.revisit_gap, (1,), queries=s.val_queries,
+                              stride=config.val_stride, batch_size=batch_size)
+        per_seq[s.name] = {"recall@1": r["recall@1"], "recall@1%": r["recall@1%"], "queries": r["queries"]}
+        if r["queries"]:
+            hits1 += r["recall@1"] * r["queries"]
+            hits1p += r["recall@1%"] * r["queries"]
+            total += r["queries"]
+    if total == 0:
+        return {"recall@1": math.nan, "recall@1%": math.nan, "queries": 0, "sequences": per_seq}
+    return {"recall@1": hits1 / total, "recall@1%": hits1p / total, "queries": total, "sequences": per_seq}
+
+
+def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path], out_dir: str | Path, *,
+          resume: bool = False, progress: bool | Progress | None = None) -> TrainResult:
+    """Train ``config.model`` on the sequences in ``data_dirs``; results in ``out_dir``.
+
+    ``resume=True`` continues from ``out_dir/last.pt`` (same config except :data:`RESUMABLE`;
+    raising ``epochs`` trains longer). Without it an ``out_dir`` that already holds a run is an
+    error. ``progress``: True for a rich progress bar, or a callable receiving
+    ``{"event": "step"|"epoch", ...}`` dicts.
+    """
+    from torch.utils.data import DataLoader
+
+    from pr_model.models import model_class
+    from pr_model.train.data import TupleBatchSampler, TupleCollate, TupleDataset, load_training_data, negative_mask
+    from pr_model.train.loss import batch_hard_triplet, lazy_triplet
+
+    config = config if isinstance(config, TrainConfig) else TrainConfig.parse(config)
+    if not model_class(config.model).trainable:
+        raise PRModelError(f"model {config.model!r} is hand-crafted (trainable=False): there is nothing to train; "
+                           "evaluate it directly")
+    if not data_dirs:
+        raise PRModelError("no training sequences given")
+    out_dir = Path(out_dir)
+    last_path, best_path, history_path = out_dir / "last.pt", out_dir / "best.pt", out_dir / "history.json"
+
+    ckpt = None
+    if resume:
+        if not last_path.is_file():
+            raise PRModelError(f"{out_dir}: nothing to resume (no last.pt)")
+        ckpt = load_checkpoint(last_path)
+        _check_resume(config, ckpt.get("meta", {}).get("train_config", {}), last_path)
+    elif last_path.exists() or history_path.exists():
+        raise PRModelError(f"{out_dir}: already holds a training run; resume it or choose another output folder")
+
+    ctx = _init_distributed(config.device)
+    try:
+        device = ctx.device
+        data = load_training_data(data_dirs, config.tuple_params(), val_fraction=config.val_fraction,
+                                  val_r_th=config.val_r_th, seed=config.seed)
+        tuples = data.tuples
+        if not tuples:
+            raise PRModelError("no training tuples: the sequences have no revisit within pos_radius in the same "
+                               "segment with a negative outside the held-out segments")
+
+        torch.manual_seed(config.seed)
+        model = config.build_model().to(device)
+        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        start = 0
+        history: dict[str, Any] = {"epochs": []}
+        best = -math.inf
+        if ckpt is not None:
+            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
+            if "optimizer" in ckpt:
+                optimizer.load_state_dict(ckpt["optimizer"])
+            start = int(ckpt.get("epoch") or 0)
+            if history_path.is_file():
+                import json
+
+                history = json.loads(history_path.read_text(encoding="utf-8"))
+                history["epochs"] = [e for e in history.get("epochs", []) if e["epoch"] <= start]
+            recalls = [e["val"]["recall@1"] for e in history["epochs"] if e.get("val", {}).get("recall@1") is not None]
+            best = max(recalls, default=-math.inf)
+        history["config"] = config.to_dict()
+        history["data"] = data.summary()
+
+        lazy = config.mode == "lazy"
+        clouds_per_tuple = 2 + (config.num_negatives if lazy else 0)
+        dataset = TupleDataset(data, model, lazy=lazy, num_negatives=config.num_negatives,
+                               augment_rotation=config.augment_rotation, seed=config.seed)
+        sampler = TupleBatchSampler([t.seq for t in tuples], config.batch_size, seed=config.seed,
+                                    max_tuples=config.max_tuples_per_epoch, rank=ctx.rank, world_size=ctx.world)
+        loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=TupleCollate(model),
+                            num_workers=config.workers, pin_memory=device.type == "cuda")
+        net = model
+        if ctx.world > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            net = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None)
+
+        if ctx.main:
+            atomic_write_text(out_dir / "train_config.yaml", config.to_yaml())
+        describe_batch = config.batch_size * clouds_per_tuple
+        with _Display(progress, ctx.main) as display:
+            for epoch in range(start, config.epochs):
+                torch.manual_seed(config.seed * 1_000_003 + epoch)  # dropout: same after a resume
+                sampler.set_epoch(epoch)
+                dataset.set_epoch(epoch)
+                steps = len(sampler)
+                display.epoch_start(epoch + 1, config.epochs, steps)
+                model.train()
+                t0 = time.perf_counter()
+                loss_sum, count = 0.0, 0
+                for step, batch in enumerate(loader, start=1):
+                    desc = net(model.to_device(batch["clouds"], device))
+                    b = batch["size"]
+                    if lazy:
+                        negs = desc[2 * b :].reshape(b, batch["negatives"], -1)
+                        loss = lazy_triplet(desc[:b], desc[b : 2 * b], negs, config.margin)
+                    else:
+                        mask = negative_mask(batch, config.neg_radius).to(device)
+                        loss = batch_hard_triplet(desc[:b], desc[b : 2 * b], mask, config.margin)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    optimizer.step()
+                    loss_sum += float(loss.detach()) * b
+                    count += b
+                    display.step(epoch + 1, step, steps, loss_sum / count)
+                seconds = time.perf_counter() - t0
+                if ctx.world > 1:
+                    import torch.distributed as dist
+
+                    totals = torch.tensor([loss_sum, float(count)], dtype=torch.float64, device=device)
+                    dist.all_reduce(totals)
+                    loss_sum, count = float(totals[0]), int(totals[1])
+                entry: dict[str, Any] = {
+                    "epoch": epoch + 1, "loss": loss_sum / max(count, 1), "tuples": count, "seconds": seconds,
+                    "tuples_per_s": count / seconds if seconds > 0 else math.nan,
+                    "clouds_per_s": count * clouds_per_tuple / seconds if seconds > 0 else math.nan,
+                }
+                if ctx.main:
+                    t1 = time.perf_counter()
+                    val = validate(model, data, config, describe_batch)
+                    entry["val"] = val
+                    entry["val_seconds"] = time.perf_counter() - t1
+                    meta = {"train_config": config.to_dict(), "val": _json_safe(val), "sequences": [s.name for s in data.sequences]}
+                    improved = math.isfinite(val["recall@1"]) and val["recall@1"] > best
+                    if improved:
+                        best = val["recall@1"]
+                        save_checkpoint(best_path, model, epoch=epoch + 1, meta=meta)
+                    entry["best"] = improved
+                    history["epochs"].append(entry)
+                    history["best"] = {"epoch": max((e["epoch"] for e in history["epochs"] if e.get("best")), default=None),
+                                       "recall@1": best if math.isfinite(best) else None}
+                    if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
+                        save_checkpoint(last_path, model, optimizer=optimizer, epoch=epoch + 1, meta=meta)
+                    _write_json(history_path, history)
+                    display.epoch_end(entry)
+                if ctx.world > 1:
+                    import torch.distributed as dist
+
+                    dist.barrier()
+        done = max(start, config.epochs)
+        return TrainResult(out_dir, last_path, best_path if best_path.is_file() else None, done,
+                           best if math.isfinite(best) else None, history)
+    finally:
+        if ctx.owned:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+__all__ = ["RESUMABLE", "TrainResult", "resolve_device", "train", "validate"]

@@ -1,0 +1,299 @@
+"""Training, evaluation protocol and the ``pr-model`` CLI on two tiny synthetic HORTO sequences.
+
+Each sequence drives a 30 m row east, a teardrop turn in the headland and the row back west
+(so every place of the row is revisited in the opposite direction). The world is a few random
+"trees" per 2 m cell seeded by the cell, so a revisit sees the same trees; segments are the
+row's thirds (0, 1, 2) and the turn (3).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pr_model.data.tuples import loop_ground_truth
+from pr_model.errors import PRModelError
+from pr_model.horto import write_sequence
+from pr_model.models.base import PlaceRecognitionModel
+from pr_model.train.config import TrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+SPACING = 1.0  # m between scans
+GAP = 15  # scans: revisit gap and evaluation window of these short sequences
+TINY = dict(cr=0.16, num_points=1000, d=64)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # The test machine is shared by 2 cores: more threads only spin against each other.
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+# --- synthetic sequences ----------------------------------------------------------------------
+
+
+def _path() -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) positions (m) and (N,) yaw (rad): the row east, a teardrop turn, the row back."""
+    east = np.c_[np.arange(0.0, 30.0, SPACING), np.zeros(30)]
+    t = np.linspace(0, 1, 2000)
+    loop = np.c_[30 + 8 * np.sin(np.pi * t), 3 * np.sin(2 * np.pi * t)]
+    arc = np.r_[0, np.cumsum(np.linalg.norm(np.diff(loop, axis=0), axis=1))]
+    loop = loop[np.searchsorted(arc, np.arange(SPACING, arc[-1] - SPACING / 2, SPACING))]
+    west = np.c_[np.arange(30.0, 0.0, -SPACING), np.full(30, 0.2)]
+    xy = np.concatenate([east, loop, west])
+    step = np.gradient(xy, axis=0)
+    return xy, np.arctan2(step[:, 1], step[:, 0])
+
+
+def _labels(xy: np.ndarray) -> np.ndarray:
+    return np.where(xy[:, 0] > 30.0, 3, np.minimum(xy[:, 0] // 10, 2)).astype(np.int64)
+
+
+def _world(seed: int, path_xy: np.ndarray) -> np.ndarray:
+    """(M, 4) world points of the trees: 0-2 trees per 2 m cell, seeded by (seed, cell)."""
+    parts = []
+    for cx in range(-8, 26):
+        for cy in range(-10, 10):
+            rng = np.random.default_rng([seed, cx + 100, cy + 100])
+            for _ in range(rng.integers(0, 3)):
+                base = np.array([2 * cx, 2 * cy]) + rng.uniform(0, 2, 2)
+                if np.min(np.linalg.norm(path_xy - base, axis=1)) < 1.2:
+                    continue  # keep the track clear
+                h = rng.uniform(1.0, 3.0)
+                trunk = np.c_[base + rng.normal(0, 0.05, (15, 2)), rng.uniform(0, h, 15)]
+                crown = np.c_[base + rng.normal(0, 0.6, (35, 2)), h + rng.normal(0, 0.5, 35)]
+                pts = np.concatenate([trunk, crown])
+                parts.append(np.c_[pts, np.full(len(pts), rng.uniform(0.2, 1.0))])
+    return np.concatenate(parts)
+
+
+def _scan(world: np.ndarray, xy: np.ndarray, yaw: float, rng: np.random.Generator) -> np.ndarray:
+    """About 1500 points in the sensor frame (1 m above the ground, x forward)."""
+    near = world[np.linalg.norm(world[:, :2] - xy, axis=1) < 15.0]
+    near = near[rng.choice(len(near), min(len(near), 1200), replace=False)]
+    r, a = 15 * np.sqrt(rng.uniform(0, 1, 300)), rng.uniform(0, 2 * np.pi, 300)
+    ground = np.c_[xy + np.c_[r * np.cos(a), r * np.sin(a)], rng.normal(0, 0.03, 300), np.full(300, 0.1)]
+    pts = np.concatenate([near, ground])
+    d = pts[:, :2] - xy
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.c_[c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], pts[:, 2] - 1.0, pts[:, 3]]
+    return (local + np.r_[rng.normal(0, 0.02, 3), 0]).astype(np.float32)
+
+
+def make_sequence(root: Path, seed: int):
+    xy, yaw = _path()
+    world = _world(seed, xy)
+    rng = np.random.default_rng(seed + 1000)
+    poses = np.tile(np.eye(4), (len(xy), 1, 1))
+    poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+    poses[:, :2, 3] = xy
+    scans = [_scan(world, p, a, rng) for p, a in zip(xy, yaw)]
+    return write_sequence(root, scans, poses, labels=_labels(xy))
+
+
+@pytest.fixture(scope="module")
+def sequences(tmp_path_factory):
+    base = tmp_path_factory.mktemp("horto")
+    return [make_sequence(base / name, seed) for name, seed in (("SEQA", 1), ("SEQB", 2))]
+
+
+def tiny_config(**overrides) -> TrainConfig:
+    base = dict(model="spvsoap3d", model_config=TINY, mode="batch_hard", epochs=1, batch_size=8, revisit_gap=GAP,
+                val_fraction=0.25, val_stride=3, augment_rotation=False, device="cpu", seed=0)
+    return TrainConfig.parse({**base, **overrides})
+
+
+# --- training ---------------------------------------------------------------------------------
+
+
+def test_batch_hard_training_loss_falls(sequences, tmp_path):
+    from pr_model.train.trainer import train
+
+    # An untrained SPVSoAP3D maps every cloud to nearly the same descriptor (pairwise L2 ~ 0.002
+    # here), so the loss starts near the margin and moves by the growth of that spread: a small
+    # margin makes the fall visible in three short epochs.
+    cfg = tiny_config(epochs=3, lr=2e-3, margin=0.05, val_fraction=0.0)
+    result = train(cfg, [sequences[0].root], tmp_path / "run")
+    losses = [e["loss"] for e in result.history["epochs"]]
+    assert len(losses) == 3
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert result.history["epochs"][0]["tuples_per_s"] > 0
+    assert (tmp_path / "run" / "last.pt").is_file() and (tmp_path / "run" / "train_config.yaml").is_file()
+
+
+def test_lazy_mode_step_uses_the_paper_tuples(sequences, tmp_path):
+    from pr_model.checkpoint import load_checkpoint
+    from pr_model.train.trainer import train
+
+    cfg = tiny_config(mode="lazy", num_negatives=3, batch_size=2, max_tuples_per_epoch=2, val_fraction=0.0,
+                      augment_rotation=True)
+    result = train(cfg, [sequences[0].root], tmp_path / "run")
+    (entry,) = result.history["epochs"]
+    assert entry["tuples"] == 2 and entry["clouds_per_s"] == pytest.approx(5 * entry["tuples_per_s"])
+    assert np.isfinite(entry["loss"]) and entry["loss"] >= 0
+    assert load_checkpoint(result.last_checkpoint)["epoch"] == 1
+
+
+def test_validation_queries_never_come_from_training_segments(sequences):
+    from pr_model.train.data import load_training_data, validation_segment_count
+
+    cfg = tiny_config()
+    data = load_training_data([s.root for s in sequences], cfg.tuple_params(), val_fraction=0.25,
+                              val_r_th=cfg.val_r_th, seed=3)
+    for s in data.sequences:
+        assert len(s.val_segments) == 1 and len(s.val_queries) > 0 and len(s.tuples) > 0
+        held = np.isin(s.labels, s.val_segments)
+        assert held[s.val_queries].all()
+        for t in s.tuples:
+            seen = np.r_[t.anchor, t.positive, t.negatives]
+            assert not held[seen].any()
+            assert s.labels[t.anchor] == s.labels[t.positive]
+            assert (s.labels[t.negatives] != s.labels[t.anchor]).all()
+    # at least one segment of three or more, and two always left for training
+    assert validation_segment_count(3, 0.01) == 1 and validation_segment_count(4, 0.9) == 2
+    assert validation_segment_count(2, 0.5) == 0 and validation_segment_count(10, 0.0) == 0
+
+
+def test_resume_continues_from_the_last_epoch(sequences, tmp_path):
+    from pr_model.checkpoint import load_checkpoint
+    from pr_model.train.trainer import train
+
+    cfg = tiny_config(max_tuples_per_epoch=8)
+    run = tmp_path / "run"
+    first = train(cfg, [sequences[0].root], run)
+    assert [e["epoch"] for e in first.history["epochs"]] == [1]
+    assert first.best_checkpoint is not None  # validation ran on the held-out segment
+    with pytest.raises(PRModelError, match="already holds"):
+        train(cfg, [sequences[0].root], run)
+    with pytest.raises(PRModelError, match="lr"):
+        train(cfg.replace(epochs=2, lr=1e-3), [sequences[0].root], run, resume=True)
+    second = train(cfg.replace(epochs=2), [sequences[0].root], run, resume=True)
+    history = json.loads((run / "history.json").read_text())
+    assert [e["epoch"] for e in history["epochs"]] == [1, 2]
+    assert history["epochs"][0] == json.loads(json.dumps(first.history["epochs"][0]))
+    assert load_checkpoint(run / "last.pt")["epoch"] == 2 and second.epochs == 2
+
+
+def test_hand_crafted_model_cannot_be_trained(sequences, tmp_path):
+    from pr_model.train.trainer import train
+
+    with pytest.raises(PRModelError, match="trainable=False"):
+        train(TrainConfig(model="scancontext"), [sequences[0].root], tmp_path / "run")
+
+
+# --- evaluation protocol ----------------------------------------------------------------------
+
+
+class LookupModel(PlaceRecognitionModel):
+    """A stub: the descriptor of a scan is looked up by the scan's bytes (an oracle when the
+    table holds place-derived vectors, chance when it holds random ones)."""
+
+    name = "lookup"
+
+    def __init__(self, table: dict[bytes, np.ndarray], dim: int) -> None:
+        super().__init__()
+        self.table, self.dim = table, dim
+
+    @property
+    def descriptor_dim(self) -> int:
+        return self.dim
+
+    def describe_batch(self, clouds, batch_size: int = 16) -> np.ndarray:
+        return np.stack([self.table[np.asarray(c, np.float32).tobytes()] for c in clouds]).astype(np.float32)
+
+
+class LookupRanked(LookupModel):
+    """Same, with its own distance, so evaluation goes through ``rank`` (as for Scan Context)."""
+
+    def distance(self, queries, database):
+        return np.linalg.norm(np.atleast_2d(queries)[:, None] - np.atleast_2d(database)[None], axis=2)
+
+
+def _lookup(seq, desc: np.ndarray, cls=LookupModel) -> LookupModel:
+    return cls({seq.read_scan(i).tobytes(): desc[i] for i in range(len(seq))}, desc.shape[1])
+
+
+def test_evaluation_protocol_oracle_and_chance(sequences, tmp_path):
+    from pr_model.eval.metrics import true_revisit
+    from pr_model.eval.protocol import evaluate_sequence, plot_range_sweep, range_sweep
+
+    seq = sequences[0]
+    oracle = np.c_[seq.positions[:, :2], 1000.0 * seq.labels]  # same segment first, then nearest
+    queries = loop_ground_truth(seq.positions, seq.labels, 10.0, GAP).anchors
+    res = evaluate_sequence(_lookup(seq, oracle), seq, r_th=10.0, window=GAP)
+    assert res["queries"] == len(queries) > 20
+    assert res["recall@1"] == res["recall@1%"] == res["recall@5"] == 1.0
+    ranked = evaluate_sequence(_lookup(seq, oracle, LookupRanked), seq, r_th=10.0, window=GAP)
+    assert ranked == res
+    strided = evaluate_sequence(_lookup(seq, oracle), seq, 10.0, GAP, queries=queries[::2], stride=3)
+    assert strided["recall@1"] == 1.0 and 0 < strided["queries"] <= len(queries[::2])
+
+    # random descriptors score the chance level: the mean share of true revisits in a database
+    chance = np.mean([true_revisit(seq.positions, seq.labels, q, np.arange(q - GAP), 10.0).mean() for q in queries])
+    rng = np.random.default_rng(0)
+    draws = [evaluate_sequence(LookupModel({}, 8), seq, 10.0, GAP, descriptors=rng.normal(size=(len(seq), 8)))["recall@1"]
+             for _ in range(30)]
+    assert abs(np.mean(draws) - chance) < 0.06, (np.mean(draws), chance)
+
+    sweep = range_sweep(LookupModel({}, 3), seq, window=GAP, steps=5, descriptors=oracle)
+    assert sweep["r_th"][0] == 1.0 and sweep["r_th"][-1] == pytest.approx(sweep["segment_length"], abs=0.01)
+    assert sweep["recall@1"][-1] == 1.0 and sweep["queries"] == sorted(sweep["queries"])
+    png = plot_range_sweep({"oracle": sweep, "random": {**sweep, "recall@1": [0.1] * 5}}, tmp_path / "sweep.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_cross_validate_writes_table_iii(sequences, tmp_path):
+    from pr_model.eval.protocol import cross_validate
+
+    models = {"scancontext": TrainConfig(model="scancontext"),
+              "spvsoap3d": tiny_config(max_tuples_per_epoch=8)}
+    names = ["SEQA", "SEQB"]
+    cross_validate(models, [s.root for s in sequences], tmp_path / "cv", window=GAP)
+    with open(tmp_path / "cv" / "results.csv") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == ["model"] + [f"{s} {m}" for s in [*names, "MEAN"] for m in ("R@1", "R@1%")]
+    assert [r[0] for r in rows[1:]] == ["scancontext", "spvsoap3d"]
+    for r in rows[1:]:
+        vals = [float(v) for v in r[1:]]
+        assert all(0.0 <= v <= 1.0 for v in vals)
+        assert vals[4] == pytest.approx((vals[0] + vals[2]) / 2, abs=1e-4)  # MEAN R@1
+        assert vals[5] == pytest.approx((vals[1] + vals[3]) / 2, abs=1e-4)  # MEAN R@1%
+    md = (tmp_path / "cv" / "results.md").read_text().splitlines()
+    assert md[0] == "| Model | SEQA R@1 / R@1% | SEQB R@1 / R@1% | MEAN R@1 / R@1% |"
+    assert md[2].startswith("| scancontext | ") and md[3].startswith("| spvsoap3d | ")
+    # each learned model was trained without its test sequence
+    fold = json.loads((tmp_path / "cv" / "folds" / "SEQA" / "spvsoap3d" / "evaluation.json").read_text())
+    assert fold["settings"]["train_on"] == [str(sequences[1].root)]
+    # a rerun reuses the finished folds instead of training again
+    events = []
+    cross_validate(models, [s.root for s in sequences], tmp_path / "cv", window=GAP, progress=events.append)
+    assert {e["event"] for e in events} == {"cached"}
+
+
+# --- command line -----------------------------------------------------------------------------
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "pr_model.cli", *args], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=120)
+
+
+def test_cli_help_and_a_clear_error_for_an_unknown_setting(sequences, tmp_path):
+    assert _cli("--help").returncode == 0
+    bad = _cli("train", str(sequences[0].root), "--out", str(tmp_path / "run"), "--set", "epoch=3")
+    assert bad.returncode == 1, bad.stderr
+    assert "epoch: unknown setting" in bad.stderr and "did you mean 'epochs'" in bad.stderr
+    assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists()
