@@ -40,7 +40,7 @@ def _echo(text: str) -> None:
     if _main_rank():
         from rich.console import Console
 
-        Console().print(text, highlight=False)
+        Console().print(text, highlight=False, soft_wrap=True)
 
 
 @app.callback()

@@ -145,7 +145,7 @@ def test_lazy_mode_step_uses_the_paper_tuples(sequences, tmp_path):
     assert load_checkpoint(result.last_checkpoint)["epoch"] == 1
 
 
-def test_validation_queries_never_come_from_training_segments(sequences):
+def test_validation_queries_never_come_from_training_segments(sequences, tmp_path):
     from pr_model.train.data import load_training_data, validation_segment_count
 
     cfg = tiny_config()
@@ -160,9 +160,54 @@ def test_validation_queries_never_come_from_training_segments(sequences):
             assert not held[seen].any()
             assert s.labels[t.anchor] == s.labels[t.positive]
             assert (s.labels[t.negatives] != s.labels[t.anchor]).all()
+    # a sequence that ships tuples under the requested parameters' name trains on those
+    from pr_model.data.tuples import build_triplets
+
+    seq = sequences[0]
+    params = cfg.tuple_params()
+    shipped = build_triplets(seq.positions, seq.labels, params)
+    shipped.negatives = [n[:5] for n in shipped.negatives]
+    copy = write_sequence(tmp_path / "SHIPPED", seq.iter_scans(), seq.poses, labels=seq.labels,
+                          triplets={params.file_name(): shipped})
+    (again,) = load_training_data([copy.root], params, val_fraction=0.25, seed=3).sequences
+    assert again.tuple_source == f"triplet/{params.file_name()}"
+    assert max(len(t.negatives) for t in again.tuples) == 5
     # at least one segment of three or more, and two always left for training
     assert validation_segment_count(3, 0.01) == 1 and validation_segment_count(4, 0.9) == 2
     assert validation_segment_count(2, 0.5) == 0 and validation_segment_count(10, 0.0) == 0
+
+
+def test_one_batch_holds_anchors_positives_then_each_tuples_negatives(sequences):
+    from pr_model.models import build_model
+    from pr_model.train.data import TupleCollate, TupleDataset, load_training_data, negative_mask, rotate_z90
+
+    cfg = tiny_config()
+    data = load_training_data([s.root for s in sequences], cfg.tuple_params(), val_fraction=0.25, seed=3)
+    model = build_model("spvsoap3d", **TINY)
+    lazy = TupleDataset(data, model, lazy=True, num_negatives=2, augment_rotation=True, seed=0)
+    ids = [i for i, t in enumerate(lazy.tuples) if t.seq == 0][:3]
+    batch = TupleCollate(model)([lazy[i] for i in ids])
+    labels, xy = batch["labels"], batch["xy"]
+    assert batch["size"] == 3 and batch["negatives"] == 2 and len(labels) == 3 * 4
+    assert int(batch["clouds"].batch.max()) + 1 == 12  # one model batch
+    assert (labels[:3] == labels[3:6]).all() and (torch.linalg.norm(xy[:3] - xy[3:6], dim=1) <= cfg.pos_radius).all()
+    negs, negs_xy = labels[6:].reshape(3, 2), xy[6:].reshape(3, 2, 2)
+    assert (negs != labels[:3, None]).all()
+    assert (torch.linalg.norm(negs_xy - xy[:3, None], dim=2) > cfg.neg_radius).all()
+    assert [int(t.anchor) for t in (lazy.tuples[i] for i in ids)] == [int(np.argmin(np.linalg.norm(
+        sequences[0].positions[:, :2] - p.numpy(), axis=1))) for p in xy[:3]]
+
+    hard = TupleDataset(data, model, lazy=False, num_negatives=2, augment_rotation=False, seed=0)
+    spread = [i for i in range(len(hard)) if hard.tuples[i].seq == 0][::3]  # anchors along the whole path
+    pairs = TupleCollate(model)([hard[i] for i in spread])
+    mask = negative_mask(pairs, cfg.neg_radius)
+    b = pairs["size"]
+    assert mask.shape == (b, 2 * b) and mask.any() and not mask[torch.arange(b), b + torch.arange(b)].any()
+    d = torch.cdist(pairs["xy"][:b], pairs["xy"][: 2 * b])
+    assert ((pairs["labels"][:b, None] != pairs["labels"][None, : 2 * b]) & (d > cfg.neg_radius) == mask).all()
+
+    cloud = np.array([[1.0, 0.0, 0.5, 0.3]], np.float32)
+    assert np.allclose(rotate_z90(cloud, 1), [[0.0, 1.0, 0.5, 0.3]]) and np.allclose(rotate_z90(cloud, 4), cloud)
 
 
 def test_resume_continues_from_the_last_epoch(sequences, tmp_path):

@@ -1,1 +1,2 @@
-"""Evaluation protocol of the paper: recall@1 and recall@1% at r_th, range sweeps, cross-validation."""
+"""Evaluation: ``metrics`` (recall@k and recall@1% as pure functions) and ``protocol``
+(describing sequences, range sweeps, leave-one-out cross-validation tables)."""

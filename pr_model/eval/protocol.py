@@ -78,9 +78,13 @@ class _Bar:
         self.fn = progress if callable(progress) else None
         self.rich = None
         if progress is True:
+            from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-            self.rich = Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), transient=True)
+            console = Console(stderr=True)
+            if console.is_terminal:  # a live bar only where someone watches it
+                self.rich = Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                                     transient=True, console=console)
         self.total, self.done = total, 0
 
     def __enter__(self) -> _Bar:
@@ -343,6 +347,11 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
     def notify(**event: Any) -> None:
         if callable(progress):
             progress(event)
+        elif progress is True:
+            from rich.console import Console
+
+            verb = "reusing" if event["event"] == "cached" else "running"
+            Console(stderr=True).print(f"fold {event['sequence']} / {event['model']}: {verb}", highlight=False)
 
     def write_tables() -> None:
         csv_text, md_text = results_table(results, names)

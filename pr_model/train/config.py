@@ -175,7 +175,12 @@ class CrossValidationConfig(BaseModel):
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> CrossValidationConfig:
-        return cls.parse(read_yaml(path), str(path))
+        """Read a YAML file; relative checkpoint paths are relative to the file's folder."""
+        cv = cls.parse(read_yaml(path), str(path))
+        base = Path(path).parent
+        models = {name: CheckpointEntry(checkpoint=base / m.checkpoint) if isinstance(m, CheckpointEntry) else m
+                  for name, m in cv.models.items()}
+        return cv.model_copy(update={"models": models})
 
 
 # --- helpers ---------------------------------------------------------------------------------

@@ -1,10 +1,13 @@
 """Training data from HORTO-3DLM-layout sequence folders: tuples, the validation split, batches.
 
 Tuples. Each sequence uses its shipped ``triplet/<name>.pkl`` when ``name`` is the file name of
-the requested parameters (``TupleParams.file_name()``, e.g. ``ground_truth_ar0.5m_nr10m_pr2m.pkl``),
-else tuples are built from ``positions.txt`` and ``point_row_labels.pkl`` with
+the requested parameters (``TupleParams.file_name()``, e.g. ``ground_truth_ar0.5m_nr10m_pr2m.pkl``;
+the name carries the anchor spacing and the two radii, not the revisit gap or the number of
+negatives), else tuples are built from ``positions.txt`` and ``point_row_labels.pkl`` with
 :func:`pr_model.data.tuples.build_triplets` (the paper's three constraints). Segment labels are
-required: without them no negative (another segment) can be told apart.
+required: without them no negative (another segment) can be told apart. In lazy mode a tuple's
+``num_negatives`` negatives are drawn from its list each epoch (all of them, shuffled, for
+built tuples; repeated when a shipped list is shorter).
 
 Validation split (no test sequence is ever used). In each training sequence a fraction
 ``val_fraction`` of its segments is held out: ``round(fraction * S)`` of its S segments, at least
@@ -139,16 +142,22 @@ def choose_validation_segments(labels: np.ndarray, query_labels: np.ndarray, fra
 
 
 def split_tuples(index: int, triplets: Triplets, positions: np.ndarray, labels: np.ndarray,
-                 val_segments: np.ndarray) -> list[TrainTuple]:
-    """Training tuples with no cloud in ``val_segments`` (see the module docstring)."""
+                 val_segments: np.ndarray, neg_radius: float | None = None) -> list[TrainTuple]:
+    """Training tuples with no cloud in ``val_segments`` (see the module docstring).
+
+    Positives outside the anchor's segment, and negatives inside it or within ``neg_radius``
+    (2-D), are dropped too: a no-op for built tuples, a guard for shipped files."""
     xy = np.asarray(positions, dtype=np.float64)[:, :2]
     usable = (labels >= 0) & ~np.isin(labels, val_segments)
     out = []
     for a, pos, neg in zip(triplets.anchors, triplets.positives, triplets.negatives):
         if not usable[a]:
             continue
-        pos = pos[usable[pos]]
-        neg = neg[usable[neg]]
+        pos = pos[usable[pos] & (labels[pos] == labels[a])]
+        keep = usable[neg] & (labels[neg] != labels[a])
+        if neg_radius is not None:
+            keep &= np.linalg.norm(xy[neg] - xy[a], axis=1) > neg_radius
+        neg = neg[keep]
         if len(pos) == 0 or len(neg) == 0:
             continue
         closest = pos[np.argmin(np.linalg.norm(xy[pos] - xy[a], axis=1))]
@@ -170,7 +179,7 @@ def load_training_data(data_dirs: Sequence[str | Path], params: TupleParams, *, 
         val_segments = choose_validation_segments(labels, labels[queries], val_fraction, rng)
         val_queries = queries[np.isin(labels[queries], val_segments)]
         ts = TrainingSequence(sequence_name(path), seq, labels, triplets, source, val_segments, val_queries)
-        ts.tuples = split_tuples(index, triplets, seq.positions, labels, val_segments)
+        ts.tuples = split_tuples(index, triplets, seq.positions, labels, val_segments, params.neg_radius)
         sequences.append(ts)
     return TrainingData(sequences)
 

@@ -135,15 +135,19 @@ class _Display:
 
     def __init__(self, progress: bool | Progress | None, enabled: bool) -> None:
         self.fn = progress if (callable(progress) and enabled) else None
-        self.bar = None
+        self.bar = self.console = None
+        self.task = None
         if progress is True and enabled:
+            from rich.console import Console
             from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-            self.bar = Progress(
-                TextColumn("epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(),
-                TextColumn("loss {task.fields[loss]}"), TextColumn("val R@1 {task.fields[val]}"), TimeElapsedColumn(),
-            )
-            self.task = None
+            self.console = Console(stderr=True)
+            if self.console.is_terminal:  # a live bar only where someone watches it; epoch lines always
+                self.bar = Progress(
+                    TextColumn("epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(),
+                    TextColumn("loss {task.fields[loss]}"), TextColumn("val R@1 {task.fields[val]}"),
+                    TimeElapsedColumn(), console=self.console,
+                )
         self.val = "-"
 
     def __enter__(self) -> _Display:
@@ -172,7 +176,8 @@ class _Display:
         self.val = "-" if r1 is None or not math.isfinite(r1) else f"{r1:.3f}"
         if self.bar is not None:
             self.bar.update(self.task, val=self.val)
-            self.bar.console.print(
+        if self.console is not None:
+            self.console.print(
                 f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, val R@1 {self.val}, "
                 f"{entry['tuples_per_s']:.1f} tuples/s", highlight=False)
         if self.fn is not None:
@@ -259,7 +264,9 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                 history = json.loads(history_path.read_text(encoding="utf-8"))
                 history["epochs"] = [e for e in history.get("epochs", []) if e["epoch"] <= start]
             recalls = [e["val"]["recall@1"] for e in history["epochs"] if e.get("val", {}).get("recall@1") is not None]
-            best = max(recalls, default=-math.inf)
+            if best_path.is_file():  # it may come from an epoch after last.pt (checkpoint_every > 1)
+                recalls.append(load_checkpoint(best_path).get("meta", {}).get("val", {}).get("recall@1"))
+            best = max((r for r in recalls if r is not None), default=-math.inf)
         history["config"] = config.to_dict()
         history["data"] = data.summary()
 
@@ -316,6 +323,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                     "epoch": epoch + 1, "loss": loss_sum / max(count, 1), "tuples": count, "seconds": seconds,
                     "tuples_per_s": count / seconds if seconds > 0 else math.nan,
                     "clouds_per_s": count * clouds_per_tuple / seconds if seconds > 0 else math.nan,
+                    "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 }
                 if ctx.main:
                     t1 = time.perf_counter()

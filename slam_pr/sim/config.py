@@ -36,7 +36,8 @@ class WorldParams(_Strict):
 
 WORLD_DEFAULTS: dict[str, dict[str, float]] = {
     # Apple on a trellis: 3.5 m alleys, trees every metre (canopies merge into a hedgerow).
-    "orchard": {"rows": 4, "row_length": 40.0, "row_spacing": 3.5, "plant_spacing": 1.0},
+    # Three driven rows and two headlands: five segments, as in most HORTO-3DLM sequences.
+    "orchard": {"rows": 3, "row_length": 50.0, "row_spacing": 3.5, "plant_spacing": 1.0},
     # Table-top strawberries under multi-span tunnels.
     "polytunnel": {"rows": 4, "row_length": 36.0, "row_spacing": 1.7, "plant_spacing": 0.25},
     # Tomatoes on high wires in a Venlo glasshouse, pipe rails in each path.

@@ -67,7 +67,7 @@ SPECS: dict[str, LidarSpec] = {
 # repeat from sweep to sweep, as in a real orchard, and registration leans on trunks and posts.
 FOLIAGE_PASS = 0.35
 FOLIAGE_JITTER = 0.05  # m, 1-sigma
-_FOLIAGE = np.array([material_id("leaf"), material_id("weed")])
+_LEAF = material_id("leaf")
 
 
 @dataclass
@@ -126,7 +126,7 @@ class Lidar:
         reflect = REFLECTIVITY[material]
         # Return energy ~ reflectivity * cos(incidence) / range^2; max_range is for 0.3 head-on.
         reach = spec.max_range * np.sqrt(np.clip(reflect * cos_inc, 0, None) / 0.3)
-        sigma = np.where(np.isin(material, _FOLIAGE), np.hypot(spec.range_noise, FOLIAGE_JITTER), spec.range_noise)
+        sigma = np.where(material == _LEAF, np.hypot(spec.range_noise, FOLIAGE_JITTER), spec.range_noise)
         measured = rng_true + self._range_bias + sigma * self.rng.standard_normal(rng_true.shape)
         ok = (
             np.isfinite(rng_true)
@@ -170,7 +170,7 @@ class Lidar:
         rng, material, cos_inc = self.caster.cast(origins, dirs)
         offset = np.zeros_like(rng)
         for _ in range(2):  # at most two leaves swayed out of a beam's way
-            passed = np.flatnonzero(np.isin(material, _FOLIAGE) & (self.rng.uniform(size=rng.shape) < FOLIAGE_PASS))
+            passed = np.flatnonzero((material == _LEAF) & (self.rng.uniform(size=rng.shape) < FOLIAGE_PASS))
             if len(passed) == 0:
                 break
             step = rng[passed] + 0.01

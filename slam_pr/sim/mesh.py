@@ -23,7 +23,6 @@ MATERIALS: dict[str, tuple[int, float]] = {
     "concrete": (8, 0.40),
     "painted": (9, 0.80),
     "fruit": (10, 0.50),
-    "weed": (11, 0.30),
 }
 REFLECTIVITY = np.array([r for _, r in sorted(MATERIALS.values())], dtype=np.float32)
 

@@ -14,7 +14,6 @@ from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y, row_and_headla
 HEADLAND_DEPTH = 9.0
 LEAF_SIZE = 0.12  # m, side of a leaf triangle (a small cluster of real leaves)
 LEAF_DENSITY = 300.0  # leaves per m^3 of canopy: a beam's mean free path in the canopy is ~1 m
-WEED_DENSITY = 1200.0  # blades per m^3 in the strip under the trees (0.8 m wide, 0.5 m high)
 POST_SPACING = 10.0
 WIRE_HEIGHTS = (0.8, 1.4, 2.0, 2.6)
 
@@ -81,13 +80,6 @@ def build(params: WorldParams) -> World:
             b.polyline_tubes(pts, 0.005, "wire", sides=3)
     leaves = np.concatenate(leaf_centers)
     b.triangles(random_leaves(rng, leaves, LEAF_SIZE), "leaf")
-    # Weeds and long grass in the strip under the trees hide the trunks' feet, as in summer.
-    strip = 0.8 * 0.5 * (length + 1.0)
-    for y_row in plant_rows_y(params):
-        n = int(WEED_DENSITY * strip)
-        base = rng.uniform([-0.5, y_row - 0.4, 0.0], [length + 0.5, y_row + 0.4, 1.0], (n, 3))
-        base[:, 2] = terrain.height(base[:, 0], base[:, 1]) + 0.5 * base[:, 2] ** 1.5
-        b.triangles(random_leaves(rng, base, 0.08), "weed")
     ys = plant_rows_y(params)
     headlands.populate(b, terrain, rng, "west", -HEADLAND_DEPTH + 1.0, float(ys[0]), float(ys[-1]))
     headlands.populate(b, terrain, rng, "east", length + HEADLAND_DEPTH - 1.0, float(ys[0]), float(ys[-1]))
