@@ -32,6 +32,13 @@ class World:
     def row_length(self) -> float:
         return float(self.params.row_length)
 
+    @classmethod
+    def assemble(cls, params: WorldParams, mesh: Mesh, terrain: Terrain, headland_depth: float,
+                 datum: tuple[float, float, float]) -> "World":
+        """A world whose driven rows and segments follow the standard layout of ``params``."""
+        return cls(params=params, mesh=mesh, terrain=terrain, lanes=lanes_y(params), headland_depth=headland_depth,
+                   segments=row_and_headland_segments(params, headland_depth), datum=datum)
+
 
 def plant_rows_y(params: WorldParams) -> np.ndarray:
     """y of the plant rows: one either side of each driven row, plus ``extra_rows`` beyond."""

@@ -10,7 +10,7 @@ from slam_pr.sim.config import WorldParams
 from slam_pr.sim.mesh import MeshBuilder, random_leaves
 from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
-from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y, row_and_headland_segments
+from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y
 
 HEADLAND_DEPTH = 5.0
 LEAF_DENSITY = 300.0  # per m^3 of plant wall: mean free path ~0.6 m with 15 cm leaves
@@ -68,15 +68,7 @@ def build(params: WorldParams) -> World:
         b.boxes(np.stack([mx, np.full_like(mx, wy), np.full_like(mx, ROOF_HEIGHT / 2)], 1), [0.06, 0.06, ROOF_HEIGHT], 0.0, "metal")
     _glass(b, rng, x0, x1, y0, y1)
     _service_paths(b, terrain, rng, length, float(ys[0]), float(ys[-1]))
-    return World(
-        params=params,
-        mesh=b.build(),
-        terrain=terrain,
-        lanes=lanes_y(params),
-        headland_depth=HEADLAND_DEPTH,
-        segments=row_and_headland_segments(params, HEADLAND_DEPTH),
-        datum=(52.0100, 4.2100, 0.0),  # Westland, the Netherlands
-    )
+    return World.assemble(params, b.build(), terrain, HEADLAND_DEPTH, (52.0100, 4.2100, 0.0))  # Westland, the Netherlands
 
 
 def _glass(b: MeshBuilder, rng: np.random.Generator, x0: float, x1: float, y0: float, y1: float) -> None:

@@ -9,7 +9,7 @@ from slam_pr.sim.config import WorldParams
 from slam_pr.sim.mesh import MeshBuilder, random_leaves
 from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
-from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y, row_and_headland_segments, site_bounds
+from slam_pr.sim.worlds.base import World, plant_rows_y, site_bounds
 
 HEADLAND_DEPTH = 9.0
 LEAF_SIZE = 0.12  # m, side of a leaf triangle (a small cluster of real leaves)
@@ -83,12 +83,4 @@ def build(params: WorldParams) -> World:
     ys = plant_rows_y(params)
     headlands.populate(b, terrain, rng, "west", -HEADLAND_DEPTH + 1.0, float(ys[0]), float(ys[-1]))
     headlands.populate(b, terrain, rng, "east", length + HEADLAND_DEPTH - 1.0, float(ys[0]), float(ys[-1]))
-    return World(
-        params=params,
-        mesh=b.build(),
-        terrain=terrain,
-        lanes=lanes_y(params),
-        headland_depth=HEADLAND_DEPTH,
-        segments=row_and_headland_segments(params, HEADLAND_DEPTH),
-        datum=(51.2873, 0.4486, 35.0),  # East Malling, Kent
-    )
+    return World.assemble(params, b.build(), terrain, HEADLAND_DEPTH, (51.2873, 0.4486, 35.0))  # East Malling, Kent

@@ -10,7 +10,7 @@ from slam_pr.sim.config import WorldParams
 from slam_pr.sim.mesh import MeshBuilder, random_leaves
 from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
-from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y, row_and_headland_segments, site_bounds
+from slam_pr.sim.worlds.base import World, plant_rows_y, site_bounds
 
 HEADLAND_DEPTH = 7.0
 ROWS_PER_SPAN = 3  # table rows per tunnel span; tunnel legs stand in line with the tables
@@ -77,12 +77,4 @@ def build(params: WorldParams) -> World:
                 b.triangles(np.stack([p[[0, 1, 2]], p[[0, 2, 3]]]), "plastic")
     headlands.populate(b, terrain, rng, "west", -HEADLAND_DEPTH + 1.0, float(ys[0]), float(ys[-1]))
     headlands.populate(b, terrain, rng, "east", length + HEADLAND_DEPTH - 1.0, float(ys[0]), float(ys[-1]))
-    return World(
-        params=params,
-        mesh=b.build(),
-        terrain=terrain,
-        lanes=lanes_y(params),
-        headland_depth=HEADLAND_DEPTH,
-        segments=row_and_headland_segments(params, HEADLAND_DEPTH),
-        datum=(59.6660, 10.7680, 95.0),  # As, Norway
-    )
+    return World.assemble(params, b.build(), terrain, HEADLAND_DEPTH, (59.6660, 10.7680, 95.0))  # As, Norway
