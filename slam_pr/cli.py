@@ -67,6 +67,7 @@ def _root(
 
 @app.command()
 def simulate(
+    ctx: typer.Context,
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if missing)."),
     world: World = typer.Option(World.orchard, "--world", "-w", help="Plantation to simulate."),
     sensor: Sensor = typer.Option(Sensor.vlp32, "--sensor", "-s", help="LiDAR model."),
@@ -84,15 +85,12 @@ def simulate(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Simulate a horticultural LiDAR sequence and write it as a bag with ground truth."""
-    import click
-
     from slam_pr.config_io import load_model
     from slam_pr.progress import progress_bar
     from slam_pr.sim.config import SimConfig
     from slam_pr.sim.sequence import simulate as run
 
     data = (load_model(SimConfig, config) if config else SimConfig()).model_dump()
-    ctx = click.get_current_context()
     # Flags override the config file only where given; without a file every flag counts.
     overrides = {
         ("world", "kind"): ("world", world.value),
@@ -109,7 +107,7 @@ def simulate(
         (None, "max_scans"): ("max_scans", max_scans),
     }
     for (section, key), (param, value) in overrides.items():
-        if value is None or (config is not None and ctx.get_parameter_source(param) is click.core.ParameterSource.DEFAULT):
+        if value is None or (config is not None and ctx.get_parameter_source(param).name == "DEFAULT"):
             continue
         (data if section is None else data[section])[key] = value
     cfg = load_model(SimConfig, data, name=str(config) if config else "command line")
