@@ -17,6 +17,17 @@ def small_config(**overrides) -> SimConfig:
     return SimConfig(**{**base, **overrides})
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small torch problems run faster on one thread, and are immune to a busy machine."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def small_sim():
     from slam_pr.sim.sequence import Simulation

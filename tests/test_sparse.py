@@ -22,13 +22,7 @@ from pr_model.sparse import (
     voxelize,
 )
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These are small problems: one thread is faster, and immune to a busy machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 D = 8  # dense grid side, in voxels of the finest grid

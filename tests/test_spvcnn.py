@@ -10,13 +10,7 @@ from pr_model.models.spvcnn import SPVCNN, spvcnn_channels, voxelise_clouds
 from pr_model.sparse import SparseTensor
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These are small problems: one thread is faster, and immune to a busy machine."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small_orchard(seed: int, n: int = 2500) -> np.ndarray:

@@ -31,13 +31,7 @@ GAP = 15  # scans: revisit gap and evaluation window of these short sequences
 TINY = dict(cr=0.16, num_points=1000, d=64)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # The test machine is shared by 2 cores: more threads only spin against each other.
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # --- synthetic sequences ----------------------------------------------------------------------
