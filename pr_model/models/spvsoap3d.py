@@ -61,6 +61,15 @@ class _VoxelModel(PlaceRecognitionModel):
     def to_device(self, batch: SparseTensor, device: torch.device) -> SparseTensor:
         return batch if batch.feats.device == device else batch.to(device)
 
+    @property
+    def descriptor_dim(self) -> int:
+        return self._dim
+
+    def _pooled(self, batch: SparseTensor) -> torch.Tensor:
+        """Backbone features F of each cloud, pooled by ``self.pool`` into (B, c, c)."""
+        feats, index = self.backbone(batch)
+        return self.pool(feats, index, int(index.max()) + 1)
+
 
 class SPVSoAP3D(_VoxelModel):
     name = "spvsoap3d"
@@ -91,14 +100,8 @@ class SPVSoAP3D(_VoxelModel):
         self.head = Head(c, d if fc else None)  # D
         self._dim = d if fc else c * c
 
-    @property
-    def descriptor_dim(self) -> int:
-        return self._dim
-
     def forward(self, batch: SparseTensor) -> torch.Tensor:
-        feats, index = self.backbone(batch)
-        mat = self.pool(feats, index, int(index.max()) + 1)
-        return self.head(self.pn(self.log(mat)))
+        return self.head(self.pn(self.log(self._pooled(batch))))
 
 
 class LOGG3D(_VoxelModel):
@@ -123,13 +126,7 @@ class LOGG3D(_VoxelModel):
         self.head = Head(c, None)
         self._dim = c * c
 
-    @property
-    def descriptor_dim(self) -> int:
-        return self._dim
-
     def forward(self, batch: SparseTensor) -> torch.Tensor:
-        feats, index = self.backbone(batch)
-        mat = self.pool(feats, index, int(index.max()) + 1)
         # The max of outer products need not be positive semi-definite: the power acts on the
         # clamped eigenvalues, as a float64 symmetric function.
-        return self.head(self.power(mat))
+        return self.head(self.power(self._pooled(batch)))
