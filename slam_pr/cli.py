@@ -6,12 +6,17 @@ Errors in the input (bad bags, files, settings) print one clear line and exit wi
 
 from __future__ import annotations
 
+import os
 import sys
 from enum import Enum
 from pathlib import Path
 from typing import Optional
 
 import typer
+
+# OpenMP (small_gicp, torch) spin-waits by default; on cores shared with KISS-ICP's threads or
+# other processes that makes two threads several times slower than one.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 app = typer.Typer(
     name="slam-pr",
@@ -125,6 +130,57 @@ def info(
     from slam_pr.io.bag import bag_info
 
     typer.echo(bag_info(bag, skip_bad=skip_bad).format())
+
+
+@app.command("map")
+def map_(
+    bag: list[Path] = typer.Argument(..., help="Bag file(s) (ROS 1 .bag, split bags) or a ROS 2 / mcap bag."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if missing)."),
+    topic: Optional[str] = typer.Option(None, "--topic", "-t", help="PointCloud2 topic; default: the only one."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML MapConfig (see slam-pr dump-config)."),
+    segments: Optional[Path] = typer.Option(
+        None, "--segments", help="segments.json or HORTO row boxes; default: derived from the trajectory."
+    ),
+    descriptor: Optional[str] = typer.Option(None, "--descriptor", "-d", help="pr_model model name (overrides the config)."),
+    weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint of the descriptor model."),
+    no_segment_constraint: bool = typer.Option(
+        False, "--no-segment-constraint", help="Accept candidates from any segment (to measure the constraint)."
+    ),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad messages and salvage damaged bags."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Map a bag: KISS-ICP odometry, segment-constrained loop closures, GTSAM pose graph."""
+    from slam_pr.config_io import load_model
+    from slam_pr.mapping.config import MapConfig
+    from slam_pr.mapping.map_bag import map_bag
+    from slam_pr.progress import progress_bar
+
+    data = (load_model(MapConfig, config) if config else MapConfig()).model_dump()
+    if descriptor is not None:
+        data["descriptor"]["model"] = descriptor
+    if weights is not None:
+        data["descriptor"]["weights"] = weights
+    if no_segment_constraint:
+        data["candidates"]["same_segment"] = False
+    cfg = load_model(MapConfig, data, name=str(config) if config else "command line")
+    with progress_bar("map", enabled=not quiet) as update:
+        run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, progress=update)
+    counts = run.run["counts"]
+    _print_summary("mapped", {
+        "scans": counts["scans"], "sub-maps": counts["submaps"], "loops verified": counts["verified"],
+        "loops accepted": counts["accepted"], "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
+        "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
+    })
+
+
+@app.command("dump-config")
+def dump_config() -> None:
+    """Print every mapping setting with its default, as YAML (edit it and pass --config)."""
+    import yaml
+
+    from slam_pr.mapping.config import MapConfig
+
+    typer.echo(yaml.safe_dump(MapConfig().model_dump(mode="json"), sort_keys=False), nl=False)
 
 
 def _print_summary(title: str, values: dict) -> None:

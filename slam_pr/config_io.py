@@ -6,11 +6,17 @@ from pathlib import Path
 from typing import TypeVar
 
 import yaml
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from slam_pr.errors import ConfigError
 
 M = TypeVar("M", bound=BaseModel)
+
+
+class StrictModel(BaseModel):
+    """Base of every settings section: an unknown key is an error, not silently ignored."""
+
+    model_config = ConfigDict(extra="forbid")
 
 
 def load_model(model: type[M], source: str | Path | dict, *, name: str | None = None) -> M:

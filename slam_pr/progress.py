@@ -7,10 +7,11 @@ from collections.abc import Callable, Iterator
 
 
 @contextlib.contextmanager
-def progress_bar(description: str, unit: str = "scans", *, enabled: bool = True) -> Iterator[Callable[[int, int], None]]:
-    """Yield ``update(done, total)``; draws a bar on stderr with ``unit``/s, elapsed and ETA."""
+def progress_bar(description: str, unit: str = "scans", *, enabled: bool = True) -> Iterator[Callable[..., None]]:
+    """Yield ``update(done, total, info="")``; draws a bar on stderr with ``unit``/s, elapsed,
+    ETA and ``info`` (e.g. loops accepted so far)."""
     if not enabled:
-        yield lambda done, total: None
+        yield lambda done, total, info="": None
         return
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -23,13 +24,14 @@ def progress_bar(description: str, unit: str = "scans", *, enabled: bool = True)
         TimeElapsedColumn(),
         TextColumn("ETA"),
         TimeRemainingColumn(),
+        TextColumn("{task.fields[info]}"),
     )
     with Progress(*columns, console=Console(stderr=True), transient=False) as bar:
-        task = bar.add_task(description, total=None, rate="")
+        task = bar.add_task(description, total=None, rate="", info="")
 
-        def update(done: int, total: int) -> None:
+        def update(done: int, total: int, info: str = "") -> None:
             elapsed = bar.tasks[0].elapsed or 0.0
             rate = f"{done / elapsed:.1f} {unit}/s" if elapsed > 0 else ""
-            bar.update(task, completed=done, total=total, rate=rate)
+            bar.update(task, completed=done, total=total, rate=rate, info=info)
 
         yield update

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
 from slam_pr.sim.config import SimConfig, TrajectoryParams, WorldParams
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the CLI does: no spin-waiting threads
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 

@@ -8,16 +8,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
+
+from slam_pr.config_io import StrictModel as _Strict
 
 WorldKind = Literal["orchard", "polytunnel", "greenhouse"]
 SensorName = Literal["vlp32", "os16", "os64"]
 BagFormat = Literal["ros1", "ros2", "mcap"]
 GnssMode = Literal["auto", "rtk", "standalone", "none"]
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
 
 
 class WorldParams(_Strict):

@@ -1,0 +1,32 @@
+"""Every setting of ``slam-pr map`` in one pydantic model, saved as ``config.yaml`` with the
+results. Each stage's section is defined beside the stage; ``slam-pr dump-config`` prints the
+defaults."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from slam_pr.config_io import StrictModel
+from slam_pr.mapping.candidates import CandidateParams
+from slam_pr.mapping.descriptors import DescriptorParams
+from slam_pr.mapping.odometry import OdometryParams
+from slam_pr.mapping.pose_graph import GraphParams
+from slam_pr.mapping.row_segmenter import RowSegmenterParams
+from slam_pr.mapping.submaps import SubmapParams
+from slam_pr.mapping.verification import VerificationParams
+
+
+class OutputParams(StrictModel):
+    map_voxel: float = Field(0.25, gt=0.01, le=5.0, description="m, voxel of map.ply")
+
+
+class MapConfig(StrictModel):
+    odometry: OdometryParams = OdometryParams()
+    submaps: SubmapParams = SubmapParams()
+    descriptor: DescriptorParams = DescriptorParams()
+    segments: RowSegmenterParams = RowSegmenterParams()
+    candidates: CandidateParams = CandidateParams()
+    verification: VerificationParams = VerificationParams()
+    graph: GraphParams = GraphParams()
+    output: OutputParams = OutputParams()
+    query_delay: int = Field(2, ge=0, le=100, description="sub-maps to wait before querying one (its segment settles)")

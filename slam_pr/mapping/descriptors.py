@@ -1,0 +1,78 @@
+"""Stage 3: a place-recognition descriptor for each finished sub-map, through ``pr_model``.
+
+``model`` names any model of :func:`pr_model.models.build_model`. ``weights`` is a checkpoint
+(``pr-model train`` writes them); for ``spvsoap3d`` without ``weights`` the default model that
+ships with ``pr_model`` is used (:func:`pr_model.checkpoint.load_pretrained`), and a learned
+model with neither is an error rather than a silent untrained network, unless ``untrained`` is
+set (for measuring what training buys). The model describes the sub-map's descriptor cloud
+(keyframe scan or merged sub-map, :mod:`slam_pr.mapping.submaps`) in the keypose frame.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from pydantic import Field
+
+from slam_pr.config_io import StrictModel
+from slam_pr.errors import ConfigError
+
+MIN_POINTS = 50  # a cloud with fewer points gets no descriptor (it cannot be a loop)
+
+
+class DescriptorParams(StrictModel):
+    model: str = Field("scancontext", description="pr_model model name (spvsoap3d, logg3d, scancontext, ...)")
+    weights: Path | None = Field(None, description="checkpoint; None = the shipped default (spvsoap3d) or none")
+    untrained: bool = Field(False, description="allow a learned model without weights (ablation only)")
+    device: str = Field("cpu", description="torch device")
+    threads: int = Field(0, ge=0, le=256, description="torch threads; 0 = leave torch's setting")
+
+
+class Describer:
+    """The configured model, loaded once: ``describe(cloud) -> (d,) float32 | None``."""
+
+    def __init__(self, params: DescriptorParams = DescriptorParams()) -> None:
+        import torch
+
+        from pr_model.checkpoint import PRETRAINED, load_model
+        from pr_model.errors import PRModelError
+        from pr_model.models import build_model, model_class
+
+        if params.threads:
+            torch.set_num_threads(params.threads)
+        try:
+            cls = model_class(params.model)
+            if params.weights is not None:
+                model = load_model(params.weights, params.device)
+                if model.name != params.model:
+                    raise ConfigError(f"{params.weights}: holds a {model.name} model, not {params.model}")
+            elif not cls.trainable or params.untrained:
+                model = build_model(params.model).to(params.device)
+            elif params.model == "spvsoap3d" and PRETRAINED.is_file():
+                model = load_model(PRETRAINED, params.device)
+            else:
+                raise ConfigError(
+                    f"descriptor.model {params.model} needs descriptor.weights (a checkpoint from pr-model train)"
+                    + (f"; the default weights {PRETRAINED} are not installed" if params.model == "spvsoap3d" else "")
+                )
+        except PRModelError as e:
+            raise ConfigError(f"descriptor: {e}") from e
+        self.params = params
+        self.model = model.eval()
+
+    def describe(self, cloud: np.ndarray) -> np.ndarray | None:
+        if len(cloud) < MIN_POINTS:
+            return None
+        return self.model.describe(cloud)
+
+    def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
+        """(M,) distances of one query descriptor to (M, d) database descriptors."""
+        return self.model.distance(query[None], database)[0]
+
+    @property
+    def euclidean(self) -> bool:
+        """Whether the model's distance is plain Euclidean (then faiss can search it)."""
+        from pr_model.models.base import PlaceRecognitionModel
+
+        return type(self.model).distance is PlaceRecognitionModel.distance

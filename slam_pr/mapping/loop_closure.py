@@ -1,0 +1,276 @@
+"""The loop-closure plugin as a Python object: feed it scans (or poses from another odometry),
+read back loops and optimised poses. ``slam-pr map`` is a thin loop around it.
+
+    lc = LoopClosure(MapConfig())
+    for scan in scans:
+        lc.process_scan(scan.points, scan.times, scan.stamp_ns)   # KISS-ICP inside
+        # or: lc.add_pose(pose, deskewed_points, stamp_ns)         # your odometry
+    result = lc.finish()
+    result.poses            # (N, 4, 4) optimised pose per scan
+    lc.loops                # every candidate verified, accepted or not, and why
+
+Per finished sub-map: its keypose joins the pose graph (odometry factor), its descriptor the
+retrieval index and its keypose the segment labels. ``query_delay`` sub-maps later (so that the
+segment of a keypose at a row end is settled) it is queried: the top-k descriptor matches in its
+own segment, away from recent path, are verified by registration from the current graph
+estimate; accepted loops become robust factors and iSAM2 updates. ``finish`` closes the last
+sub-map, queries what is left, runs a final batch optimisation and spreads each keypose's
+correction over its scans.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slam_pr.geometry import invert
+from slam_pr.mapping.candidates import CandidateIndex
+from slam_pr.mapping.config import MapConfig
+from slam_pr.mapping.descriptors import Describer
+from slam_pr.mapping.odometry import Odometry
+from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
+from slam_pr.mapping.segment_source import FileSegments, TrajectorySegments
+from slam_pr.mapping.submaps import Submap, SubmapBuilder
+from slam_pr.mapping.verification import verify
+
+
+@dataclass
+class Loop:
+    """One verified candidate (a row of ``loops.csv``)."""
+
+    query: int  # sub-map indices
+    match: int
+    query_scan: int  # scan index of each keypose
+    match_scan: int
+    rank: int
+    descriptor_distance: float
+    query_segment: int
+    match_segment: int
+    accepted: bool
+    reason: str
+    fitness: float
+    overlap: float
+    rmse: float
+    degeneracy: float
+    T_match_query: np.ndarray  # 4x4, the registered relative pose
+    weight: float = float("nan")  # robust kernel weight after the final optimisation
+
+
+@dataclass
+class MapResult:
+    stamps_ns: np.ndarray  # (N,) int64
+    odometry: np.ndarray  # (N, 4, 4)
+    poses: np.ndarray  # (N, 4, 4) optimised
+    keyposes: np.ndarray  # (K, 4, 4) optimised
+    timings: dict[str, float]
+    counts: dict[str, int]
+
+
+@dataclass
+class _Timer:
+    seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
+
+    def add(self, stage: str, since: float) -> float:
+        now = time.perf_counter()
+        self.seconds[stage] += now - since
+        return now
+
+
+class LoopClosure:
+    """Segment-constrained place-recognition loop closure over a LiDAR sequence.
+
+    Args:
+        config: every setting (:class:`MapConfig`).
+        segments: a :class:`FileSegments` (from a segments file); None derives rows and
+            headlands from the trajectory.
+        describer: a ready :class:`Describer` (to share one model between runs); None builds
+            the one the config names.
+    """
+
+    def __init__(
+        self,
+        config: MapConfig | None = None,
+        segments: FileSegments | None = None,
+        describer: Describer | None = None,
+    ) -> None:
+        self.config = config or MapConfig()
+        cfg = self.config
+        self.describer = describer or Describer(cfg.descriptor)
+        self.segments = segments or TrajectorySegments(cfg.segments)
+        self.graph = PoseGraph(cfg.graph)
+        self.index = CandidateIndex()
+        # faiss searches Euclidean descriptors only; other models use their own distance.
+        self._candidate_params = (
+            cfg.candidates if self.describer.euclidean else cfg.candidates.model_copy(update={"backend": "exact"})
+        )
+        self.builder = SubmapBuilder(cfg.submaps, self._on_submap)
+        self._odometry: Odometry | None = None
+        self.loops: list[Loop] = []
+        self.stamps_ns: list[int] = []
+        self.scan_poses: list[np.ndarray] = []  # odometry pose per scan
+        self.scan_submap: list[int] = []
+        self._described: list[bool] = []
+        self._pending: list[int] = []
+        self.timer = _Timer()
+        self.counts: dict[str, int] = defaultdict(int)
+        self._finished = False
+
+    # -- input ---------------------------------------------------------------------------
+    def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
+                     intensity: np.ndarray | None = None) -> np.ndarray:
+        """Register a raw sweep with KISS-ICP and map it; returns its odometry pose.
+
+        ``points`` (N, 3) in the sensor frame, ``timestamps`` (N,) seconds relative to
+        ``stamp_ns`` (``header.stamp``) for deskewing, or None. Non-finite points are dropped."""
+        if self._odometry is None:
+            self._odometry = Odometry(self.config.odometry)
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must be (N, 3), got {points.shape}")
+        finite = np.isfinite(points).all(axis=1)
+        if timestamps is not None:
+            timestamps = np.asarray(timestamps, dtype=np.float64)
+            if timestamps.shape != (len(points),):
+                raise ValueError(f"{len(points)} points but timestamps of shape {timestamps.shape}")
+            finite &= np.isfinite(timestamps)
+            timestamps = timestamps[finite]
+        if intensity is not None:
+            intensity = np.asarray(intensity)[finite]
+        t = time.perf_counter()
+        pose, deskewed = self._odometry.register(points[finite], timestamps, intensity)
+        self.timer.add("odometry", t)
+        self._add(pose, deskewed, stamp_ns)
+        return pose
+
+    def add_pose(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
+        """Map a scan whose pose comes from another odometry: ``pose`` (4, 4) sensor pose in
+        the odometry frame at ``stamp_ns``, ``points`` (N, 3|4) deskewed, in the sensor frame."""
+        pose = np.asarray(pose, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise ValueError("pose must be a finite 4x4 matrix")
+        points = np.asarray(points, dtype=np.float64)
+        if points.ndim != 2 or points.shape[1] not in (3, 4):
+            raise ValueError(f"points must be (N, 3) or (N, 4), got {points.shape}")
+        points = points[np.isfinite(points).all(axis=1)]
+        if points.shape[1] == 3:
+            points = np.column_stack([points, np.zeros(len(points))])
+        self._add(pose, points, stamp_ns)
+
+    def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
+        if self._finished:
+            raise RuntimeError("finish() was called; start a new LoopClosure")
+        if self.stamps_ns and stamp_ns <= self.stamps_ns[-1]:
+            raise ValueError(f"scan stamp {stamp_ns} ns is not after the previous one ({self.stamps_ns[-1]} ns)")
+        t = time.perf_counter()
+        index = len(self.stamps_ns)
+        self.stamps_ns.append(int(stamp_ns))
+        self.scan_poses.append(pose.copy())
+        self.builder.add(index, pose, points)
+        self.scan_submap.append(len(self.builder.submaps) - 1)
+        self.timer.add("submaps", t)
+
+    # -- per sub-map -----------------------------------------------------------------------
+    @property
+    def submaps(self) -> list[Submap]:
+        return self.builder.submaps
+
+    def _on_submap(self, sub: Submap) -> None:
+        t = time.perf_counter()
+        self.graph.add_keypose(sub.keypose)
+        self.segments.add(sub.keypose)
+        t = self.timer.add("graph", t)
+        descriptor = self.describer.describe(sub.descriptor_cloud)
+        t = self.timer.add("descriptors", t)
+        self.index.add(descriptor, sub.path_start)
+        self._pending.append(sub.index)
+        sub.descriptor_cloud = None  # described; keep memory bounded
+        self._query_ready(final=False)
+        t = time.perf_counter()
+        self.graph.update()
+        self.timer.add("graph", t)
+
+    def _query_ready(self, final: bool) -> None:
+        newest = len(self.submaps) - 1 if not final else len(self.submaps) + self.config.query_delay
+        still = []
+        for k in self._pending:
+            if final or (k <= newest - self.config.query_delay and self.segments.is_settled(k)):
+                self._query(k)
+            else:
+                still.append(k)
+        self._pending = still
+
+    def _query(self, k: int) -> None:
+        cfg = self.config
+        t = time.perf_counter()
+        labels = self.segments.labels()
+        fn = None if self.describer.euclidean else self.describer.distance
+        candidates, removed = self.index.query_with_stats(k, labels, self._candidate_params, distance_fn=fn)
+        t = self.timer.add("candidates", t)
+        self.counts["candidates"] += len(candidates)
+        self.counts["removed_by_segment"] += removed
+        estimates = self.graph.poses()
+        for c in candidates:
+            target, source = self.submaps[c.match], self.submaps[c.query]
+            init = invert(estimates[c.match]) @ estimates[c.query]
+            v = verify(target.cloud, source.cloud, init, cfg.verification)
+            loop = Loop(
+                query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
+                descriptor_distance=float(c.distance), query_segment=int(c.query_segment),
+                match_segment=int(c.match_segment), accepted=v.accepted, reason=v.reason, fitness=v.fitness,
+                overlap=v.overlap, rmse=v.rmse, degeneracy=v.degeneracy, T_match_query=v.T_target_source,
+            )
+            self.loops.append(loop)
+            if v.accepted:
+                self.graph.add_loop(c.match, c.query, v.T_target_source, v.information)
+                self.counts["accepted"] += 1
+                break  # one loop per query; the graph update sharpens the next guesses
+        self.timer.add("verification", t)
+
+    # -- output --------------------------------------------------------------------------
+    @property
+    def num_accepted(self) -> int:
+        return sum(loop.accepted for loop in self.loops)
+
+    def optimized_poses(self) -> np.ndarray:
+        """(N, 4, 4) current optimised pose of every scan mapped so far (iSAM2 estimate until
+        ``finish``, the final batch optimum after)."""
+        done = [s for s in self.submaps if s.finished]
+        if not done:
+            return np.array(self.scan_poses).reshape(-1, 4, 4)
+        keypose_odom = np.array([s.keypose for s in self.submaps])
+        estimates = self.graph.poses()
+        if len(estimates) < len(keypose_odom):  # the open sub-map follows the last correction
+            last = estimates[-1] @ invert(keypose_odom[len(estimates) - 1])
+            extra = [last @ p for p in keypose_odom[len(estimates):]]
+            estimates = np.concatenate([estimates, np.array(extra)])
+        return spread_corrections(np.array(self.scan_poses), np.array(self.scan_submap), keypose_odom, estimates)
+
+    def finish(self) -> MapResult:
+        """Close the last sub-map, run the final queries and the batch optimisation."""
+        if not self._finished:
+            self.builder.flush()
+            self._query_ready(final=True)
+            t = time.perf_counter()
+            self.graph.update()
+            self.graph.optimize()
+            weights = self.graph.loop_weights()
+            accepted = [loop for loop in self.loops if loop.accepted]
+            for loop, w in zip(accepted, weights):
+                loop.weight = float(w)
+            self.timer.add("graph", t)
+            self._finished = True
+        poses = self.optimized_poses()
+        counts = dict(self.counts) | {
+            "scans": len(self.stamps_ns),
+            "submaps": len(self.submaps),
+            "verified": len(self.loops),
+            "accepted": self.num_accepted,
+            "unregistered_scans": 0 if self._odometry is None else self._odometry.unregistered,
+        }
+        return MapResult(
+            stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=np.array(self.scan_poses).reshape(-1, 4, 4),
+            poses=poses, keyposes=self.graph.poses(), timings=dict(self.timer.seconds), counts=counts,
+        )

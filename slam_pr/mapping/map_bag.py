@@ -1,0 +1,100 @@
+"""``slam-pr map``: read a bag's scans, run :class:`LoopClosure` over them, write the outputs.
+
+Segments: ``segments_file`` (``segments.json`` or HORTO row boxes) or, without one, segments
+derived from the trajectory. Polygons in a ``world`` frame (simulated sequences) are placed in
+the map frame with the bag's ``/ground_truth`` pose of the first scan; ``map`` polygons are used
+as they are; other frames (``enu``) need ``T_frame_map``.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slam_pr.errors import ConfigError
+from slam_pr.io.bag import PathsLike, open_bag
+from slam_pr.mapping.config import MapConfig
+from slam_pr.mapping.loop_closure import LoopClosure, MapResult
+from slam_pr.mapping.outputs import write_outputs
+from slam_pr.mapping.segment_source import FileSegments, load_segments_file
+from slam_pr.segments import Segments
+
+GROUND_TRUTH_TOPIC = "/ground_truth"
+
+
+@dataclass
+class MapRun:
+    out_dir: Path
+    result: MapResult
+    loop_closure: LoopClosure
+    run: dict
+    paths: dict[str, Path]
+
+
+def peak_memory_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def map_bag(
+    bag: PathsLike,
+    out_dir: str | Path,
+    config: MapConfig | None = None,
+    *,
+    topic: str | None = None,
+    segments_file: str | Path | None = None,
+    T_frame_map: np.ndarray | None = None,
+    skip_bad: bool = False,
+    progress: Callable[..., None] | None = None,
+) -> MapRun:
+    """Map ``bag`` and write every output into ``out_dir`` (see :mod:`slam_pr.mapping.outputs`)."""
+    config = config or MapConfig()
+    start = time.perf_counter()
+    with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
+        scan_topic = reader.pointcloud_topic
+        segments = None
+        if segments_file is not None:
+            data = load_segments_file(segments_file)
+            if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
+                T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
+            segments = FileSegments(data, T_frame_map)
+        lc = LoopClosure(config, segments)
+        total = len(reader)
+        for i, scan in enumerate(reader):
+            lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
+            if progress is not None:
+                progress(i + 1, total, f"{lc.num_accepted} loops")
+        skipped = reader.skipped.count
+    if not lc.stamps_ns:
+        raise ConfigError(f"{reader.name}: topic {scan_topic} holds no scans to map")
+    result = lc.finish()
+    t = time.perf_counter()
+    run = {
+        "bag": [str(p) for p in reader.paths],
+        "topic": scan_topic,
+        "segments": str(segments_file) if segments_file else "derived from the trajectory",
+        "counts": result.counts | {"skipped_messages": skipped},
+        "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
+        "total_s": round(t - start, 3),
+        "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),
+        "peak_memory_mb": round(peak_memory_mb(), 1),
+    }
+    paths = write_outputs(out_dir, lc, result, run)
+    return MapRun(Path(out_dir), result, lc, run, paths)
+
+
+def _first_ground_truth(reader, frame: str, path) -> np.ndarray:
+    """T_frame_map from the first ``/ground_truth`` pose (the map frame is the first scan's)."""
+    from slam_pr.io.reference import read_odometry
+
+    if GROUND_TRUTH_TOPIC not in reader.topics:
+        raise ConfigError(
+            f"{path}: segments are in frame {frame!r}; placing them in the map needs {GROUND_TRUTH_TOPIC} in the bag "
+            "or segments in the map frame"
+        )
+    _, poses = read_odometry(reader, GROUND_TRUTH_TOPIC)
+    return poses[0]

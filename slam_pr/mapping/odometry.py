@@ -1,0 +1,118 @@
+"""Stage 1: KISS-ICP LiDAR odometry on streamed scans, deskewed with their per-point times.
+
+KISS-ICP registers each scan to a local voxel map and returns the sensor pose in the odometry
+("map") frame, whose origin is the first scan. Its deskewing maps every point to the end of the
+sweep (normalised time 1), so its pose is the sensor pose at the sweep's last point. A scan's
+``header.stamp`` may instead be the start of the sweep (Ouster) or its end (Velodyne); the
+pose reported here is moved to the stamp with the constant-velocity motion of that scan, so
+``odometry.tum`` holds the pose at ``header.stamp`` whatever the driver's convention.
+
+Defaults: a 50 m range (returns beyond it are sparse canopy edges seen through several rows)
+and KISS-ICP's 1 m map voxel. A 0.5 m voxel resolves trunks better but costs 4x the time
+(200 ms against 45 ms a VLP-32 scan on 2 cores), more than mapping can spend.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field
+
+from slam_pr.config_io import StrictModel
+from slam_pr.geometry import invert
+
+MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
+
+
+class OdometryParams(StrictModel):
+    max_range: float = Field(50.0, gt=1.0, le=500.0, description="m; farther points are dropped")
+    min_range: float = Field(1.0, ge=0.0, le=20.0, description="m; nearer points (the robot itself) are dropped")
+    voxel_size: float = Field(1.0, gt=0.01, le=5.0, description="m, KISS-ICP local map voxel")
+    max_points_per_voxel: int = Field(20, ge=1, le=200)
+    deskew: bool = Field(True, description="motion-compensate each sweep with its per-point times")
+    initial_threshold: float = Field(2.0, gt=0.0, le=20.0, description="m, KISS-ICP adaptive threshold before motion")
+    min_motion: float = Field(0.1, ge=0.0, le=5.0, description="m, KISS-ICP: smaller motions do not update the threshold")
+    max_iterations: int = Field(500, ge=1, le=5000, description="ICP iterations per scan")
+    num_threads: int = Field(0, ge=0, le=256, description="KISS-ICP threads; 0 = all cores")
+
+
+class Odometry:
+    """KISS-ICP with slam-pr's settings. ``register`` returns the pose at the scan's stamp and
+    the deskewed points in the sensor frame at that pose."""
+
+    def __init__(self, params: OdometryParams = OdometryParams()) -> None:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+
+        cfg = load_config(None)
+        cfg.data.max_range = params.max_range
+        cfg.data.min_range = params.min_range
+        cfg.data.deskew = params.deskew
+        cfg.mapping.voxel_size = params.voxel_size
+        cfg.mapping.max_points_per_voxel = params.max_points_per_voxel
+        cfg.adaptive_threshold.initial_threshold = params.initial_threshold
+        cfg.adaptive_threshold.min_motion_th = params.min_motion
+        cfg.registration.max_num_iterations = params.max_iterations
+        cfg.registration.max_num_threads = params.num_threads
+        self.params = params
+        self._kiss = KissICP(cfg)
+        self.unregistered = 0  # scans with too few points, given the predicted pose
+
+    def register(
+        self, points: np.ndarray, times: np.ndarray | None, intensity: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Register one sweep.
+
+        Args:
+            points: (N, 3) float64 in the sensor frame, as measured (not deskewed), finite.
+            times: (N,) seconds relative to ``header.stamp`` (any sign), or None without deskew.
+            intensity: (N,) or None (then 0).
+
+        Returns:
+            pose: (4, 4) sensor pose at ``header.stamp`` in the odometry frame.
+            deskewed: (M, 4) float64 x y z intensity of the points within range, in the sensor
+                frame of ``pose``.
+        """
+        kiss = self._kiss
+        r = np.linalg.norm(points, axis=1)
+        # Strictly inside the range bounds, so that KISS-ICP's own range filter keeps every
+        # point and the intensities stay aligned with the deskewed points.
+        valid = (r < self.params.max_range - 1e-6) & (r > self.params.min_range + 1e-6)
+        points = np.ascontiguousarray(points[valid], dtype=np.float64)
+        values = np.zeros(len(points)) if intensity is None else np.asarray(intensity, np.float64)[valid]
+        # Normalised times in [0, 1] and where the stamp lies in them (1 = the last point).
+        stamp_s, norm = 1.0, np.zeros(0)
+        if times is not None and self.params.deskew and len(points):
+            t = np.asarray(times, dtype=np.float64)[valid]
+            t0, t1 = float(t.min()), float(t.max())
+            if t1 > t0:
+                norm = (t - t0) / (t1 - t0)
+                stamp_s = float(np.clip(-t0 / (t1 - t0), 0.0, 1.0))
+        if len(points) < MIN_POINTS:
+            self.unregistered += 1
+            kiss.last_pose = kiss.last_pose @ kiss.last_delta
+            return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
+        frame, _ = kiss.register_frame(points, norm)
+        pose_end = kiss.last_pose
+        pose = self._at_stamp(pose_end, kiss.last_delta, stamp_s)
+        if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
+            shift = invert(pose) @ pose_end
+            frame = frame @ shift[:3, :3].T + shift[:3, 3]
+        if len(frame) != len(values):  # not expected; never pair intensities with the wrong points
+            values = np.zeros(len(frame))
+        return pose, np.column_stack([frame, values])
+
+    @staticmethod
+    def _at_stamp(pose_end: np.ndarray, delta: np.ndarray, stamp_s: float) -> np.ndarray:
+        """The pose at normalised time ``stamp_s`` of a sweep ending at ``pose_end`` that moved by
+        ``delta`` over the whole sweep (constant velocity: the fraction 1 - s of it is undone)."""
+        if stamp_s >= 1.0:
+            return pose_end
+        return pose_end @ _se3_power(invert(delta), 1.0 - stamp_s)
+
+
+def _se3_power(t: np.ndarray, s: float) -> np.ndarray:
+    """``t`` raised to the real power ``s`` (screw interpolation from the identity)."""
+    import gtsam
+
+    p = gtsam.Pose3(t)
+    return gtsam.Pose3.Expmap(s * gtsam.Pose3.Logmap(p)).matrix()

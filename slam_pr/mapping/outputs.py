@@ -1,0 +1,92 @@
+"""What ``slam-pr map`` writes. Every file is written atomically (complete under its final name,
+or not there), and all of them only after mapping has finished, so an interrupted run leaves
+the output folder as it was.
+
+- ``odometry.tum``, ``trajectory.tum``: one pose per scan at ``header.stamp`` (KISS-ICP alone,
+  and after loop closure).
+- ``loops.csv``: every verified candidate, accepted or not, and why.
+- ``graph.g2o``: the pose graph. ``map.ply``: the optimised map, voxel-downsampled.
+- ``segments.json``: the segments used, in the map frame (when polygons exist).
+- ``config.yaml``: every setting. ``run.json``: timings per stage, counts, peak memory.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pr_model.atomic import atomic_write_bytes, atomic_write_text
+from slam_pr.mapping.loop_closure import LoopClosure, MapResult
+from slam_pr.io.tum import write_tum
+
+LOOP_COLUMNS = [
+    "query", "match", "query_scan", "match_scan", "query_stamp", "match_stamp", "rank", "descriptor_distance",
+    "query_segment", "match_segment", "fitness", "overlap", "rmse", "degeneracy", "weight", "accepted", "reason",
+    "x", "y", "z", "yaw_deg",
+]
+
+
+def loops_csv(lc: LoopClosure) -> str:
+    out = io.StringIO()
+    w = csv.writer(out, lineterminator="\n")
+    w.writerow(LOOP_COLUMNS)
+    for loop in lc.loops:
+        t = loop.T_match_query
+        w.writerow([
+            loop.query, loop.match, loop.query_scan, loop.match_scan, lc.stamps_ns[loop.query_scan],
+            lc.stamps_ns[loop.match_scan], loop.rank, f"{loop.descriptor_distance:.6g}", loop.query_segment,
+            loop.match_segment, f"{loop.fitness:.4f}", f"{loop.overlap:.4f}", f"{loop.rmse:.4f}",
+            f"{loop.degeneracy:.4g}", "" if np.isnan(loop.weight) else f"{loop.weight:.4f}", int(loop.accepted),
+            loop.reason, f"{t[0, 3]:.4f}", f"{t[1, 3]:.4f}", f"{t[2, 3]:.4f}",
+            f"{np.degrees(np.arctan2(t[1, 0], t[0, 0])):.3f}",
+        ])
+    return out.getvalue()
+
+
+def ply_bytes(points: np.ndarray) -> bytes:
+    """Binary little-endian PLY of (N, 3) float32 vertices."""
+    points = np.ascontiguousarray(points, dtype="<f4")
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment slam-pr map\n"
+        f"element vertex {len(points)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n"
+    )
+    return header.encode("ascii") + points.tobytes()
+
+
+def global_map(lc: LoopClosure, keyposes: np.ndarray, voxel: float) -> np.ndarray:
+    """Every sub-map cloud at its optimised keypose, downsampled to ``voxel``."""
+    from kiss_icp.voxelization import voxel_down_sample
+
+    parts = []
+    for sub, pose in zip(lc.submaps, keyposes):
+        if sub.cloud is not None and len(sub.cloud):
+            c = sub.cloud.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+            parts.append(voxel_down_sample(c, voxel))
+    if not parts:
+        return np.zeros((0, 3), np.float32)
+    return np.asarray(voxel_down_sample(np.concatenate(parts), voxel), dtype=np.float32)
+
+
+def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
+    """Write every output of a finished run into ``out_dir``; returns the paths written."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = {name: out / name for name in (
+        "odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "config.yaml", "run.json")}
+    write_tum(paths["odometry.tum"], result.stamps_ns, result.odometry)
+    write_tum(paths["trajectory.tum"], result.stamps_ns, result.poses)
+    atomic_write_text(paths["loops.csv"], loops_csv(lc))
+    lc.graph.write_g2o(paths["graph.g2o"])
+    atomic_write_bytes(paths["map.ply"], ply_bytes(global_map(lc, result.keyposes, lc.config.output.map_voxel)))
+    segments = lc.segments.polygons()
+    if segments is not None and len(segments):
+        paths["segments.json"] = out / "segments.json"
+        segments.save(paths["segments.json"])
+    atomic_write_text(paths["config.yaml"], yaml.safe_dump(lc.config.model_dump(mode="json"), sort_keys=False))
+    atomic_write_text(paths["run.json"], json.dumps(run, indent=1) + "\n")
+    return paths

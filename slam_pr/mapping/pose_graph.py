@@ -1,0 +1,557 @@
+"""Pose graph back-end: odometry chain, robust loop closures, optional GNSS, iSAM2 then final LM.
+
+Frames and conventions
+----------------------
+* ``map``: the odometry frame of KISS-ICP. Node ``k`` (an integer key ``k`` in GTSAM) is the
+  keypose ``T_map_k``, a :class:`gtsam.Pose3`. The first node has a tight prior at its odometry
+  pose, so the optimised map frame is the odometry frame, anchored at the first keypose.
+* A relative pose ``T_i_j = inv(T_map_i) @ T_map_j`` is the pose of keypose ``j`` in keypose
+  ``i``'s frame: a point ``p_j`` in ``j``'s frame is ``T_i_j @ p_j`` in ``i``'s frame. This is the
+  ``measured`` of ``BetweenFactorPose3(i, j, T_i_j)``, whose error is
+  ``Log(inv(T_i_j) @ inv(x_i) @ x_j)``.
+* Tangent vectors, sigmas and 6x6 information matrices are ordered ROTATION FIRST (rad), then
+  translation (m), in the body frame of the pose: GTSAM's ``Pose3`` convention, where
+  ``x.retract(xi) = x @ Expmap(xi)``. (A g2o file orders them the other way;
+  :func:`gtsam.writeG2o` reorders on writing.)
+* ``enu``: a local east-north-up frame of the GNSS fixes. ``T_enu_map`` (the map frame's pose in
+  ENU) is unknown and is estimated in the graph as an extra ``Pose3`` variable.
+
+Factors
+-------
+* Odometry: ``BetweenFactorPose3(k-1, k, inv(odom_{k-1}) @ odom_k)`` with diagonal noise that
+  grows with the distance ``d`` travelled between the two keyposes:
+  rotation sigma ``max(floor, rot_deg_per_sqrt_m * sqrt(d))`` (a random walk in heading, as
+  scan-matching error accumulates per scan) and translation sigma ``max(floor, trans_frac * d)``
+  (a scale error proportional to distance, as ICP in repetitive rows slips along the row).
+* Loops: ``BetweenFactorPose3(i, j, T_i_j)`` with the Gaussian model of the given information,
+  wrapped in a robust M-estimator applied to the whitened (Mahalanobis) error norm, in two stages:
+
+  1. While mapping (iSAM2) and in the first pass of :meth:`PoseGraph.optimize`: the convex
+     ``online_kernel`` (Huber). When a loop arrives, the graph has drifted by metres while the
+     loop's registration is good to centimetres: its whitened residual is in the tens. A
+     non-convex kernel such as Cauchy then gives the first true loops weights near 0.001 and the
+     map never moves (measured: ATE 0.51 m -> 0.45 m with Cauchy, -> 0.13 m with Huber, on the
+     test scene of ``tests/test_mapping.py``). Huber's influence stays constant, so the map
+     converges, and its solution is unique.
+  2. The final pass re-solves from that solution with ``loop_kernel`` (Cauchy): its influence
+     falls off as ``1/r``, so a false loop that survived verification, now far from the agreed
+     map, pulls little, where Huber would still bend it. The width is 3 whitened sigmas, not
+     SC-A-LOAM's 1: its loops have a loose fixed 0.5 m sigma, ours the registration's centimetres,
+     and odometry that drifts more than its noise model says leaves true loops a few sigmas off
+     (width 1 gave them weights of 0.03-0.6 and kept 7 cm of ATE where width 3 kept 1.5 cm, on
+     the scene of ``tests/test_mapping.py``). A false loop a row away is still 50+ sigmas off.
+
+  ``"none"`` is plain least squares, for comparison. A correct loop with an honest information
+  matrix has a whitened residual near ``sqrt(6) ~ 2.4``; :meth:`PoseGraph.loop_residuals` and
+  :meth:`PoseGraph.loop_weights` expose what the final pass made of each loop.
+* GNSS: :func:`gnss_position_factor`, a Python ``CustomFactor`` on ``(T_enu_map, x_i)`` with error
+  ``T_enu_map @ x_i @ lever_arm - enu`` (3-vector, metres) and analytic Jacobians, Gaussian noise
+  from the fix's covariance (eigenvalues floored at ``gnss_min_sigma_m``) in a robust kernel
+  (Huber by default: fixes are mostly good, multipath outliers are bounded).
+
+GNSS alignment
+--------------
+Fixes are buffered until at least ``gnss_init_min_fixes`` exist and they span
+``gnss_init_min_spread_m`` horizontally. ``T_enu_map`` is then initialised by a yaw-plus-translation
+least-squares fit (2-D Kabsch/Umeyama without scale) of the current keypose estimates to the fixes;
+a yaw-only fit stays well posed for fixes along one straight row, where a full 3-D rotation is not.
+The graph then refines all six degrees of freedom; a prior on roll and pitch of ``T_enu_map``
+(sigma ``gnss_tilt_sigma_deg``, yaw and translation free) keeps the problem well posed while the
+fixes lie on a line. The buffered fixes and every later one become factors.
+
+Solving
+-------
+While mapping, :meth:`PoseGraph.update` runs an incremental :class:`gtsam.ISAM2` step with the
+factors added since the previous call (plus ``isam2_extra_updates`` iterations when loops or GNSS
+arrived, as one step does not absorb a large correction). A new keypose starts at the current
+estimate of the previous one composed with the odometry delta, so it is consistent with the
+corrections so far. :meth:`PoseGraph.optimize` runs a final batch Levenberg-Marquardt over the
+whole graph from the current estimate.
+
+Spreading to scans
+------------------
+:func:`spread_corrections` gives every scan an optimised pose: the map-frame corrections
+``C_k = optimized_k @ inv(odom_k)`` of the two keyposes around the scan (by path length) are
+interpolated (translation linearly, rotation by slerp) and applied to the scan's odometry pose,
+so the trajectory has no jumps at sub-map borders.
+"""
+
+from __future__ import annotations
+
+import operator
+from pathlib import Path
+from typing import Annotated, Literal
+
+import gtsam
+import numpy as np
+from pydantic import Field
+
+from pr_model.atomic import atomic_write_text
+from slam_pr.config_io import StrictModel
+from slam_pr.geometry import invert, matrix_to_quat
+
+Kernel = Literal["cauchy", "huber", "none"]
+LeverComponent = Annotated[float, Field(ge=-10.0, le=10.0)]
+
+#: GTSAM key of the ENU alignment ``T_enu_map``; keyposes use the integer keys 0..K-1.
+ALIGN_KEY = gtsam.symbol("a", 0)
+
+
+class GraphParams(StrictModel):
+    """Noise models, robust kernels and solver settings of the pose graph."""
+
+    odom_rot_sigma_deg_per_sqrt_m: float = Field(
+        0.1, ge=0.0, le=10.0, description="odometry rotation sigma, deg per sqrt(m) travelled between keyposes"
+    )
+    odom_rot_sigma_floor_deg: float = Field(
+        0.05, gt=0.0, le=10.0, description="odometry rotation sigma at least this, deg (keyposes close together)"
+    )
+    odom_trans_sigma_frac: float = Field(
+        0.02, ge=0.0, le=1.0, description="odometry translation sigma per metre travelled, m/m (0.02 = 2 cm per m)"
+    )
+    odom_trans_sigma_floor_m: float = Field(
+        0.01, gt=0.0, le=10.0, description="odometry translation sigma at least this, m"
+    )
+    prior_rot_sigma_deg: float = Field(
+        0.01, gt=0.0, le=10.0, description="prior on the first keypose: rotation sigma, deg"
+    )
+    prior_trans_sigma_m: float = Field(
+        0.001, gt=0.0, le=10.0, description="prior on the first keypose: translation sigma, m"
+    )
+    loop_kernel: Kernel = Field(
+        "cauchy", description="robust M-estimator on the whitened loop error in the final pass (none = least squares)"
+    )
+    online_kernel: Kernel = Field(
+        "huber", description="convex M-estimator on loops while mapping and in the first final pass"
+    )
+    online_kernel_width: float = Field(
+        1.345, gt=0.0, le=100.0, description="online kernel width, whitened units"
+    )
+    loop_kernel_width: float = Field(
+        3.0, gt=0.0, le=100.0, description="loop kernel width, whitened units (Mahalanobis sigmas)"
+    )
+    gnss: bool = Field(False, description="use GNSS position fixes (add_gnss)")
+    gnss_min_sigma_m: float = Field(
+        0.05, gt=0.0, le=100.0, description="GNSS sigma floor, m: a fix is never trusted more than this"
+    )
+    gnss_kernel: Kernel = Field("huber", description="robust M-estimator on the whitened GNSS error")
+    gnss_kernel_width: float = Field(1.345, gt=0.0, le=100.0, description="GNSS kernel width, whitened units")
+    gnss_lever_arm_m: tuple[LeverComponent, LeverComponent, LeverComponent] = Field(
+        (0.0, 0.0, 0.0), description="GNSS antenna position in the keypose (LiDAR) frame, m, each within +-10"
+    )
+    gnss_init_min_fixes: int = Field(
+        3, ge=2, le=1000, description="fixes needed before the ENU alignment is initialised"
+    )
+    gnss_init_min_spread_m: float = Field(
+        10.0, gt=0.0, le=10000.0, description="horizontal spread of those fixes from the first, m"
+    )
+    gnss_tilt_sigma_deg: float = Field(
+        2.0, gt=0.0, le=180.0, description="prior sigma on roll and pitch of T_enu_map, deg (raise for a tilted LiDAR)"
+    )
+    isam2_relinearize_threshold: float = Field(
+        0.01, gt=0.0, le=1.0, description="iSAM2 relinearises a variable whose update exceeds this (rad or m)"
+    )
+    isam2_extra_updates: int = Field(
+        3, ge=0, le=50, description="extra iSAM2 iterations in update() when loops or GNSS fixes arrived"
+    )
+    lm_max_iterations: int = Field(100, ge=1, le=10000, description="Levenberg-Marquardt iterations in optimize()")
+
+
+def _m_estimator(kernel: Kernel, width: float):
+    if kernel == "cauchy":
+        return gtsam.noiseModel.mEstimator.Cauchy.Create(width)
+    if kernel == "huber":
+        return gtsam.noiseModel.mEstimator.Huber.Create(width)
+    return None
+
+
+def _robust(kernel: Kernel, width: float, gaussian):
+    m = _m_estimator(kernel, width)
+    return gaussian if m is None else gtsam.noiseModel.Robust.Create(m, gaussian)
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _checked_pose(pose: np.ndarray, what: str) -> gtsam.Pose3:
+    """A 4x4 rigid transform as a Pose3, its rotation projected onto SO(3); ValueError if not one."""
+    p = np.asarray(pose, dtype=np.float64)
+    if p.shape != (4, 4):
+        raise ValueError(f"{what}: expected a 4x4 pose, got shape {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{what}: pose has NaN or infinite entries")
+    r = p[:3, :3]
+    if not np.allclose(p[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9) or not np.allclose(r.T @ r, np.eye(3), atol=1e-5):
+        raise ValueError(f"{what}: not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
+    if np.linalg.det(r) < 0:
+        raise ValueError(f"{what}: rotation is a reflection (determinant < 0)")
+    u, _, vt = np.linalg.svd(r)
+    return gtsam.Pose3(gtsam.Rot3(u @ vt), p[:3, 3])
+
+
+def _checked_psd(matrix: np.ndarray, dim: int, what: str) -> np.ndarray:
+    """Symmetric PSD (dim, dim) matrix with its tiny eigenvalues raised; ValueError otherwise."""
+    a = np.asarray(matrix, dtype=np.float64)
+    if a.shape != (dim, dim):
+        raise ValueError(f"{what}: expected a {dim}x{dim} matrix, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{what}: matrix has NaN or infinite entries")
+    scale = np.abs(a).max()
+    if scale == 0.0:
+        raise ValueError(f"{what}: matrix is zero")
+    if np.abs(a - a.T).max() > 1e-6 * scale:
+        raise ValueError(f"{what}: matrix is not symmetric")
+    a = 0.5 * (a + a.T)
+    w, v = np.linalg.eigh(a)
+    if w[0] < -1e-9 * w[-1] or w[-1] <= 0.0:
+        raise ValueError(f"{what}: matrix is not positive semi-definite (smallest eigenvalue {w[0]:.3g})")
+    # Raise near-zero eigenvalues (unobservable directions, e.g. along a row) to a condition number
+    # of 1e9, so GTSAM's Cholesky factorisation succeeds; they still carry no practical weight.
+    w = np.maximum(w, 1e-9 * w[-1])
+    return (v * w) @ v.T
+
+
+def gnss_position_factor(
+    align_key: int, pose_key: int, enu: np.ndarray, lever_arm: np.ndarray, noise
+) -> gtsam.CustomFactor:
+    """Factor on ``(T_enu_map, x_i)`` with error ``T_enu_map @ x_i @ lever_arm - enu`` (metres).
+
+    Jacobians (right perturbations ``x @ Exp([w, v])``, as GTSAM retracts Pose3): for the antenna
+    in the map frame ``p = R_x l + t_x``, ``dp/dw = -R_x [l]x`` and ``dp/dv = R_x``; for
+    ``q = R_a p + t_a``, ``dq/dw_a = -R_a [p]x``, ``dq/dv_a = R_a`` and ``dq/dx = R_a dp/dx``.
+    """
+    enu = np.asarray(enu, dtype=np.float64).copy()
+    lever = np.asarray(lever_arm, dtype=np.float64).copy()
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        a = values.atPose3(this.keys()[0])
+        x = values.atPose3(this.keys()[1])
+        ra, rx = a.rotation().matrix(), x.rotation().matrix()
+        p = rx @ lever + x.translation()
+        if jacobians is not None:
+            jacobians[0] = np.hstack([-ra @ _skew(p), ra])
+            jacobians[1] = ra @ np.hstack([-rx @ _skew(lever), rx])
+        return ra @ p + a.translation() - enu
+
+    return gtsam.CustomFactor(noise, [align_key, pose_key], error)
+
+
+class PoseGraph:
+    """Keyposes, odometry, loop and GNSS factors; incremental (iSAM2) and batch (LM) solving.
+
+    Loops are numbered in the order of :meth:`add_loop` calls, for :meth:`loop_weights`.
+    """
+
+    def __init__(self, params: GraphParams | None = None) -> None:
+        self.params = params if params is not None else GraphParams()
+        self._graph = gtsam.NonlinearFactorGraph()  # every factor, loops with the online kernel
+        self._fixed = gtsam.NonlinearFactorGraph()  # every factor but the loops
+        self._estimate = gtsam.Values()  # current estimate of every variable
+        self._new_graph = gtsam.NonlinearFactorGraph()  # factors not yet given to iSAM2
+        self._new_values = gtsam.Values()
+        self._new_corrections = False  # loops or GNSS among the new factors
+        self._isam: gtsam.ISAM2 | None = None  # None: (re)build from the whole graph on update()
+        self._odom: list[gtsam.Pose3] = []
+        self._edges: list[tuple[int, int, gtsam.Pose3, object]] = []  # Gaussian between factors, for g2o
+        self._loops: list[tuple[gtsam.BetweenFactorPose3, object]] = []  # factor, its Gaussian model
+        self._gnss_buffer: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._num_gnss = 0
+        self._aligned = False
+
+    # -- building ----------------------------------------------------------------------------
+
+    @property
+    def num_keyposes(self) -> int:
+        return len(self._odom)
+
+    @property
+    def num_loops(self) -> int:
+        return len(self._loops)
+
+    @property
+    def num_gnss(self) -> int:
+        """GNSS fixes in the graph (buffered ones, before the alignment exists, not counted)."""
+        return self._num_gnss
+
+    def _add(self, factor, corrections: bool = False, loop: bool = False) -> None:
+        self._graph.add(factor)
+        if not loop:
+            self._fixed.add(factor)
+        self._new_graph.add(factor)
+        self._new_corrections |= corrections
+
+    def _insert(self, key: int, value: gtsam.Pose3) -> None:
+        self._estimate.insert(key, value)
+        self._new_values.insert(key, value)
+
+    def _node(self, index, what: str) -> int:
+        try:
+            k = operator.index(index)
+        except TypeError:
+            raise ValueError(f"{what}: keypose index must be an integer, got {index!r}") from None
+        if not 0 <= k < self.num_keyposes:
+            raise ValueError(f"{what}: keypose {k} does not exist (have {self.num_keyposes})")
+        return k
+
+    def _odometry_noise(self, distance: float):
+        p = self.params
+        rot = np.radians(max(p.odom_rot_sigma_floor_deg, p.odom_rot_sigma_deg_per_sqrt_m * np.sqrt(distance)))
+        trans = max(p.odom_trans_sigma_floor_m, p.odom_trans_sigma_frac * distance)
+        return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot, rot, rot, trans, trans, trans]))
+
+    def add_keypose(self, odom_pose: np.ndarray) -> int:
+        """Add the next keypose from its odometry pose ``T_map_k`` (4x4); return its index."""
+        k = self.num_keyposes
+        pose = _checked_pose(odom_pose, f"keypose {k} odometry")
+        if k == 0:
+            p = self.params
+            sigmas = np.r_[np.full(3, np.radians(p.prior_rot_sigma_deg)), np.full(3, p.prior_trans_sigma_m)]
+            self._add(gtsam.PriorFactorPose3(0, pose, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+            initial = pose
+        else:
+            delta = self._odom[-1].between(pose)
+            noise = self._odometry_noise(float(np.linalg.norm(delta.translation())))
+            self._add(gtsam.BetweenFactorPose3(k - 1, k, delta, noise))
+            self._edges.append((k - 1, k, delta, noise))
+            initial = self._estimate.atPose3(k - 1).compose(delta)
+        self._odom.append(pose)
+        self._insert(k, initial)
+        return k
+
+    def add_loop(self, i: int, j: int, T_i_j: np.ndarray, information: np.ndarray) -> None:
+        """Add a loop: ``T_i_j`` (4x4) is keypose ``j``'s pose in keypose ``i``'s frame;
+        ``information`` (6x6) is ordered rotation first, then translation."""
+        what = f"loop {i}-{j}"
+        i, j = self._node(i, what), self._node(j, what)
+        if i == j:
+            raise ValueError(f"{what}: a loop needs two different keyposes")
+        measured = _checked_pose(T_i_j, f"{what} relative pose")
+        gaussian = gtsam.noiseModel.Gaussian.Information(_checked_psd(information, 6, f"{what} information"))
+        online = _robust(self.params.online_kernel, self.params.online_kernel_width, gaussian)
+        self._add(gtsam.BetweenFactorPose3(i, j, measured, online), corrections=True, loop=True)
+        final = _robust(self.params.loop_kernel, self.params.loop_kernel_width, gaussian)
+        factor = gtsam.BetweenFactorPose3(i, j, measured, final)
+        self._edges.append((i, j, measured, gaussian))
+        self._loops.append((factor, gaussian))
+
+    def add_gnss(self, i: int, enu: np.ndarray, covariance: np.ndarray) -> None:
+        """Add a GNSS fix of keypose ``i``: antenna position ``enu`` (3,) in metres with its 3x3
+        covariance (m^2). Buffered until the ENU alignment can be initialised (module docstring)."""
+        what = f"GNSS fix of keypose {i}"
+        if not self.params.gnss:
+            raise ValueError(f"{what}: GNSS is off (GraphParams.gnss=False)")
+        i = self._node(i, what)
+        enu = np.asarray(enu, dtype=np.float64)
+        if enu.shape != (3,) or not np.all(np.isfinite(enu)):
+            raise ValueError(f"{what}: position must be 3 finite numbers, got {enu!r}")
+        cov = _checked_psd(covariance, 3, f"{what} covariance")
+        w, v = np.linalg.eigh(cov)
+        cov = (v * np.maximum(w, self.params.gnss_min_sigma_m**2)) @ v.T
+        self._gnss_buffer.append((i, enu, cov))
+        if not self._aligned:
+            self._try_align()
+        if self._aligned:
+            for fix in self._gnss_buffer:
+                self._add_gnss_factor(*fix)
+            self._gnss_buffer.clear()
+
+    def _add_gnss_factor(self, i: int, enu: np.ndarray, cov: np.ndarray) -> None:
+        p = self.params
+        noise = _robust(p.gnss_kernel, p.gnss_kernel_width, gtsam.noiseModel.Gaussian.Covariance(cov))
+        self._add(gnss_position_factor(ALIGN_KEY, i, enu, np.array(p.gnss_lever_arm_m), noise), corrections=True)
+        self._num_gnss += 1
+
+    def _try_align(self) -> None:
+        """Initialise T_enu_map by a yaw + translation fit once the buffered fixes suffice."""
+        p = self.params
+        enu = np.array([f[1] for f in self._gnss_buffer])
+        if len(enu) < p.gnss_init_min_fixes:
+            return
+        if np.linalg.norm(enu[:, :2] - enu[0, :2], axis=1).max() < p.gnss_init_min_spread_m:
+            return
+        lever = np.array(p.gnss_lever_arm_m)
+        src = np.array([self._estimate.atPose3(f[0]).transformFrom(lever) for f in self._gnss_buffer])
+        sc, dc = src - src.mean(0), enu - enu.mean(0)
+        cross = np.sum(sc[:, 0] * dc[:, 1] - sc[:, 1] * dc[:, 0])
+        yaw = np.arctan2(cross, np.sum(sc[:, :2] * dc[:, :2]))
+        rot = gtsam.Rot3.Yaw(yaw)
+        align = gtsam.Pose3(rot, enu.mean(0) - rot.matrix() @ src.mean(0))
+        tilt = np.radians(p.gnss_tilt_sigma_deg)
+        sigmas = np.array([tilt, tilt, 1e3, 1e6, 1e6, 1e6])  # roll, pitch; yaw and translation free
+        self._insert(ALIGN_KEY, align)
+        self._add(gtsam.PriorFactorPose3(ALIGN_KEY, align, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        self._aligned = True
+
+    # -- solving -----------------------------------------------------------------------------
+
+    def update(self) -> None:
+        """Incremental iSAM2 step with the factors and keyposes added since the last call."""
+        if self._isam is None:
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(self.params.isam2_relinearize_threshold)
+            params.relinearizeSkip = 1
+            self._isam = gtsam.ISAM2(params)
+            self._isam.update(self._graph, self._estimate)
+        else:
+            self._isam.update(self._new_graph, self._new_values)
+        if self._new_corrections:
+            for _ in range(self.params.isam2_extra_updates):
+                self._isam.update()
+        self._estimate = self._isam.calculateEstimate()
+        self._clear_new()
+
+    def optimize(self) -> np.ndarray:
+        """Batch Levenberg-Marquardt over the whole graph from the current estimate, first with
+        the online kernel on loops, then with the final one (module docstring); returns the
+        (K, 4, 4) optimised keyposes, which :meth:`poses` returns from now on."""
+        if self.num_keyposes == 0:
+            raise ValueError("optimize: the graph has no keyposes")
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self.params.lm_max_iterations)
+        self._estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params).optimize()
+        if self._loops:
+            final = gtsam.NonlinearFactorGraph(self._fixed)
+            for factor, _ in self._loops:
+                final.add(factor)
+            self._estimate = gtsam.LevenbergMarquardtOptimizer(final, self._estimate, params).optimize()
+            self._graph = final  # converged: later iSAM2 updates keep the final kernel on these loops
+        self._isam = None  # a later update() restarts iSAM2 from this solution
+        self._clear_new()
+        return self.poses()
+
+    def _clear_new(self) -> None:
+        self._new_graph = gtsam.NonlinearFactorGraph()
+        self._new_values = gtsam.Values()
+        self._new_corrections = False
+
+    # -- results -----------------------------------------------------------------------------
+
+    def poses(self) -> np.ndarray:
+        """(K, 4, 4) current keypose estimates ``T_map_k``."""
+        return np.array([self._estimate.atPose3(k).matrix() for k in range(self.num_keyposes)]).reshape(-1, 4, 4)
+
+    def gnss_alignment(self) -> np.ndarray | None:
+        """Current estimate of ``T_enu_map`` (4x4), or None before it is initialised."""
+        return self._estimate.atPose3(ALIGN_KEY).matrix() if self._aligned else None
+
+    def loop_residuals(self) -> np.ndarray:
+        """(L,) whitened (Mahalanobis) error norm of each loop at the current estimate."""
+        return np.array(
+            [np.sqrt(g.squaredMahalanobisDistance(f.unwhitenedError(self._estimate))) for f, g in self._loops]
+        )
+
+    def loop_weights(self) -> np.ndarray:
+        """(L,) robust weight in [0, 1] of each loop at the current estimate (all 1 without a
+        kernel). With Cauchy of width 3 a consistent loop has about 0.6 (residual ~2.4), so a
+        weight under ~0.1 (residual over 9) marks a loop the back-end treated as an outlier."""
+        m = _m_estimator(self.params.loop_kernel, self.params.loop_kernel_width)
+        r = self.loop_residuals()
+        return np.ones_like(r) if m is None else np.array([m.weight(x) for x in r])
+
+    def write_g2o(self, path: str | Path) -> None:
+        """Write keyposes and odometry and loop edges as a g2o file (``VERTEX_SE3:QUAT``,
+        ``EDGE_SE3:QUAT``), atomically and at full precision (``gtsam.writeG2o`` keeps only six
+        significant digits). Edges carry their Gaussian information, reordered to g2o's
+        translation-first order; robust kernels, the prior, GNSS factors and the ENU alignment
+        have no g2o form and are left out. ``gtsam.readG2o(path, True)`` reads it back."""
+        lines = []
+        for k in range(self.num_keyposes):
+            lines.append(f"VERTEX_SE3:QUAT {k} {_g2o_pose(self._estimate.atPose3(k))}")
+        order = [3, 4, 5, 0, 1, 2]  # GTSAM rotation-first -> g2o translation-first
+        upper = np.triu_indices(6)
+        for i, j, measured, gaussian in self._edges:
+            info = gaussian.information()[np.ix_(order, order)][upper]
+            lines.append(f"EDGE_SE3:QUAT {i} {j} {_g2o_pose(measured)} " + " ".join(f"{v:.17g}" for v in info))
+        atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def _g2o_pose(pose: gtsam.Pose3) -> str:
+    """``x y z qx qy qz qw`` at full precision."""
+    q = matrix_to_quat(pose.rotation().matrix())
+    return " ".join(f"{v:.17g}" for v in np.r_[pose.translation(), q])
+
+
+def _so3_log(r: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 3) rotation vectors (angle in [0, pi])."""
+    q = matrix_to_quat(r)  # w >= 0
+    s = np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., 3:])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(s > 1e-12, angle / s, 2.0)  # small angles: angle / s -> 2 / w = 2
+    return q[..., :3] * scale
+
+
+def _so3_exp(v: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors -> (..., 3, 3) rotations (Rodrigues)."""
+    theta = np.linalg.norm(v, axis=-1)[..., None, None]
+    k = np.zeros(v.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    small = theta < 1e-8
+    t = np.where(small, 1.0, theta)
+    a = np.where(small, 1.0, np.sin(t) / t)
+    b = np.where(small, 0.5, (1.0 - np.cos(t)) / t**2)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def spread_corrections(
+    scan_odom_poses: np.ndarray,
+    scan_keypose: np.ndarray,
+    keypose_odom: np.ndarray,
+    keypose_optimized: np.ndarray,
+) -> np.ndarray:
+    """Optimised poses (N, 4, 4) of time-ordered scans from their odometry poses (N, 4, 4).
+
+    ``scan_keypose`` (N,) is the keypose (sub-map) index of each scan. Each keypose sits on the
+    path at the path length of its nearest own scan. A scan between keyposes ``k`` and ``k+1``
+    (by path length) gets the correction ``C = optimized @ inv(odom)`` interpolated from ``C_k``
+    toward ``C_{k+1}`` by its fraction of the path between them (translation linearly, rotation
+    by slerp); scans before the first or after the last keypose take its correction. The result
+    is ``C @ scan_odom``: a scan at a keypose gets exactly that keypose's optimised pose.
+    """
+    scans = np.asarray(scan_odom_poses, dtype=np.float64)
+    owner = np.asarray(scan_keypose)
+    odom = np.asarray(keypose_odom, dtype=np.float64)
+    opt = np.asarray(keypose_optimized, dtype=np.float64)
+    if scans.ndim != 3 or scans.shape[1:] != (4, 4) or len(scans) == 0:
+        raise ValueError(f"scan poses must be (N, 4, 4) with N > 0, got {scans.shape}")
+    if odom.ndim != 3 or odom.shape[1:] != (4, 4) or len(odom) == 0 or opt.shape != odom.shape:
+        raise ValueError(f"keypose poses must be two (K, 4, 4) arrays, got {odom.shape} and {opt.shape}")
+    if owner.shape != (len(scans),) or not np.issubdtype(owner.dtype, np.integer):
+        raise ValueError(f"scan_keypose must be ({len(scans)},) integers, got {owner.shape} {owner.dtype}")
+    k_count = len(odom)
+    if owner.min() < 0 or owner.max() >= k_count:
+        raise ValueError(f"scan_keypose has indices outside 0..{k_count - 1}")
+    if not (np.all(np.isfinite(scans)) and np.all(np.isfinite(odom)) and np.all(np.isfinite(opt))):
+        raise ValueError("poses have NaN or infinite entries")
+
+    pos = scans[:, :3, 3]
+    arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))]
+    dist = np.linalg.norm(pos - odom[owner, :3, 3], axis=1)
+    order = np.lexsort((dist, owner))  # by keypose, then by distance to it
+    keys, first = np.unique(owner[order], return_index=True)
+    if len(keys) != k_count:
+        missing = sorted(set(range(k_count)) - set(keys.tolist()))
+        raise ValueError(f"keyposes without scans: {missing[:10]}")
+    key_arc = arc[order[first]]
+    if np.any(np.diff(key_arc) < 0):
+        raise ValueError("keyposes are not in path order of their scans")
+
+    corr = opt @ invert(odom)  # (K, 4, 4) map-frame corrections
+    seg = np.clip(np.searchsorted(key_arc, arc, side="right") - 1, 0, max(k_count - 2, 0))
+    if k_count == 1:
+        frac = np.zeros(len(scans))
+        nxt = seg
+    else:
+        nxt = seg + 1
+        span = key_arc[nxt] - key_arc[seg]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.clip(np.where(span > 0, (arc - key_arc[seg]) / span, 0.0), 0.0, 1.0)
+    rot = corr[:, :3, :3]
+    rel = _so3_log(np.swapaxes(rot[:-1], 1, 2) @ rot[1:]) if k_count > 1 else np.zeros((1, 3))  # per interval
+    c = np.zeros_like(scans)
+    c[:, :3, :3] = rot[seg] @ _so3_exp(frac[:, None] * rel[seg])
+    c[:, :3, 3] = (1.0 - frac[:, None]) * corr[seg, :3, 3] + frac[:, None] * corr[nxt, :3, 3]
+    c[:, 3, 3] = 1.0
+    return c @ scans

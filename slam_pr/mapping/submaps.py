@@ -1,0 +1,142 @@
+"""Stage 2: sub-maps. Consecutive deskewed scans are grouped into sub-maps of a few metres of
+path; each is one node of the pose graph and one place to recognise.
+
+A sub-map keeps:
+- its keypose: the odometry pose of its first scan;
+- the indices of its scans and their poses relative to the keypose (for spreading the
+  optimised correction over every scan);
+- ``cloud``: its scans, one every ``cloud_spacing`` metres of path (consecutive scans overlap
+  almost entirely), merged in the keypose frame, cropped to ``radius`` and downsampled to
+  ``voxel`` metres (the cloud loops are verified on; float32);
+- ``descriptor_cloud``: what the place-recognition model describes (see below).
+
+What the model describes (``descriptor_input``):
+- ``scan``: the keyframe scan alone, deskewed. Dense sensors (32 beams and more) see enough in
+  one sweep, and SPVSoAP3D is trained on single scans of them.
+- ``merged``: ON23-style: the sub-map's scans merged in the keypose frame until about
+  ``merge_points`` points, cropped to ``radius`` around the keypose. A 16-beam scan holds too
+  few points (~15k) to be recognised alone.
+- ``auto``: ``merged`` when the first scan has fewer than ``sparse_scan_points`` points, else
+  ``scan``.
+
+Only finished sub-maps hold clouds, so memory grows with the number of sub-maps (tens of kB
+each at 0.2 m voxels), not with the number of scans.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from slam_pr.config_io import StrictModel
+from slam_pr.geometry import invert
+
+
+class SubmapParams(StrictModel):
+    distance: float = Field(3.0, gt=0.1, le=100.0, description="m of path per sub-map")
+    max_scans: int = Field(100, ge=1, le=10000, description="a sub-map also ends after this many scans (robot standing)")
+    voxel: float = Field(0.2, gt=0.01, le=2.0, description="m, voxel of the verification cloud")
+    cloud_spacing: float = Field(0.5, ge=0.0, le=100.0, description="m of path between scans merged into the verification cloud")
+    radius: float = Field(40.0, gt=1.0, le=500.0, description="m around the keypose kept in the clouds")
+    descriptor_input: Literal["auto", "scan", "merged"] = Field("auto", description="what the model describes (see docs)")
+    merge_points: int = Field(100_000, ge=1000, le=10_000_000, description="points of a merged descriptor cloud (ON23: ~100k)")
+    sparse_scan_points: int = Field(30_000, ge=0, description="auto: scans with fewer points are merged")
+
+
+@dataclass
+class Submap:
+    index: int
+    keypose: np.ndarray  # (4, 4) odometry pose of the first scan
+    scans: list[int] = field(default_factory=list)  # global scan indices
+    relative_poses: list[np.ndarray] = field(default_factory=list)  # scan pose in the keypose frame
+    path_start: float = 0.0  # m of path travelled at the keypose
+    path_length: float = 0.0  # m of path inside the sub-map
+    cloud: np.ndarray | None = None  # (M, 3) float32, keypose frame, voxel-downsampled
+    descriptor_cloud: np.ndarray | None = None  # (P, 4) float32 x y z intensity, keypose frame
+
+    @property
+    def finished(self) -> bool:
+        return self.cloud is not None
+
+
+class SubmapBuilder:
+    """Feed ``add(index, pose, points)`` per scan; ``on_finished(submap)`` fires when a sub-map
+    closes (and from ``flush`` for the last one)."""
+
+    def __init__(self, params: SubmapParams, on_finished: Callable[[Submap], None]) -> None:
+        self.params = params
+        self.on_finished = on_finished
+        self.submaps: list[Submap] = []
+        self.path = 0.0
+        self._last_position: np.ndarray | None = None
+        self._parts: list[np.ndarray] = []
+        self._merged: list[np.ndarray] = []
+        self._merged_points = 0
+        self._cloud_path = 0.0
+        self._merge: bool | None = None if params.descriptor_input == "auto" else params.descriptor_input == "merged"
+
+    @property
+    def current(self) -> Submap | None:
+        return self.submaps[-1] if self.submaps and not self.submaps[-1].finished else None
+
+    def add(self, index: int, pose: np.ndarray, points: np.ndarray) -> None:
+        """One registered scan: global index, odometry pose, deskewed (M, 4) x y z intensity."""
+        from kiss_icp.voxelization import voxel_down_sample
+
+        if self._last_position is not None:
+            self.path += float(np.linalg.norm(pose[:3, 3] - self._last_position))
+        self._last_position = pose[:3, 3].copy()
+        sub = self.current
+        if sub is not None and (self.path - sub.path_start >= self.params.distance or len(sub.scans) >= self.params.max_scans):
+            self._finish(sub)
+            sub = None
+        if sub is None:
+            sub = Submap(index=len(self.submaps), keypose=pose.copy(), path_start=self.path)
+            self.submaps.append(sub)
+            if self._merge is None:
+                self._merge = len(points) < self.params.sparse_scan_points
+        rel = invert(sub.keypose) @ pose
+        sub.scans.append(index)
+        sub.relative_poses.append(rel)
+        sub.path_length = self.path - sub.path_start
+        first = len(sub.scans) == 1
+        into_cloud = first or self.path - self._cloud_path >= self.params.cloud_spacing
+        describe = (first and not self._merge) or (self._merge and self._merged_points < self.params.merge_points)
+        if len(points) == 0 or not (into_cloud or describe):
+            return
+        xyz = points[:, :3] @ rel[:3, :3].T + rel[:3, 3]
+        near = np.linalg.norm(xyz[:, :2], axis=1) <= self.params.radius
+        xyz = xyz[near]
+        if into_cloud:
+            self._cloud_path = self.path
+            self._parts.append(voxel_down_sample(np.ascontiguousarray(xyz), self.params.voxel))
+        if describe:
+            in_key = np.column_stack([xyz, points[near, 3]]).astype(np.float32)
+            if self._merge:
+                self._merged.append(in_key)
+                self._merged_points += len(in_key)
+            else:
+                sub.descriptor_cloud = in_key
+
+    def flush(self) -> None:
+        """Close the sub-map in progress (end of the sequence)."""
+        if self.current is not None:
+            self._finish(self.current)
+
+    def _finish(self, sub: Submap) -> None:
+        from kiss_icp.voxelization import voxel_down_sample
+
+        parts = [p for p in self._parts if len(p)]
+        cloud = voxel_down_sample(np.concatenate(parts), self.params.voxel) if parts else np.zeros((0, 3))
+        sub.cloud = np.asarray(cloud, dtype=np.float32)
+        if self._merge:
+            merged = np.concatenate(self._merged) if self._merged else np.zeros((0, 4), np.float32)
+            sub.descriptor_cloud = merged[: self.params.merge_points]
+        elif sub.descriptor_cloud is None:
+            sub.descriptor_cloud = np.zeros((0, 4), np.float32)
+        self._parts, self._merged, self._merged_points = [], [], 0
+        self.on_finished(sub)

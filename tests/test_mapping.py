@@ -1,0 +1,157 @@
+"""The mapping pipeline end to end: loops found and correct, drift removed, the segment constraint
+keeps false candidates away from verification, and ``slam-pr map`` writes its outputs.
+
+Most tests feed :class:`LoopClosure` through ``add_pose`` with the simulator's ground-truth
+deskewed sweeps and an odometry that drifts by construction (a heading bias and a scale error),
+which is fast (no KISS-ICP) and gives a known drift to remove. One test runs the CLI, with KISS-ICP,
+on a short bag.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from slam_pr.geometry import invert, rpy_to_matrix
+from slam_pr.mapping.config import MapConfig
+from slam_pr.mapping.loop_closure import LoopClosure
+from slam_pr.mapping.segment_source import FileSegments
+from slam_pr.sim.sequence import START_NS
+from tests.conftest import small_config
+
+STRIDE = 2  # every other sweep: 5 Hz is plenty for sub-maps and halves the simulation
+
+
+def ate(poses: np.ndarray, truth: np.ndarray) -> float:
+    """Position RMSE after the best rigid alignment (Umeyama without scale)."""
+    a, b = poses[:, :3, 3], truth[:, :3, 3]
+    ma, mb = a.mean(0), b.mean(0)
+    u, _, vt = np.linalg.svd((a - ma).T @ (b - mb))
+    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+    r = vt.T @ d @ u.T
+    return float(np.sqrt(np.mean(np.sum((a @ r.T + (mb - r @ ma) - b) ** 2, axis=1))))
+
+
+def drifting_odometry(truth: np.ndarray, yaw_per_m: float = np.radians(0.1), scale: float = 1.0) -> np.ndarray:
+    """Ground truth with a heading bias (and optionally a scale error) accumulated step by step.
+
+    A uniform scale error is not a test of loop closure: loops are local relative poses, which a
+    uniformly scaled map satisfies, and SE(3)-aligned ATE keeps it."""
+    out = [truth[0]]
+    for a, b in zip(truth[:-1], truth[1:]):
+        step = invert(a) @ b
+        step[:3, 3] *= scale
+        yaw = yaw_per_m * np.linalg.norm(step[:3, 3])
+        bias = np.eye(4)
+        bias[:3, :3] = rpy_to_matrix(0.0, 0.0, yaw)
+        out.append(out[-1] @ step @ bias)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def sweeps(small_sim):
+    """(stamps, ground-truth poses in the first scan's frame, deskewed (N, 4) clouds)."""
+    indices = range(0, small_sim.num_scans, STRIDE)
+    clouds, stamps, poses = [], [], []
+    for k in indices:
+        s = small_sim.lidar.sweep(small_sim.trajectory, k, START_NS)
+        clouds.append(s.deskewed())
+        stamps.append(s.stamp_ns)
+        poses.append(s.pose)
+    poses = np.array(poses)
+    return np.array(stamps), invert(poses[0]) @ poses, clouds, poses[0]
+
+
+def run(sweeps, small_sim, config: MapConfig, with_segments: bool = True) -> tuple[LoopClosure, np.ndarray]:
+    stamps, truth, clouds, first = sweeps
+    odometry = drifting_odometry(truth)
+    segments = FileSegments(small_sim.world.segments, first) if with_segments else None
+    lc = LoopClosure(config, segments)
+    for stamp, pose, cloud in zip(stamps, odometry, clouds):
+        lc.add_pose(pose, cloud, int(stamp))
+    return lc, odometry
+
+
+def loop_errors(lc: LoopClosure, truth: np.ndarray, accepted: bool = True) -> np.ndarray:
+    """(L, 2) translation (m) and rotation (deg) error of each (accepted) loop against truth."""
+    errors = []
+    for loop in lc.loops:
+        if loop.accepted != accepted:
+            continue
+        t = invert(truth[loop.match_scan]) @ truth[loop.query_scan]
+        d = invert(t) @ loop.T_match_query
+        angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+        errors.append([np.linalg.norm(d[:3, 3]), angle])
+    return np.array(errors).reshape(-1, 2)
+
+
+@pytest.fixture(scope="module")
+def mapped(sweeps, small_sim):
+    lc, odometry = run(sweeps, small_sim, MapConfig())
+    return lc, odometry, lc.finish()
+
+
+def test_loops_are_found_and_every_accepted_loop_is_correct(mapped, sweeps) -> None:
+    lc, _, result = mapped
+    truth = sweeps[1]
+    errors = loop_errors(lc, truth)
+    assert len(errors) >= 5, f"only {len(errors)} loops accepted of {len(lc.loops)} verified"
+    assert errors[:, 0].max() < 0.5 and errors[:, 1].max() < 2.0, errors.max(axis=0)
+    # Loops join different passes of the same row, run both ways.
+    assert all(loop.query_segment == loop.match_segment for loop in lc.loops)
+
+
+def test_loop_closure_removes_most_of_the_drift(mapped, sweeps) -> None:
+    _, odometry, result = mapped
+    truth = sweeps[1]
+    before, after = ate(odometry, truth), ate(result.poses, truth)
+    assert before > 0.25, before  # the injected drift is there
+    assert after < 0.5 * before, (before, after)
+    assert result.poses.shape == odometry.shape and np.isfinite(result.poses).all()
+
+
+def test_the_segment_constraint_keeps_false_candidates_from_verification(sweeps, small_sim) -> None:
+    """A false candidate is a place more than 5 m away. With candidates from any segment, more
+    of them reach verification than with the constraint on."""
+    truth = sweeps[1]
+
+    def false_candidates(same_segment: bool) -> int:
+        cfg = MapConfig()
+        cfg.candidates.same_segment = same_segment
+        cfg.candidates.top_k = 3
+        lc, _ = run(sweeps, small_sim, cfg)
+        lc.finish()
+        far = [np.linalg.norm(truth[loop.match_scan][:3, 3] - truth[loop.query_scan][:3, 3]) > 5.0 for loop in lc.loops]
+        return sum(far)
+
+    assert false_candidates(True) < false_candidates(False)
+
+
+def test_segments_derived_from_the_trajectory_also_close_loops(sweeps, small_sim) -> None:
+    lc, odometry = run(sweeps, small_sim, MapConfig(), with_segments=False)
+    result = lc.finish()
+    errors = loop_errors(lc, sweeps[1])
+    assert len(errors) >= 3 and errors[:, 0].max() < 0.5
+    assert ate(result.poses, sweeps[1]) < ate(odometry, sweeps[1])
+
+
+def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from slam_pr.cli import app
+    from slam_pr.io.tum import read_tum
+
+    out = tmp_path / "map"
+    res = CliRunner().invoke(app, ["map", str(small_bag.bag), "--out", str(out), "--quiet",
+                                   "--segments", str(small_bag.out_dir / "segments.json")])
+    assert res.exit_code == 0, res.output
+    for name in ("odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "config.yaml", "run.json"):
+        assert (out / name).is_file(), name
+    stamps, _ = read_tum(out / "trajectory.tum")
+    truth_stamps, _ = read_tum(small_bag.out_dir / "ground_truth.tum")
+    assert np.array_equal(stamps, truth_stamps)  # one pose per scan, at header.stamp, to the ns
+    with open(out / "loops.csv") as f:
+        assert next(csv.reader(f))[:4] == ["query", "match", "query_scan", "match_scan"]
+    assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")

@@ -1,0 +1,119 @@
+"""Stages 1 and 2 of mapping: KISS-ICP odometry at the scan stamp, and sub-maps."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
+from slam_pr.io.bag import open_bag
+from slam_pr.io.tum import read_tum
+from slam_pr.mapping.odometry import Odometry, OdometryParams
+from slam_pr.mapping.submaps import SubmapBuilder, SubmapParams
+
+
+def _pose(x: float, y: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+    return pose_matrix(np.array([x, y, 0.0]), rpy_to_matrix(0.0, 0.0, yaw))
+
+
+def test_kiss_icp_deskews_to_the_end_of_the_sweep() -> None:
+    """The stamp correction assumes KISS-ICP maps points to the sweep's last instant."""
+    odo = Odometry()
+    points = np.array([[5.0, 0, 0], [5.0, 1, 0], [5.0, 2, 0]])
+    motion = _pose(1.0)
+    moved = np.asarray(odo._kiss.preprocessor.preprocess(points, np.array([0.0, 0.5, 1.0]), motion)) - points
+    assert np.allclose(moved[:, 0], [-1.0, -0.5, 0.0])
+
+
+def test_pose_moves_from_the_sweep_end_to_the_stamp() -> None:
+    end, delta = _pose(10.0, 2.0, 0.3), _pose(0.13, 0.0, 0.02)
+    assert np.allclose(Odometry._at_stamp(end, delta, 1.0), end)
+    assert np.allclose(Odometry._at_stamp(end, delta, 0.0), end @ invert(delta))  # stamp at the start
+    # Mid-sweep stamp: the two halves of the sweep's motion are equal.
+    start, half = end @ invert(delta), Odometry._at_stamp(end, delta, 0.5)
+    assert np.allclose(invert(start) @ half, invert(half) @ end, atol=1e-9)
+
+
+def test_odometry_follows_the_ground_truth_on_a_simulated_bag(small_bag) -> None:
+    _, truth = read_tum(small_bag.out_dir / "ground_truth.tum")
+    truth = invert(truth[0]) @ truth
+    odo, poses = Odometry(), []
+    with open_bag(small_bag.bag) as reader:
+        for scan in reader:
+            pose, deskewed = odo.register(scan.points, scan.times, scan.intensity)
+            poses.append(pose)
+            assert deskewed.shape[1] == 4 and len(deskewed) > 0.5 * len(scan)
+    err = np.linalg.norm(np.array(poses)[:, :3, 3] - truth[: len(poses), :3, 3], axis=1)
+    assert err.max() < 0.15, err.max()
+
+
+def test_a_scan_too_sparse_to_register_takes_the_predicted_pose() -> None:
+    rng = np.random.default_rng(0)
+    odo = Odometry(OdometryParams(deskew=False))
+    cloud = rng.uniform(-20, 20, (5000, 3))
+    odo.register(cloud, None)
+    pose, deskewed = odo.register(np.zeros((0, 3)), None)
+    assert odo.unregistered == 1 and deskewed.shape == (0, 4)
+    assert np.isfinite(pose).all()
+
+
+def test_intensities_stay_with_their_points() -> None:
+    rng = np.random.default_rng(1)
+    cloud = rng.uniform(-20, 20, (8000, 3))
+    cloud = cloud[np.linalg.norm(cloud, axis=1) > 2.0]
+    times = np.linspace(-0.1, 0.0, len(cloud))
+    _, out = Odometry().register(cloud, times, intensity=cloud[:, 0] * 10)
+    assert np.allclose(out[:, 3], out[:, 0] * 10, atol=1e-6)  # first scan: no motion, no deskew shift
+
+
+class _Collect(list):
+    def __call__(self, sub) -> None:
+        self.append(sub)
+
+
+def _corridor(n: int = 4000, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform([-60, -3, 0], [60, 3, 3], (n, 3))
+    return np.column_stack([pts, rng.uniform(0, 100, n)])
+
+
+def test_submaps_split_by_path_and_keep_scan_poses_relative_to_their_keypose() -> None:
+    done = _Collect()
+    builder = SubmapBuilder(SubmapParams(distance=3.0, descriptor_input="scan"), done)
+    world = _corridor()
+    poses = [_pose(0.1 * i, 0.0, 0.002 * i) for i in range(100)]
+    for i, pose in enumerate(poses):
+        local = (world[:, :3] - pose[:3, 3]) @ pose[:3, :3]  # the world seen from the scan pose
+        builder.add(i, pose, np.column_stack([local, world[:, 3]]))
+    builder.flush()
+    assert all(29 <= len(s.scans) <= 31 for s in done[:-1])  # 3 m at 0.1 m per scan
+    assert sum(len(s.scans) for s in done) == 100 and [s.index for s in done] == list(range(len(done)))
+    for sub in done:
+        for scan, rel in zip(sub.scans, sub.relative_poses):
+            assert np.allclose(sub.keypose @ rel, poses[scan])
+        # The cloud is in the keypose frame: mapped back to the world it lies on the corridor.
+        back = sub.cloud.astype(np.float64) @ sub.keypose[:3, :3].T + sub.keypose[:3, 3]
+        assert np.abs(back[:, 1]).max() < 3.01 and np.linalg.norm(sub.cloud[:, :2], axis=1).max() <= 40.0 + 1e-3
+        assert sub.descriptor_cloud.shape[1] == 4 and len(sub.descriptor_cloud) <= len(world)
+
+
+def test_sparse_scans_are_merged_into_descriptor_submaps() -> None:
+    done = _Collect()
+    builder = SubmapBuilder(SubmapParams(distance=3.0, merge_points=10_000, sparse_scan_points=5000), done)
+    for i in range(40):
+        builder.add(i, _pose(0.1 * i), _corridor(3000, seed=i))
+    builder.flush()
+    assert len(done[0].descriptor_cloud) == 10_000  # ON23-style: merged up to merge_points
+    dense = _Collect()
+    builder = SubmapBuilder(SubmapParams(distance=3.0, sparse_scan_points=2000), dense)
+    for i in range(40):
+        builder.add(i, _pose(0.1 * i), _corridor(3000, seed=i))
+    builder.flush()
+    assert len(dense[0].descriptor_cloud) <= 3000  # the keyframe scan alone
+
+
+def test_a_standing_robot_still_closes_submaps() -> None:
+    done = _Collect()
+    builder = SubmapBuilder(SubmapParams(max_scans=5), done)
+    for i in range(12):
+        builder.add(i, np.eye(4), _corridor(500))
+    assert [len(s.scans) for s in done] == [5, 5]
