@@ -12,13 +12,14 @@ $(VENV)/.installed: pyproject.toml scripts/setup.sh
 
 demo: setup
 	$(VENV)/bin/slam-pr simulate --world orchard --sensor vlp32 --laps 2 --out $(OUT)
-	$(VENV)/bin/slam-pr info $(OUT)/orchard_vlp32.bag
+	$(VENV)/bin/slam-pr map $(OUT)/orchard_vlp32.bag --segments $(OUT)/segments.json --out $(OUT)/map
 
 test: setup
 	$(VENV)/bin/python -m pytest
 
 bench: setup
 	$(VENV)/bin/python scripts/bench_sim.py
+	$(VENV)/bin/python scripts/bench_map.py
 
 clean:
 	rm -rf out .pytest_cache

@@ -155,3 +155,70 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     with open(out / "loops.csv") as f:
         assert next(csv.reader(f))[:4] == ["query", "match", "query_scan", "match_scan"]
     assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
+
+
+def test_an_interrupted_map_leaves_no_output_under_its_final_names(small_bag, tmp_path) -> None:
+    from slam_pr.mapping.map_bag import map_bag
+
+    out = tmp_path / "map"
+    out.mkdir()
+    (out / "trajectory.tum").write_text("an earlier run's result\n")
+
+    def interrupt(done: int, total: int, info: str = "") -> None:
+        if done == 10:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        map_bag(small_bag.bag, out, progress=interrupt)
+    assert sorted(p.name for p in out.iterdir()) == ["trajectory.tum"]
+    assert (out / "trajectory.tum").read_text() == "an earlier run's result\n"
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--topic", "/nope"], "/nope"),
+        (["--config", "missing.yaml"], "missing.yaml"),
+        (["--descriptor", "no_such_model"], "no_such_model"),
+    ],
+)
+def test_bad_map_input_is_one_clear_error_line(small_bag, tmp_path, args, message) -> None:
+    import subprocess
+    import sys
+
+    out = tmp_path / "map"
+    res = subprocess.run(
+        [sys.executable, "-m", "slam_pr.cli", "map", str(small_bag.bag), "--out", str(out), "-q", *args],
+        capture_output=True, text=True, cwd=tmp_path,
+    )
+    assert res.returncode == 1, res.stderr
+    assert message in res.stderr and "Traceback" not in res.stderr
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_gnss_factors_remove_drift_without_any_loop(sweeps, small_sim) -> None:
+    stamps, truth, clouds, _ = sweeps
+    cfg = MapConfig()
+    cfg.graph.gnss = True
+    cfg.candidates.top_k = 1
+    cfg.candidates.max_distance = 1e-12  # no loop candidates: GNSS alone must do it
+    lc = LoopClosure(cfg)
+    fixes = small_sim.fixes
+    odometry = drifting_odometry(truth)
+    for stamp, enu, cov in zip(fixes.stamps_ns + START_NS, fixes.enu, fixes.covariance):
+        lc.add_gnss(int(stamp), enu, cov)
+    for stamp, pose, cloud in zip(stamps, odometry, clouds):
+        lc.add_pose(pose, cloud, int(stamp))
+    result = lc.finish()
+    assert result.counts["accepted"] == 0 and result.counts["gnss_factors"] >= 10
+    assert ate(result.poses, truth) < 0.5 * ate(odometry, truth)
+
+
+def test_map_bag_reads_gnss_fixes_when_the_graph_uses_them(small_bag, tmp_path) -> None:
+    from slam_pr.mapping.map_bag import map_bag
+
+    cfg = MapConfig()
+    cfg.graph.gnss = True
+    run = map_bag(small_bag.bag, tmp_path / "map", cfg)
+    assert run.run["counts"]["gnss_factors"] >= 1
+    assert run.result.poses.shape[0] == run.run["counts"]["scans"]

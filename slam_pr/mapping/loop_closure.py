@@ -117,6 +117,8 @@ class LoopClosure:
         self.timer = _Timer()
         self.counts: dict[str, int] = defaultdict(int)
         self._finished = False
+        self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS not yet given a keypose
+        self.gnss_max_gap_ns = 100_000_000  # a fix within 0.1 s of a keypose's stamp is its fix
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -159,6 +161,29 @@ class LoopClosure:
             points = np.column_stack([points, np.zeros(len(points))])
         self._add(pose, points, stamp_ns)
 
+    def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray) -> None:
+        """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance).
+        Used only with ``graph.gnss``; it becomes a factor on the keypose within 0.1 s of it.
+        Fixes may come before or after the scans around them."""
+        if self.config.graph.gnss:
+            self._fixes.append((int(stamp_ns), np.asarray(enu, np.float64), np.asarray(covariance, np.float64)))
+            self._attach_fixes()
+
+    def _attach_fixes(self) -> None:
+        keyposes = [self.stamps_ns[s.scans[0]] for s in self.submaps if s.finished]
+        if not keyposes or not self._fixes:
+            return
+        stamps = np.array(keyposes, dtype=np.int64)
+        left = []
+        for stamp, enu, cov in self._fixes:
+            k = int(np.argmin(np.abs(stamps - stamp)))
+            if abs(int(stamps[k]) - stamp) <= self.gnss_max_gap_ns:
+                self.graph.add_gnss(k, enu, cov)
+                self.counts["gnss_factors"] += 1
+            elif stamp > stamps[-1]:
+                left.append((stamp, enu, cov))  # its keypose may come later
+        self._fixes = left
+
     def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
@@ -181,6 +206,7 @@ class LoopClosure:
         t = time.perf_counter()
         self.graph.add_keypose(sub.keypose)
         self.segments.add(sub.keypose)
+        self._attach_fixes()
         t = self.timer.add("graph", t)
         descriptor = self.describer.describe(sub.descriptor_cloud)
         t = self.timer.add("descriptors", t)

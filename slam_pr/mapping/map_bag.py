@@ -25,6 +25,7 @@ from slam_pr.mapping.segment_source import FileSegments, load_segments_file
 from slam_pr.segments import Segments
 
 GROUND_TRUTH_TOPIC = "/ground_truth"
+GNSS_TOPIC = "/gnss"
 
 
 @dataclass
@@ -46,6 +47,7 @@ def map_bag(
     config: MapConfig | None = None,
     *,
     topic: str | None = None,
+    gnss_topic: str = GNSS_TOPIC,
     segments_file: str | Path | None = None,
     T_frame_map: np.ndarray | None = None,
     skip_bad: bool = False,
@@ -63,12 +65,17 @@ def map_bag(
                 T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
             segments = FileSegments(data, T_frame_map)
         lc = LoopClosure(config, segments)
+        fixes = _gnss_fixes(reader, gnss_topic) if config.graph.gnss else []
         total = len(reader)
         for i, scan in enumerate(reader):
+            while fixes and fixes[-1][0] <= scan.stamp_ns:
+                lc.add_gnss(*fixes.pop())
             lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
             if progress is not None:
                 progress(i + 1, total, f"{lc.num_accepted} loops")
         skipped = reader.skipped.count
+    for fix in reversed(fixes):
+        lc.add_gnss(*fix)
     if not lc.stamps_ns:
         raise ConfigError(f"{reader.name}: topic {scan_topic} holds no scans to map")
     result = lc.finish()
@@ -85,6 +92,25 @@ def map_bag(
     }
     paths = write_outputs(out_dir, lc, result, run)
     return MapRun(Path(out_dir), result, lc, run, paths)
+
+
+def _gnss_fixes(reader, topic: str) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """The fixes of ``topic`` in a local ENU frame at the first fix, latest first (to pop)."""
+    from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu, navsatfix_covariance_enu
+    from slam_pr.io.reference import read_navsatfix
+
+    if topic not in reader.topics:
+        raise ConfigError(f"{reader.name}: graph.gnss is on but the bag has no {topic} topic")
+    rec = read_navsatfix(reader, topic)
+    if len(rec) == 0:
+        return []
+    enu = geodetic_to_enu(rec.lat, rec.lon, rec.alt, GeodeticDatum(rec.lat[0], rec.lon[0], rec.alt[0]))
+    fixes = []
+    for k in range(len(rec)):
+        cov = navsatfix_covariance_enu(rec.covariance[k], int(rec.covariance_type[k]))
+        if cov is not None:
+            fixes.append((int(rec.stamps_ns[k]), enu[k], cov))
+    return fixes[::-1]
 
 
 def _first_ground_truth(reader, frame: str, path) -> np.ndarray:
