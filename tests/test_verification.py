@@ -272,3 +272,24 @@ def test_settings_are_strict_and_ordered():
         load_model(VerificationParams, {"reject_degeneracy": 0.2, "min_degeneracy": 0.1})
     with pytest.raises(ConfigError, match="voxels"):
         load_model(VerificationParams, {"fine_voxel": 1.0})
+
+
+def test_a_turn_beyond_the_odometry_drift_is_rejected_when_the_path_is_known() -> None:
+    """A cloud registered from a guess 8 degrees off is correct, but after 50 m of path an
+    odometry has not lost 8 degrees of heading: with the path given, the loop is refused."""
+    rng = np.random.default_rng(3)
+    room = np.concatenate([
+        np.column_stack([rng.uniform(-15, 15, 4000), np.full(4000, 6.0), rng.uniform(0, 3, 4000)]),
+        np.column_stack([np.full(4000, 12.0), rng.uniform(-6, 6, 4000), rng.uniform(0, 3, 4000)]),
+        np.column_stack([rng.uniform(-15, 15, 4000), rng.uniform(-6, 6, 4000), np.zeros(4000)]),
+        np.column_stack([rng.uniform(-3, 3, 3000), np.full(3000, -6.0), rng.uniform(0, 3, 3000)]),
+    ])
+    guess = np.eye(4)
+    c, s_ = np.cos(np.radians(8)), np.sin(np.radians(8))
+    guess[:2, :2] = [[c, -s_], [s_, c]]
+    p = VerificationParams(num_threads=1)
+    free = verify(room, room, guess, p)
+    assert free.accepted and abs(free.T_target_source[:3, :3] - np.eye(3)).max() < 0.01
+    gated = verify(room, room, guess, p, path_distance=50.0)
+    assert not gated.accepted and "turn" in gated.reason
+    assert verify(room, room, guess, p, path_distance=400.0).accepted  # 3 + 0.02 * 400 = 11 deg

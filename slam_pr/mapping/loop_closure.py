@@ -241,7 +241,8 @@ class LoopClosure:
         for c in candidates:
             target, source = self.submaps[c.match], self.submaps[c.query]
             init = invert(estimates[c.match]) @ estimates[c.query]
-            v = verify(target.cloud, source.cloud, init, cfg.verification)
+            path = source.path_start - target.path_start
+            v = verify(target.cloud, source.cloud, init, cfg.verification, path_distance=path)
             loop = Loop(
                 query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
                 descriptor_distance=float(c.distance), query_segment=int(c.query_segment),

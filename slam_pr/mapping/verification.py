@@ -41,8 +41,9 @@ What comes back (:class:`Verification`):
   row and hardly along it.
 
 A loop is accepted unless it is degenerate, the overlap is below ``min_overlap``, the RMSE above
-``max_rmse`` or the source origin moved more than ``max_correction`` from the guess; ``reason``
-lists every failed test.
+``max_rmse``, the source origin moved more than ``max_correction`` from the guess, or (given the
+path between the keyposes) it turned the guess by more than the odometry can have drifted;
+``reason`` lists every failed test.
 
 small_gicp runs on OpenMP: on cores busy with other processes, libgomp's spin-waiting makes two
 threads several times slower than one unless ``OMP_WAIT_POLICY=passive``.
@@ -81,6 +82,10 @@ class VerificationParams(StrictModel):
     min_overlap: float = Field(0.5, ge=0.0, le=1.0, description="fraction of source points that must be inliers")
     max_rmse: float = Field(0.15, gt=0.0, le=5.0, description="m, largest RMS distance of the inliers")
     max_correction: float = Field(10.0, gt=0.0, description="m, largest move of the source origin from the guess")
+    rotation_floor: float = Field(3.0, gt=0.0, le=180.0, description="deg, heading correction always allowed")
+    rotation_drift: float = Field(
+        0.02, ge=0.0, le=10.0, description="deg per m of path between the two keyposes, allowed on top of the floor"
+    )
     min_degeneracy: float = Field(0.05, ge=0.0, le=1.0, description="λmin/λmax below this: weak directions down-weighted")
     reject_degeneracy: float = Field(0.01, ge=0.0, le=1.0, description="λmin/λmax below this: the loop is rejected")
     effective_points: float = Field(50.0, gt=0.0, description="independent points the loop's information is worth")
@@ -194,11 +199,17 @@ def verify(
     source: np.ndarray,
     init_T_target_source: np.ndarray,
     params: VerificationParams = VerificationParams(),
+    path_distance: float | None = None,
 ) -> Verification:
     """Register ``source`` to ``target`` from ``init_T_target_source`` and judge the loop.
 
     ``target``, ``source``: (N, 3) points, each in its own keypose frame. Raises ValueError for a
-    wrong shape or non-finite values; too few points is a rejection, not an error."""
+    wrong shape or non-finite values; too few points is a rejection, not an error.
+    ``path_distance``: metres driven between the two keyposes. When given, the rotation the
+    registration adds to the guess may be at most ``rotation_floor + rotation_drift * path``: an
+    odometry does not lose more heading than that between revisits, and a sub-map distorted by an
+    odometry failure registers with a consistent wrong turn of several degrees (seen in the
+    simulated greenhouse: 7.5 deg at 0.70 overlap)."""
     start = time.perf_counter()
     p = params
     target, source = _check(target, "target"), _check(source, "source")
@@ -254,6 +265,11 @@ def verify(
         failed.append(f"rmse {rmse:.3f} m > {p.max_rmse} m")
     if correction > p.max_correction:
         failed.append(f"correction {correction:.1f} m > {p.max_correction} m")
+    if path_distance is not None:
+        turn = np.degrees(np.arccos(np.clip((np.trace(init[:3, :3].T @ T[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        allowed = p.rotation_floor + p.rotation_drift * path_distance
+        if turn > allowed:
+            failed.append(f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m")
     return Verification(
         accepted=not failed, reason="; ".join(failed) or "accepted", T_target_source=T, rmse=rmse, overlap=overlap,
         fitness=overlap, information=information, degeneracy=degeneracy, hypothesis=best,
