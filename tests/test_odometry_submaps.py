@@ -117,3 +117,19 @@ def test_a_standing_robot_still_closes_submaps() -> None:
     for i in range(12):
         builder.add(i, np.eye(4), _corridor(500))
     assert [len(s.scans) for s in done] == [5, 5]
+
+
+def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
+    """Constant-velocity driving (even turning) keeps sub-maps reliable; a pose that jumps by
+    half a metre in one scan, as KISS-ICP does when it loses track, does not."""
+    done = _Collect()
+    builder = SubmapBuilder(SubmapParams(distance=3.0), done)
+    for i in range(100):
+        pose = _pose(0.1 * i, 0.0, 0.01 * i)
+        if i == 45:
+            pose = pose @ _pose(0.5, 0.0, 0.0)
+        builder.add(i, pose, _corridor(500, seed=i))
+    builder.flush()
+    jumped = [s for s in done if not s.reliable]
+    assert len(jumped) >= 1 and all(set(s.scans) & {45, 46, 47} for s in jumped)
+    assert sum(s.reliable for s in done) == len(done) - len(jumped) >= len(done) - 2

@@ -208,7 +208,8 @@ class LoopClosure:
         self.segments.add(sub.keypose)
         self._attach_fixes()
         t = self.timer.add("graph", t)
-        descriptor = self.describer.describe(sub.descriptor_cloud)
+        descriptor = self.describer.describe(sub.descriptor_cloud) if sub.reliable else None
+        self.counts["unreliable_submaps"] += not sub.reliable
         t = self.timer.add("descriptors", t)
         self.index.add(descriptor, sub.path_start)
         self._pending.append(sub.index)

@@ -19,6 +19,12 @@ What the model describes (``descriptor_input``):
 - ``auto``: ``merged`` when the first scan has fewer than ``sparse_scan_points`` points, else
   ``scan``.
 
+Odometry failures: a scan whose pose departs from the constant-velocity prediction by more than
+``max_jump`` (m) or ``max_jump_deg`` marks its sub-map unreliable: its cloud does not fit its
+keypose (KISS-ICP jumped mid sub-map), so it takes part in no loop. Normal driving departs by a
+few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse were
+0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used.
+
 Only finished sub-maps hold clouds, so memory grows with the number of sub-maps (tens of kB
 each at 0.2 m voxels), not with the number of scans.
 """
@@ -45,6 +51,8 @@ class SubmapParams(StrictModel):
     descriptor_input: Literal["auto", "scan", "merged"] = Field("auto", description="what the model describes (see docs)")
     merge_points: int = Field(100_000, ge=1000, le=10_000_000, description="points of a merged descriptor cloud (ON23: ~100k)")
     sparse_scan_points: int = Field(30_000, ge=0, description="auto: scans with fewer points are merged")
+    max_jump: float = Field(0.3, gt=0.0, description="m a scan's pose may depart from constant velocity before its sub-map is unreliable")
+    max_jump_deg: float = Field(5.0, gt=0.0, description="deg, the same for rotation")
 
 
 @dataclass
@@ -56,6 +64,7 @@ class Submap:
     path_start: float = 0.0  # m of path travelled at the keypose
     path_length: float = 0.0  # m of path inside the sub-map
     cloud: np.ndarray | None = None  # (M, 3) float32, keypose frame, voxel-downsampled
+    reliable: bool = True  # False when the odometry jumped inside it
     descriptor_cloud: np.ndarray | None = None  # (P, 4) float32 x y z intensity, keypose frame
 
     @property
@@ -77,6 +86,7 @@ class SubmapBuilder:
         self._merged: list[np.ndarray] = []
         self._merged_points = 0
         self._cloud_path = 0.0
+        self._history: list[np.ndarray] = []
         self._merge: bool | None = None if params.descriptor_input == "auto" else params.descriptor_input == "merged"
 
     @property
@@ -87,6 +97,7 @@ class SubmapBuilder:
         """One registered scan: global index, odometry pose, deskewed (M, 4) x y z intensity."""
         from kiss_icp.voxelization import voxel_down_sample
 
+        jumped = self._jumped(pose)
         if self._last_position is not None:
             self.path += float(np.linalg.norm(pose[:3, 3] - self._last_position))
         self._last_position = pose[:3, 3].copy()
@@ -100,6 +111,7 @@ class SubmapBuilder:
             if self._merge is None:
                 self._merge = len(points) < self.params.sparse_scan_points
         rel = invert(sub.keypose) @ pose
+        sub.reliable &= not jumped
         sub.scans.append(index)
         sub.relative_poses.append(rel)
         sub.path_length = self.path - sub.path_start
@@ -121,6 +133,15 @@ class SubmapBuilder:
                 self._merged_points += len(in_key)
             else:
                 sub.descriptor_cloud = in_key
+
+    def _jumped(self, pose: np.ndarray) -> bool:
+        """Whether ``pose`` departs from the constant-velocity prediction of the last two."""
+        history, self._history = self._history, (self._history + [pose])[-2:]
+        if len(history) < 2:
+            return False
+        deviation = invert(history[1] @ invert(history[0]) @ history[1]) @ pose
+        angle = np.degrees(np.arccos(np.clip((np.trace(deviation[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        return bool(np.linalg.norm(deviation[:3, 3]) > self.params.max_jump or angle > self.params.max_jump_deg)
 
     def flush(self) -> None:
         """Close the sub-map in progress (end of the sequence)."""
