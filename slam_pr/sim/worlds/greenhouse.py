@@ -12,7 +12,8 @@ from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
 from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y
 
-HEADLAND_DEPTH = 5.0
+HEADLAND_DEPTH = 7.5  # the bulb turns reach 5.8 m beyond the rows; service objects stand beyond them
+TURN_REACH = 6.5  # m beyond the rows kept free of columns
 LEAF_DENSITY = 300.0  # per m^3 of plant wall: mean free path ~0.6 m with 15 cm leaves
 ROOF_HEIGHT = 4.5
 BAY_ROWS = 4  # plant rows per structural bay
@@ -51,7 +52,10 @@ def build(params: WorldParams) -> World:
     # Structure: columns on bay lines, gutters along x, trusses across.
     col_y = ys[::BAY_ROWS]
     col_x = np.arange(x0 + 1.0, x1 - 0.5, 4.0)
-    cx, cy = np.meshgrid(col_x, col_y)
+    # The main paths at the row ends are kept clear for the robot's turns (they reach 5.8 m
+    # beyond the rows): no columns there, as trolleys turn there in a real glasshouse too.
+    clear = ((col_x > -TURN_REACH) & (col_x < 0.0)) | ((col_x > length) & (col_x < length + TURN_REACH))
+    cx, cy = np.meshgrid(col_x[~clear], col_y)
     b.boxes(np.stack([cx.ravel(), cy.ravel(), np.full(cx.size, ROOF_HEIGHT / 2)], 1), [0.1, 0.1, ROOF_HEIGHT], 0.0, "metal")
     for y in col_y:
         b.box([(x0 + x1) / 2, y, ROOF_HEIGHT], [x1 - x0, 0.2, 0.15], 0.0, "metal")
