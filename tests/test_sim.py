@@ -154,3 +154,26 @@ def test_mesh_ray_caster_hits_ground():
     rng_, _, cos = caster.cast(np.array([[5.0, 1.75, 1.0]]), np.array([[0.0, 0.0, -1.0]]))
     ground = float(world.terrain.height(5.0, 1.75))
     assert abs(rng_[0] - (1.0 - ground)) < 0.1 and cos[0] > 0.9
+
+
+@pytest.mark.parametrize("kind", ["orchard", "polytunnel", "greenhouse"])
+def test_the_robot_never_drives_through_the_structure(kind):
+    """Every solid thing (posts, columns, tanks, vehicles, tables; not leaves and not the floor)
+    stays at least 0.3 m from the mast, from the ground up to the sensor, all along the drive,
+    U-turns and bulb turns included. (The greenhouse once drove through its columns and tank,
+    and KISS-ICP lost track there.)"""
+    import open3d as o3d
+
+    from slam_pr.sim.mesh import material_id
+    from slam_pr.sim.sequence import Simulation
+
+    sim = Simulation(SimConfig(world=WorldParams(kind=kind, rows=2, row_length=12.0), max_scans=1))
+    mesh = sim.world.mesh
+    soft = {material_id(n) for n in ("ground", "grass", "leaf", "concrete", "fruit")}
+    solid = ~np.isin(mesh.materials, list(soft))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(mesh.vertices), o3d.core.Tensor(mesh.faces[solid]))
+    poses = sim.trajectory.poses(np.linspace(0.0, sim.trajectory.duration, 4000))
+    mast = np.concatenate([poses[:, :3, 3] - [0.0, 0.0, h] for h in (0.0, 0.4, 0.8)]).astype(np.float32)
+    clearance = scene.compute_distance(o3d.core.Tensor(mast)).numpy()
+    assert clearance.min() > 0.3, f"{kind}: {clearance.min():.2f} m at {mast[np.argmin(clearance)]}"
