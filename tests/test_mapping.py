@@ -222,3 +222,24 @@ def test_map_bag_reads_gnss_fixes_when_the_graph_uses_them(small_bag, tmp_path) 
     run = map_bag(small_bag.bag, tmp_path / "map", cfg)
     assert run.run["counts"]["gnss_factors"] >= 1
     assert run.result.poses.shape[0] == run.run["counts"]["scans"]
+
+
+def test_the_global_map_keeps_one_point_per_voxel_of_all_submaps() -> None:
+    """Overlapping sub-maps (every pass sees the same rows) fold into one point per 0.25 m voxel,
+    whatever the order they are folded in."""
+    from types import SimpleNamespace
+
+    from slam_pr.mapping.outputs import global_map
+
+    rng = np.random.default_rng(1)
+    walls = lambda n: np.column_stack(  # noqa: E731 - two row walls, 30 m long
+        [rng.uniform(0, 30, n), rng.choice([-2.0, 2.0], n) + rng.normal(0, 0.01, n), rng.uniform(0, 3, n)]
+    )
+    subs = [SimpleNamespace(cloud=walls(20000).astype(np.float32)) for _ in range(120)]
+    shifted = np.array([np.eye(4)] * 120)
+    shifted[:, 0, 3] = 0.5 * np.arange(120)  # each sub-map half a metre further along
+    world = np.concatenate([s.cloud.astype(np.float64) + [0.5 * k, 0, 0] for k, s in enumerate(subs)])
+    voxels = np.unique(np.floor(world / 0.25).astype(np.int64), axis=0)
+    out = global_map(SimpleNamespace(submaps=subs), shifted, 0.25)
+    assert len(np.unique(np.floor(out / 0.25).astype(np.int64), axis=0)) == len(out)  # one point per voxel
+    assert abs(len(out) - len(voxels)) <= 0.01 * len(voxels)  # every occupied voxel kept

@@ -8,7 +8,6 @@ as they are; other frames (``enu``) need ``T_frame_map``.
 
 from __future__ import annotations
 
-import resource
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,7 +19,7 @@ from slam_pr.errors import ConfigError
 from slam_pr.io.bag import PathsLike, open_bag
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
-from slam_pr.mapping.outputs import write_outputs
+from slam_pr.mapping.outputs import peak_memory_mb, write_outputs
 from slam_pr.mapping.segment_source import FileSegments, load_segments_file
 from slam_pr.segments import Segments
 
@@ -35,10 +34,6 @@ class MapRun:
     loop_closure: LoopClosure
     run: dict
     paths: dict[str, Path]
-
-
-def peak_memory_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def map_bag(

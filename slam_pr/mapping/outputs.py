@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import resource
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,11 @@ LOOP_COLUMNS = [
     "query_segment", "match_segment", "fitness", "overlap", "rmse", "degeneracy", "weight", "accepted", "reason",
     "x", "y", "z", "yaw_deg",
 ]
+
+
+def peak_memory_mb() -> float:
+    """This process's peak resident memory so far (Linux ru_maxrss is in kB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def loops_csv(lc: LoopClosure) -> str:
@@ -59,21 +65,26 @@ def ply_bytes(points: np.ndarray) -> bytes:
 
 
 def global_map(lc: LoopClosure, keyposes: np.ndarray, voxel: float) -> np.ndarray:
-    """Every sub-map cloud at its optimised keypose, downsampled to ``voxel``."""
+    """Every sub-map cloud at its optimised keypose, downsampled to ``voxel``. The map is folded
+    in as it grows, so memory stays near the size of the final map."""
     from kiss_icp.voxelization import voxel_down_sample
 
-    parts = []
+    merged = np.zeros((0, 3))
+    parts: list[np.ndarray] = []
     for sub, pose in zip(lc.submaps, keyposes):
         if sub.cloud is not None and len(sub.cloud):
-            c = sub.cloud.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-            parts.append(voxel_down_sample(c, voxel))
-    if not parts:
-        return np.zeros((0, 3), np.float32)
-    return np.asarray(voxel_down_sample(np.concatenate(parts), voxel), dtype=np.float32)
+            parts.append(voxel_down_sample(sub.cloud.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3], voxel))
+        if sum(len(p) for p in parts) > max(len(merged), 1_000_000):
+            merged = voxel_down_sample(np.concatenate([merged, *parts]), voxel)
+            parts = []
+    if parts:
+        merged = voxel_down_sample(np.concatenate([merged, *parts]), voxel)
+    return np.asarray(merged, dtype=np.float32).reshape(-1, 3)
 
 
 def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
-    """Write every output of a finished run into ``out_dir``; returns the paths written."""
+    """Write every output of a finished run into ``out_dir``; returns the paths written.
+    ``run.json`` is written last, with the peak memory including building the global map."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {name: out / name for name in (
@@ -88,5 +99,6 @@ def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: 
         paths["segments.json"] = out / "segments.json"
         segments.save(paths["segments.json"])
     atomic_write_text(paths["config.yaml"], yaml.safe_dump(lc.config.model_dump(mode="json"), sort_keys=False))
+    run["peak_memory_mb"] = round(peak_memory_mb(), 1)
     atomic_write_text(paths["run.json"], json.dumps(run, indent=1) + "\n")
     return paths
