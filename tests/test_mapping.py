@@ -19,7 +19,6 @@ from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure
 from slam_pr.mapping.segment_source import FileSegments
 from slam_pr.sim.sequence import START_NS
-from tests.conftest import small_config
 
 STRIDE = 2  # every other sweep: 5 Hz is plenty for sub-maps and halves the simulation
 

@@ -137,7 +137,7 @@ def test_rows_get_one_id_each_across_laps_and_directions(driven):
 
 
 def test_turns_are_headlands_one_per_end(driven):
-    labels, kind, end, row = driven["seg"].labels(), driven["kind"], driven["end"], driven["row"]
+    labels, kind, end = driven["seg"].labels(), driven["kind"], driven["end"]
     row_ids = set(labels[kind == ROW].tolist())
     by_end = {e: np.unique(labels[(kind == TURN) & (end == e)]) for e in (1, -1)}
     for e, got in by_end.items():
