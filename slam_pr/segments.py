@@ -114,13 +114,11 @@ class Segments:
 
     @classmethod
     def load(cls, path: str | Path) -> "Segments":
-        path = Path(path)
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except OSError as e:
-            raise InputError(f"cannot read segments file ({e.strerror})", file=path) from e
-        except json.JSONDecodeError as e:
-            raise InputError(f"not valid JSON ({e})", file=path) from e
+        return cls.from_dict(read_json(path), path)
+
+    @classmethod
+    def from_dict(cls, data: dict, path: str | Path | None = None) -> "Segments":
+        """Segments from the parsed ``segments.json`` of ``path`` (named in errors)."""
         try:
             segments = []
             for i, s in enumerate(data["segments"]):
@@ -147,3 +145,14 @@ class Segments:
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"malformed segments file: {e}", file=path) from e
         return cls(segments, frame=str(data.get("frame", "world")), meta=dict(data.get("meta", {})))
+
+
+def read_json(path: str | Path):
+    """The parsed JSON of a segments file; unreadable or invalid is an InputError naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise InputError(f"cannot read segments file ({e.strerror})", file=path) from e
+    except json.JSONDecodeError as e:
+        raise InputError(f"not valid JSON ({e})", file=path) from e

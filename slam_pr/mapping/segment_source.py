@@ -12,7 +12,6 @@ from the trajectory while it is driven.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +20,7 @@ from pr_model.horto import OUTSIDE
 from pr_model.row_boxes import RowBoxes
 from slam_pr.errors import InputError
 from slam_pr.mapping.row_segmenter import RowSegmenter, RowSegmenterParams
-from slam_pr.segments import Segments
+from slam_pr.segments import Segments, read_json
 
 
 class FileSegments:
@@ -83,15 +82,9 @@ class TrajectorySegments:
 
 def load_segments_file(path: str | Path) -> Segments | RowBoxes:
     """``segments.json`` (polygons) or HORTO-3DLM row boxes (``{"angle_deg", "boxes"}``)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as e:
-        raise InputError(f"cannot read segments file ({e.strerror})", file=path) from e
-    except json.JSONDecodeError as e:
-        raise InputError(f"not valid JSON ({e})", file=path) from e
+    data = read_json(path)
     if isinstance(data, dict) and "segments" in data:
-        return Segments.load(path)
+        return Segments.from_dict(data, path)
     if isinstance(data, dict) and ("boxes" in data or "rows" in data):
         from pr_model.errors import DatasetError
 
