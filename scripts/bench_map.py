@@ -66,6 +66,8 @@ from pathlib import Path
 
 import numpy as np
 
+from slam_pr.geometry import rotation_angle_deg
+
 SEQUENCES = ("orchard", "greenhouse")
 SYSTEMS = ("kiss-icp", "slam-pr", "slam-pr-derived", "slam-pr-global", "kiss-slam")
 DEFAULT_SYSTEMS = ("kiss-icp", "slam-pr", "kiss-slam")
@@ -93,12 +95,6 @@ def yaw_deg(T: np.ndarray) -> float:
 def wrap_deg(a: float) -> float:
     """An angle in degrees wrapped to [-180, 180)."""
     return float((a + 180.0) % 360.0 - 180.0)
-
-
-def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle (degrees) of a 3x3 rotation."""
-    c = (np.trace(R) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def relative_error(T_gt: np.ndarray, xyz, yaw: float) -> tuple[float, float]:
@@ -289,28 +285,12 @@ def kiss_slam_config(splitting_distance: float):
     return cfg
 
 
-def se3_power(T: np.ndarray, s: float) -> np.ndarray:
-    import gtsam
-
-    return gtsam.Pose3.Expmap(s * gtsam.Pose3.Logmap(gtsam.Pose3(T))).matrix()
-
-
-def stamp_fraction(times: np.ndarray | None) -> tuple[float, np.ndarray | None]:
-    """Where ``header.stamp`` (time 0) lies in the sweep, as a fraction (1 = the last point), and
-    the per-point times normalised to [0, 1]."""
-    if times is None or len(times) == 0:
-        return 1.0, None
-    t0, t1 = float(times.min()), float(times.max())
-    if t1 <= t0:
-        return 1.0, None
-    return float(np.clip(-t0 / (t1 - t0), 0.0, 1.0)), (times - t0) / (t1 - t0)
-
-
 def run_kiss_slam(bag: str, out: Path, splitting_distance: float) -> dict:
     from kiss_slam.slam import KissSLAM
 
     from slam_pr.io.bag import open_bag
     from slam_pr.io.tum import write_tum
+    from slam_pr.mapping.odometry import stamp_shift, sweep_times
 
     cfg = kiss_slam_config(splitting_distance)
     t0 = time.perf_counter()
@@ -334,14 +314,14 @@ def run_kiss_slam(bag: str, out: Path, splitting_distance: float) -> dict:
             points, times, _ = _finite(scan)
             r = np.linalg.norm(points, axis=1)
             keep = (r < max_range) & (r > min_range)
-            s, norm = stamp_fraction(None if times is None else times[keep])
+            s, norm = sweep_times(None if times is None else times[keep])
             points = np.ascontiguousarray(points[keep])
             before = slam.local_map_graph.last_id
             slam.process_scan(points, norm if norm is not None else np.zeros(0))
             if slam.local_map_graph.last_id != before:
                 keypose_scan[int(slam.local_map_graph.last_id)] = i
             delta = slam.odometry.last_delta
-            shifts.append(np.eye(4) if s >= 1.0 else se3_power(np.linalg.inv(delta), 1.0 - s))
+            shifts.append(stamp_shift(delta, s))
             stamps.append(scan.stamp_ns)
     slam.generate_new_node()
     slam.local_map_graph.erase_last_local_map()

@@ -90,3 +90,8 @@ def invert(pose: np.ndarray) -> np.ndarray:
 def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 4x4 pose to (N, 3) points."""
     return points @ pose[:3, :3].T + pose[:3, 3]
+
+
+def rotation_angle_deg(r: np.ndarray) -> float:
+    """Angle in degrees of the 3x3 rotation ``r`` (0 to 180)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))

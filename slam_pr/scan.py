@@ -43,12 +43,3 @@ class Scan:
     def stamp(self) -> float:
         """``header.stamp`` in seconds (float; use ``stamp_ns`` for exact arithmetic)."""
         return self.stamp_ns * 1e-9
-
-    def normalized_times(self) -> np.ndarray | None:
-        """Per-point times mapped to [0, 1] over the sweep, as KISS-ICP's deskewing expects."""
-        if self.times is None or len(self.times) == 0:
-            return None
-        t0, t1 = float(self.times.min()), float(self.times.max())
-        if t1 <= t0:
-            return None
-        return (self.times - t0) / (t1 - t0)

@@ -14,7 +14,7 @@ import csv
 import numpy as np
 import pytest
 
-from slam_pr.geometry import invert, rpy_to_matrix
+from slam_pr.geometry import invert, rotation_angle_deg, rpy_to_matrix
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure
 from slam_pr.mapping.segment_source import FileSegments
@@ -81,8 +81,7 @@ def loop_errors(lc: LoopClosure, truth: np.ndarray, accepted: bool = True) -> np
             continue
         t = invert(truth[loop.match_scan]) @ truth[loop.query_scan]
         d = invert(t) @ loop.T_match_query
-        angle = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
-        errors.append([np.linalg.norm(d[:3, 3]), angle])
+        errors.append([np.linalg.norm(d[:3, 3]), rotation_angle_deg(d[:3, :3])])
     return np.array(errors).reshape(-1, 2)
 
 

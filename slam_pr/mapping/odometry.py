@@ -79,24 +79,18 @@ class Odometry:
         valid = (r < self.params.max_range - 1e-6) & (r > self.params.min_range + 1e-6)
         points = np.ascontiguousarray(points[valid], dtype=np.float64)
         values = np.zeros(len(points)) if intensity is None else np.asarray(intensity, np.float64)[valid]
-        # Normalised times in [0, 1] and where the stamp lies in them (1 = the last point).
-        stamp_s, norm = 1.0, np.zeros(0)
-        if times is not None and self.params.deskew and len(points):
-            t = np.asarray(times, dtype=np.float64)[valid]
-            t0, t1 = float(t.min()), float(t.max())
-            if t1 > t0:
-                norm = (t - t0) / (t1 - t0)
-                stamp_s = float(np.clip(-t0 / (t1 - t0), 0.0, 1.0))
+        stamp_s, norm = sweep_times(None if times is None or not self.params.deskew else np.asarray(times)[valid])
+        norm = np.zeros(0) if norm is None else norm  # KISS-ICP: empty times = no deskew
         if len(points) < MIN_POINTS:
             self.unregistered += 1
             kiss.last_pose = kiss.last_pose @ kiss.last_delta
             return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
         frame, _ = kiss.register_frame(points, norm)
-        pose_end = kiss.last_pose
-        pose = self._at_stamp(pose_end, kiss.last_delta, stamp_s)
+        shift = stamp_shift(kiss.last_delta, stamp_s)
+        pose = kiss.last_pose @ shift
         if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
-            shift = invert(pose) @ pose_end
-            frame = frame @ shift[:3, :3].T + shift[:3, 3]
+            back = invert(shift)
+            frame = frame @ back[:3, :3].T + back[:3, 3]
         if len(frame) != len(values):  # not expected; never pair intensities with the wrong points
             values = np.zeros(len(frame))
         return pose, np.column_stack([frame, values])
@@ -105,9 +99,28 @@ class Odometry:
     def _at_stamp(pose_end: np.ndarray, delta: np.ndarray, stamp_s: float) -> np.ndarray:
         """The pose at normalised time ``stamp_s`` of a sweep ending at ``pose_end`` that moved by
         ``delta`` over the whole sweep (constant velocity: the fraction 1 - s of it is undone)."""
-        if stamp_s >= 1.0:
-            return pose_end
-        return pose_end @ _se3_power(invert(delta), 1.0 - stamp_s)
+        return pose_end @ stamp_shift(delta, stamp_s)
+
+
+def sweep_times(times: np.ndarray | None) -> tuple[float, np.ndarray | None]:
+    """Where ``header.stamp`` (time 0) lies in a sweep, as a fraction (1 = its last point), and the
+    per-point times normalised to [0, 1] as KISS-ICP's deskewing expects; ``(1.0, None)`` without
+    usable times (none, or all equal)."""
+    if times is None or len(times) == 0:
+        return 1.0, None
+    t = np.asarray(times, dtype=np.float64)
+    t0, t1 = float(t.min()), float(t.max())
+    if t1 <= t0:
+        return 1.0, None
+    return float(np.clip(-t0 / (t1 - t0), 0.0, 1.0)), (t - t0) / (t1 - t0)
+
+
+def stamp_shift(delta: np.ndarray, stamp_s: float) -> np.ndarray:
+    """The sensor pose at normalised time ``stamp_s`` in the frame of the sweep's end, for a sweep
+    that moved by ``delta`` (constant velocity: the fraction ``1 - stamp_s`` of it is undone)."""
+    if stamp_s >= 1.0:
+        return np.eye(4)
+    return _se3_power(invert(delta), 1.0 - stamp_s)
 
 
 def _se3_power(t: np.ndarray, s: float) -> np.ndarray:

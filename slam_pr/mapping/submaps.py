@@ -39,7 +39,7 @@ import numpy as np
 from pydantic import Field
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert
+from slam_pr.geometry import invert, rotation_angle_deg
 
 
 class SubmapParams(StrictModel):
@@ -140,8 +140,10 @@ class SubmapBuilder:
         if len(history) < 2:
             return False
         deviation = invert(history[1] @ invert(history[0]) @ history[1]) @ pose
-        angle = np.degrees(np.arccos(np.clip((np.trace(deviation[:3, :3]) - 1) / 2, -1.0, 1.0)))
-        return bool(np.linalg.norm(deviation[:3, 3]) > self.params.max_jump or angle > self.params.max_jump_deg)
+        return bool(
+            np.linalg.norm(deviation[:3, 3]) > self.params.max_jump
+            or rotation_angle_deg(deviation[:3, :3]) > self.params.max_jump_deg
+        )
 
     def flush(self) -> None:
         """Close the sub-map in progress (end of the sequence)."""

@@ -60,6 +60,7 @@ import small_gicp
 from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
+from slam_pr.geometry import rotation_angle_deg
 
 
 class VerificationParams(StrictModel):
@@ -266,7 +267,7 @@ def verify(
     if correction > p.max_correction:
         failed.append(f"correction {correction:.1f} m > {p.max_correction} m")
     if path_distance is not None:
-        turn = np.degrees(np.arccos(np.clip((np.trace(init[:3, :3].T @ T[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        turn = rotation_angle_deg(init[:3, :3].T @ T[:3, :3])
         allowed = p.rotation_floor + p.rotation_drift * path_distance
         if turn > allowed:
             failed.append(f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m")
