@@ -112,7 +112,6 @@ class LoopClosure:
         self.stamps_ns: list[int] = []
         self.scan_poses: list[np.ndarray] = []  # odometry pose per scan
         self.scan_submap: list[int] = []
-        self._described: list[bool] = []
         self._pending: list[int] = []
         self.timer = _Timer()
         self.counts: dict[str, int] = defaultdict(int)
@@ -220,10 +219,10 @@ class LoopClosure:
         self.timer.add("graph", t)
 
     def _query_ready(self, final: bool) -> None:
-        newest = len(self.submaps) - 1 if not final else len(self.submaps) + self.config.query_delay
+        last_ready = len(self.submaps) - 1 - self.config.query_delay
         still = []
         for k in self._pending:
-            if final or (k <= newest - self.config.query_delay and self.segments.is_settled(k)):
+            if final or (k <= last_ready and self.segments.is_settled(k)):
                 self._query(k)
             else:
                 still.append(k)
