@@ -31,6 +31,53 @@ def _autocast_dtype(t: Tensor) -> torch.dtype | None:
     return None
 
 
+class _KernelMapProduct(torch.autograd.Function):
+    """``sum_k scatter(gather(feats, in_k) @ weight[k], out_k)`` with a hand-written backward.
+
+    Autograd through the per-offset gathers would give every offset a zero-filled gradient the
+    size of all of ``feats`` (and of all of ``weight`` for ``weight[k]``), summed afterwards:
+    that cost more than the matmuls. Here the backward accumulates into one buffer each:
+    ``grad_feats[in_k] += grad_out[out_k] @ weight[k].T`` and
+    ``grad_weight[k] = feats[in_k].T @ grad_out[out_k]``.
+    """
+
+    @staticmethod
+    def forward(ctx, feats: Tensor, weight: Tensor, kmap: KernelMap, acc: torch.dtype) -> Tensor:
+        ctx.save_for_backward(feats, weight)
+        ctx.kmap = kmap
+        if kmap.identity is not None:
+            out = (feats @ weight[kmap.identity]).to(acc)
+        else:
+            out = torch.zeros((kmap.n_out, weight.shape[2]), dtype=acc, device=feats.device)
+        for k, in_k, out_k in kmap.pairs():
+            out.index_add_(0, out_k, (feats.index_select(0, in_k) @ weight[k]).to(acc))
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out: Tensor):
+        feats, weight = ctx.saved_tensors
+        kmap: KernelMap = ctx.kmap
+        g = grad_out.to(feats.dtype)
+        grad_feats = grad_weight = None
+        need_feats, need_weight = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if need_weight:
+            grad_weight = torch.zeros_like(weight)
+        if need_feats:
+            if kmap.identity is not None:
+                grad_feats = (g @ weight[kmap.identity].T).to(feats.dtype)
+            else:
+                grad_feats = torch.zeros_like(feats)
+        if need_weight and kmap.identity is not None:
+            grad_weight[kmap.identity] = feats.T @ g
+        for k, in_k, out_k in kmap.pairs():
+            g_k = g.index_select(0, out_k)
+            if need_feats:
+                grad_feats.index_add_(0, in_k, g_k @ weight[k].T)
+            if need_weight:
+                grad_weight[k] = feats.index_select(0, in_k).T @ g_k
+        return grad_feats, grad_weight, None, None
+
+
 def apply_kernel_map(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     """Output features (kmap.n_out, out) of ``sum_k scatter(gather(feats, in_k) @ weight[k], out_k)``.
 
@@ -46,13 +93,9 @@ def apply_kernel_map(feats: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:
     low = _autocast_dtype(feats)
     if low is not None and low != acc:
         feats, weight = feats.to(low), weight.to(low)
-    if kmap.identity is not None:
-        out = (feats @ weight[kmap.identity]).to(acc)
     else:
-        out = torch.zeros((kmap.n_out, weight.shape[2]), dtype=acc, device=feats.device)
-    for k, in_k, out_k in kmap.pairs():
-        out.index_add_(0, out_k, (feats.index_select(0, in_k) @ weight[k]).to(acc))
-    return out
+        feats, weight = feats.to(acc), weight.to(acc)
+    return _KernelMapProduct.apply(feats, weight, kmap, acc)
 
 
 class SparseConv3d(nn.Module):
