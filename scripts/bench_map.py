@@ -12,9 +12,9 @@ Sequences (simulated once into ``--work`` and reused while their settings do not
   indoors). VLP-32 for both, so that every system sees the same sensor; its ``header.stamp``
   is the end of the sweep.
 
-Systems, each in its own child process (its time and peak memory, ``ru_maxrss`` from
-``wait4``, are its own; one that crashes or runs past ``--timeout`` is reported as failed and
-the others still run):
+Systems, each in its own child process (its time and peak memory, ``VmHWM`` since its exec,
+are its own; ``wait4``'s ``ru_maxrss`` only for a child that died; one that crashes or runs past
+``--timeout`` is reported as failed and the others still run):
 
 - ``kiss-icp``: slam-pr's :class:`Odometry` (KISS-ICP with slam-pr's settings) alone over the
   bag. The reference for the time budget (slam-pr <= 1.5x).
@@ -66,6 +66,9 @@ from pathlib import Path
 
 import numpy as np
 
+from slam_pr.evaluation.loops import (
+    FALSE_TRANSLATION_M, FALSE_YAW_DEG, is_false_loop, loop_errors, relative_error, yaw_deg,
+)
 from slam_pr.geometry import rotation_angle_deg
 
 SEQUENCES = ("orchard", "greenhouse")
@@ -78,59 +81,11 @@ LABELS = {
     "slam-pr-global": "slam-pr (segment constraint off)",
     "kiss-slam": "kiss-slam",
 }
-FALSE_TRANSLATION_M = 0.5
-FALSE_YAW_DEG = 2.0
 GOAL_ATE_RATIO = 0.5
 GOAL_TIME_RATIO = 1.5
 
 
-# --- pure helpers (tested in tests/test_bench_map.py) ---------------------------------------
-
-
-def yaw_deg(T: np.ndarray) -> float:
-    """Yaw (degrees) of a 4x4 pose, as ``loops.csv`` writes it."""
-    return float(np.degrees(np.arctan2(T[1, 0], T[0, 0])))
-
-
-def wrap_deg(a: float) -> float:
-    """An angle in degrees wrapped to [-180, 180)."""
-    return float((a + 180.0) % 360.0 - 180.0)
-
-
-def relative_error(T_gt: np.ndarray, xyz, yaw: float) -> tuple[float, float]:
-    """Translation (m, norm of the difference) and yaw (deg, wrapped) errors of an estimated
-    relative pose given as translation ``xyz`` and ``yaw`` degrees against the 4x4 ``T_gt``."""
-    dt_m = float(np.linalg.norm(np.asarray(xyz, dtype=np.float64) - T_gt[:3, 3]))
-    return dt_m, abs(wrap_deg(yaw - yaw_deg(T_gt)))
-
-
-def is_false_loop(dt_m: float, dyaw_deg: float, max_m: float = FALSE_TRANSLATION_M,
-                  max_deg: float = FALSE_YAW_DEG) -> bool:
-    return bool(dt_m > max_m or dyaw_deg > max_deg)
-
-
-def loop_errors(loops: list[dict], gt_by_stamp: dict[int, np.ndarray], accepted: bool = True) -> list[dict]:
-    """Each accepted (``accepted=False``: each rejected) ``loops.csv`` row (dict of strings) with
-    its ground-truth errors added: ``dt_m``, ``dyaw_deg``, ``false``. Rows whose stamps have no
-    ground truth get ``false=None``."""
-    out = []
-    for row in loops:
-        if (int(row["accepted"]) == 1) != accepted:
-            continue
-        q, m = int(row["query_stamp"]), int(row["match_stamp"])
-        rec = {k: row[k] for k in ("query", "match", "query_scan", "match_scan", "query_segment",
-                                   "match_segment", "fitness", "overlap", "rmse", "descriptor_distance", "reason")
-               if k in row}
-        rec |= {"x": float(row["x"]), "y": float(row["y"]), "z": float(row["z"]), "yaw_deg": float(row["yaw_deg"])}
-        if q not in gt_by_stamp or m not in gt_by_stamp:
-            out.append(rec | {"dt_m": None, "dyaw_deg": None, "false": None})
-            continue
-        T_gt = np.linalg.inv(gt_by_stamp[m]) @ gt_by_stamp[q]
-        d_t, d_yaw = relative_error(T_gt, (rec["x"], rec["y"], rec["z"]), rec["yaw_deg"])
-        gt_dist = float(np.linalg.norm(T_gt[:3, 3]))
-        out.append(rec | {"dt_m": round(d_t, 4), "dyaw_deg": round(d_yaw, 3), "gt_distance_m": round(gt_dist, 2),
-                          "false": is_false_loop(d_t, d_yaw)})
-    return out
+# --- pure helpers (tested in tests/test_bench_map.py; the loop test itself is slam_pr.evaluation.loops) ---
 
 
 def local_odometry_error(gt_by_stamp: dict[int, np.ndarray], stamps: np.ndarray, poses: np.ndarray, i: int,
@@ -186,10 +141,16 @@ def sequence_config(name: str, max_scans: int | None):
 
 def prepare_sequence(name: str, max_scans: int | None, work: Path) -> dict:
     """Simulate a sequence into ``work`` unless an identical one is already there."""
+    folder = work / (name if max_scans is None else f"{name}_{max_scans}scans")
+    return simulate_cached(name, sequence_config(name, max_scans), folder)
+
+
+def simulate_cached(name: str, cfg, folder: Path) -> dict:
+    """Simulate the ``SimConfig`` ``cfg`` into ``folder`` unless the same simulation is already
+    there (``bench_sequence.json`` holds its config); the sequence's facts (also used by
+    scripts/bench_suite.py)."""
     from slam_pr.sim.sequence import bag_path, simulate
 
-    cfg = sequence_config(name, max_scans)
-    folder = work / (name if max_scans is None else f"{name}_{max_scans}scans")
     marker = folder / "bench_sequence.json"
     wanted = cfg.model_dump(mode="json")
     bag = bag_path(folder, cfg.resolved())
@@ -248,11 +209,14 @@ def run_kiss_icp(bag: str, out: Path) -> dict:
             "unregistered_scans": odom.unregistered}
 
 
-def run_slam_pr(bag: str, out: Path, segments: str | None, same_segment: bool = True) -> dict:
+def run_slam_pr(bag: str, out: Path, segments: str | None, same_segment: bool = True,
+                config: str | None = None) -> dict:
+    """``map_bag`` with ``MapConfig()``, or the YAML ``config`` (a ``config.yaml`` / ``--config``)."""
+    from slam_pr.config_io import load_model
     from slam_pr.mapping.config import MapConfig
     from slam_pr.mapping.map_bag import map_bag
 
-    cfg = MapConfig()
+    cfg = MapConfig() if config is None else load_model(MapConfig, config)
     if not same_segment:
         cfg = cfg.model_copy(update={"candidates": cfg.candidates.model_copy(update={"same_segment": False})})
     t0 = time.perf_counter()
@@ -308,6 +272,9 @@ def run_kiss_slam(bag: str, out: Path, splitting_distance: float) -> dict:
     slam.closer.compute = recorded
     stamps, shifts = [], []  # shift: sweep-end pose -> pose at the stamp (body frame)
     keypose_scan = {0: 0}  # local map id -> scan whose (sweep-end) pose is its keypose
+    # Its odometry alone (sweep-end poses), chained over its local maps before any closure: the
+    # odometry restarts from the identity in each new local map, whose keypose is the last pose.
+    odometry, chain = [], np.eye(4)
     max_range, min_range = cfg.odometry.preprocessing.max_range, cfg.odometry.preprocessing.min_range
     with open_bag(bag) as reader:
         for i, scan in enumerate(reader):
@@ -320,6 +287,10 @@ def run_kiss_slam(bag: str, out: Path, splitting_distance: float) -> dict:
             slam.process_scan(points, norm if norm is not None else np.zeros(0))
             if slam.local_map_graph.last_id != before:
                 keypose_scan[int(slam.local_map_graph.last_id)] = i
+                chain = chain @ slam.local_map_graph[before].local_trajectory[-1]
+                odometry.append(chain)
+            else:
+                odometry.append(chain @ slam.odometry.last_pose)
             delta = slam.odometry.last_delta
             shifts.append(stamp_shift(delta, s))
             stamps.append(scan.stamp_ns)
@@ -333,6 +304,8 @@ def run_kiss_slam(bag: str, out: Path, splitting_distance: float) -> dict:
     at_stamp = np.array([p @ sh for p, sh in zip(poses, shifts)])
     write_tum(out / "trajectory.tum", np.array(stamps, dtype=np.int64), at_stamp)
     elapsed = time.perf_counter() - t0
+    write_tum(out / "kiss_slam_odometry.tum", np.array(stamps, dtype=np.int64),
+              np.array([p @ sh for p, sh in zip(odometry, shifts)]))
     for c in checks:  # scans and stamps of the two keyposes, and the keypose's sweep-end shift
         for role in ("ref", "query"):
             k = keypose_scan.get(c[role])
@@ -340,6 +313,7 @@ def run_kiss_slam(bag: str, out: Path, splitting_distance: float) -> dict:
             c[f"{role}_stamp"] = None if k is None else int(stamps[k])
             c[f"{role}_shift"] = None if k is None else shifts[k].tolist()
     return {"time_s": elapsed, "scans": len(stamps), "trajectory": str(out / "trajectory.tum"),
+            "kiss_slam_odometry": str(out / "kiss_slam_odometry.tum"),
             "closures": [[int(a), int(b)] for a, b in slam.closures], "closure_checks": checks,
             "local_maps": len(keypose_scan), "splitting_distance_m": splitting_distance,
             "config": cfg.model_dump(mode="json")}
@@ -352,11 +326,11 @@ def child_main(args) -> None:
     if name == "kiss-icp":
         res = run_kiss_icp(args.bag, out)
     elif name == "slam-pr":
-        res = run_slam_pr(args.bag, out, args.segments)
+        res = run_slam_pr(args.bag, out, args.segments, config=args.map_config)
     elif name == "slam-pr-derived":
-        res = run_slam_pr(args.bag, out, None)
+        res = run_slam_pr(args.bag, out, None, config=args.map_config)
     elif name == "slam-pr-global":
-        res = run_slam_pr(args.bag, out, args.segments, same_segment=False)
+        res = run_slam_pr(args.bag, out, args.segments, same_segment=False, config=args.map_config)
     elif name == "kiss-slam":
         res = run_kiss_slam(args.bag, out, args.splitting_distance)
     else:
@@ -364,14 +338,31 @@ def child_main(args) -> None:
     import resource
 
     res["self_peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    res["own_peak_memory_mb"] = own_peak_memory_mb()
     (out / "result.json").write_text(json.dumps(res, indent=1) + "\n")
+
+
+def own_peak_memory_mb() -> float | None:
+    """This process's peak RSS since its ``exec`` (``VmHWM``), MB; None where /proc is missing.
+    Not ``ru_maxrss``: Linux carries the parent's peak RSS over ``fork``/``exec`` into it, so a
+    child of a parent that simulated a 0.5 GB sequence reports at least 0.5 GB."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except (OSError, ValueError, IndexError):
+        pass
+    return None
 
 
 # --- systems (parent side) --------------------------------------------------------------------
 
 
-def run_child(name: str, seq: dict, out: Path, args) -> dict:
-    """Run one system in a child process; its result plus wall time and peak RSS (wait4)."""
+def run_child(name: str, seq: dict, out: Path, args, extra: list[str] | tuple[str, ...] = ()) -> dict:
+    """Run one system in a child process; its result plus wall time and peak RSS (its own
+    ``VmHWM``; ``wait4``'s for one that died). ``extra``: more child arguments (``--map-config
+    FILE``). ``args`` needs ``timeout``, ``reuse_runs`` and ``splitting_distance``."""
     out.mkdir(parents=True, exist_ok=True)
     result_file, process_file = out / "result.json", out / "process.json"
     if args.reuse_runs and result_file.exists() and process_file.exists():
@@ -379,7 +370,7 @@ def run_child(name: str, seq: dict, out: Path, args) -> dict:
     result_file.unlink(missing_ok=True)
     process_file.unlink(missing_ok=True)
     cmd = [sys.executable, str(Path(__file__).resolve()), "--run-system", name, "--bag", seq["bag"],
-           "--run-out", str(out), "--splitting-distance", str(args.splitting_distance)]
+           "--run-out", str(out), "--splitting-distance", str(args.splitting_distance), *extra]
     if Path(seq["segments"]).exists():
         cmd += ["--segments", seq["segments"]]
     log = out / "log.txt"
@@ -405,8 +396,12 @@ def run_child(name: str, seq: dict, out: Path, args) -> dict:
         lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
         last = lines[-1][-300:] if lines else "no output"  # the exception, for a Python error
         return info | {"status": "failed", "error": f"exit {proc.returncode}: {last}"}
+    result = json.loads(result_file.read_text())
+    if result.get("own_peak_memory_mb"):  # the child's own peak, not this process's (see own_peak_memory_mb)
+        info["wait4_peak_memory_mb"] = info["peak_memory_mb"]
+        info["peak_memory_mb"] = result["own_peak_memory_mb"]
     process_file.write_text(json.dumps(info, indent=1) + "\n")
-    return info | {"status": "ok"} | json.loads(result_file.read_text())
+    return info | {"status": "ok"} | result
 
 
 def evaluate(name: str, res: dict, gt_stamps, gt_poses) -> dict:
@@ -618,6 +613,7 @@ def main(argv=None) -> int:
     ap.add_argument("--bag", help=argparse.SUPPRESS)
     ap.add_argument("--segments", help=argparse.SUPPRESS)
     ap.add_argument("--run-out", help=argparse.SUPPRESS)
+    ap.add_argument("--map-config", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.run_system:
         child_main(args)

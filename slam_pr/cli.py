@@ -54,6 +54,11 @@ class Gnss(str, Enum):
     none = "none"
 
 
+class ExportCloud(str, Enum):
+    scan = "scan"
+    merged = "merged"
+
+
 def _version(value: bool) -> None:
     if value:
         from slam_pr import __version__
@@ -147,6 +152,12 @@ def map_(
         False, "--no-segment-constraint", help="Accept candidates from any segment (to measure the constraint)."
     ),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad messages and salvage damaged bags."),
+    export_horto: Optional[Path] = typer.Option(
+        None, "--export-horto", help="Then export the bag as a HORTO-3DLM sequence here (see slam-pr export)."
+    ),
+    export_cloud: ExportCloud = typer.Option(
+        ExportCloud.scan, "--export-cloud", help="With --export-horto: one deskewed scan per pose, or merged clouds."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Map a bag: KISS-ICP odometry, segment-constrained loop closures, GTSAM pose graph."""
@@ -163,6 +174,10 @@ def map_(
     if no_segment_constraint:
         data["candidates"]["same_segment"] = False
     cfg = load_model(MapConfig, data, name=str(config) if config else "command line")
+    if export_horto is not None:  # refuse a non-empty export folder before mapping, not after
+        from slam_pr.horto_export import check_export_dir
+
+        check_export_dir(export_horto, protect=[out, *bag])
     with progress_bar("map", enabled=not quiet) as update:
         run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, progress=update)
     counts = run.run["counts"]
@@ -171,6 +186,29 @@ def map_(
         "loops accepted": counts["accepted"], "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
+    if export_horto is not None:
+        _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, skip_bad=skip_bad,
+                quiet=quiet)
+
+
+@app.command()
+def evaluate(
+    map_dir: Path = typer.Argument(..., help="Output folder of slam-pr map (trajectory.tum, odometry.tum, loops.csv)."),
+    reference: Path = typer.Option(
+        ..., "--reference", "-r",
+        help="TUM file, or a bag with nav_msgs/Odometry (default /ground_truth) or sensor_msgs/NavSatFix (/gnss).",
+    ),
+    reference_topic: Optional[str] = typer.Option(
+        None, "--reference-topic", help="Bag topic of the reference; default /ground_truth, else the only Odometry, else /gnss."
+    ),
+    tolerance: float = typer.Option(0.05, "--tolerance", min=0.0, help="s, largest stamp difference of a pose pair."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the report; default MAP_DIR."),
+) -> None:
+    """Drift (ATE, RPE, KITTI %) before and after loop closure, and loop precision/recall, against a reference."""
+    from slam_pr.evaluation import evaluate_run
+
+    ev = evaluate_run(map_dir, reference, topic=reference_topic, tolerance_s=tolerance, out_dir=out)
+    _print_summary("evaluated", ev.summary())
 
 
 @app.command("dump-config")
@@ -181,6 +219,54 @@ def dump_config() -> None:
     from slam_pr.mapping.config import MapConfig
 
     typer.echo(yaml.safe_dump(MapConfig().model_dump(mode="json"), sort_keys=False), nl=False)
+
+
+@app.command()
+def export(
+    bag: list[Path] = typer.Argument(..., help="The bag (or split bags) that slam-pr map mapped."),
+    map_dir: Path = typer.Option(..., "--map", "-m", help="Output folder of slam-pr map (trajectory.tum)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Folder of the HORTO-3DLM sequence (must be empty or new)."),
+    cloud: ExportCloud = typer.Option(
+        ExportCloud.scan, "--cloud", help="scan: one deskewed scan per pose; merged: ON23-style merged clouds (16 beams)."
+    ),
+    topic: Optional[str] = typer.Option(None, "--topic", "-t", help="PointCloud2 topic; default: the only one."),
+    segments: Optional[Path] = typer.Option(
+        None, "--segments", help="segments.json or HORTO row boxes; default: MAP/segments.json, else derived."
+    ),
+    merge_distance: Optional[float] = typer.Option(
+        None, "--merge-distance", min=0.0, help="m of path either side merged into a cloud (--cloud merged)."
+    ),
+    skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad messages and bag scans the map lacks."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    """Export a mapped bag as a HORTO-3DLM sequence: clouds deskewed with the loop-closed trajectory,
+    its poses as ground truth, segment labels, triplets and loop ground truth."""
+    _export(bag, map_dir, out, cloud.value, topic=topic, segments=segments, merge_distance=merge_distance,
+            skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
+
+
+def _export(bag, map_dir: Path, out: Path, cloud: str, *, topic: Optional[str], segments: Optional[Path],
+            merge_distance: Optional[float] = None, skip_bad: bool = False, overwrite: bool = False,
+            quiet: bool = False) -> None:
+    from slam_pr.horto_export import MERGE_DISTANCE, export_horto, read_export_info
+    from slam_pr.progress import progress_bar
+
+    with progress_bar(f"export {cloud}", enabled=not quiet) as update:
+        seq = export_horto(
+            bag, map_dir, out, cloud=cloud, topic=topic, segments_file=segments, skip_bad=skip_bad,
+            merge_distance=MERGE_DISTANCE if merge_distance is None else merge_distance, progress=update,
+            overwrite=overwrite,
+        )
+    info = read_export_info(seq)
+    counts = info["counts"]
+    _print_summary("exported", {
+        "scans": counts["scans"], "cloud": cloud, "labels": info["labels"],
+        "segments": f"{counts['segments']} ({counts['outside_segments']} scans outside)",
+        "triplet anchors": counts["triplet_anchors"], "eval queries": counts["eval_queries"],
+        "gps": "ENU at the first fix" if info["gps"] else "none (no fixes)", "time": f"{info['seconds']:.1f} s",
+        "out": str(out),
+    })
 
 
 def _print_summary(title: str, values: dict) -> None:

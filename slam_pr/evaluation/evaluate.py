@@ -1,0 +1,243 @@
+"""``slam-pr evaluate`` as a Python function: judge an output folder of ``slam-pr map`` against a
+reference and write ``evaluation.json``, ``report.md`` and its figures.
+
+    from slam_pr.evaluation import evaluate_run
+
+    ev = evaluate_run("out/map", "out/sim/ground_truth.tum")
+    ev.ate_before, ev.ate_after        # ATE RMSE (m) of odometry.tum and trajectory.tum
+    ev.precision, ev.recall            # loops (None without reference orientations)
+    ev.to_dict()                       # everything evaluation.json holds
+
+What each number means is in :mod:`slam_pr.evaluation.metrics` (association, alignment, ATE,
+RPE, drift) and :mod:`slam_pr.evaluation.loops` (precision, recall); ``evaluation.json`` repeats
+the definitions.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from slam_pr.errors import InputError
+from slam_pr.geometry import invert
+from slam_pr.evaluation import loops as loops_mod
+from slam_pr.evaluation import metrics
+from slam_pr.evaluation.reference import Reference, load_reference
+
+DEFINITIONS = {
+    "association": "each pose of the sparser trajectory paired with the nearest-stamped pose of the other, "
+                   "when the stamps differ by at most tolerance_s; unpaired poses are left out",
+    "alignment": "the rigid transform (rotation + translation, no scale) that best fits the estimate's paired positions "
+                 "to the reference's (Umeyama, evo). 'SE(3)': the reference has full poses. 'translation only': the "
+                 "reference has positions only (GNSS); the same fit on positions, and only translation errors exist",
+    "ate_m": "|R p_est + t - p_ref| per paired pose after the alignment (evo APE, translation part)",
+    "rpe_translation_m": "for each reference pose i and the later pose j about delta m of reference path on "
+                         "(within 10 %, all pairs; evo RPE): |translation of inv(inv(Q_i) Q_j) inv(P_i) P_j|; "
+                         "positions only: |R (p_j - p_i) - (q_j - q_i)|",
+    "drift": "KITTI devkit style: segments from every 1 m of reference path to the first pose at least L m further, "
+             "L in lengths_m; E = inv(inv(Q_i) Q_j) inv(P_i) P_j; translation_pct = mean |t(E)| / L x 100, "
+             "rotation_deg_per_m = mean angle(R(E)) / L, over all segments of all lengths; lengths longer than the "
+             "path are skipped",
+    "true_loop": "an accepted loop whose relative pose T_match_query (loops.csv x y z yaw_deg) is within 0.5 m "
+                 "(translation) and 2 deg (yaw) of the reference's inv(Q_match) Q_query at the two keypose stamps",
+    "precision": "true accepted loops / accepted loops with a reference pose at both stamps",
+    "recall": "revisit queries with at least one true accepted loop / revisit queries; a revisit query is a sub-map "
+              "whose keypose the reference puts within revisit_radius_m of the keypose of a sub-map at least "
+              "candidates.exclude_recent m of odometry path earlier, in the same segment when the run kept loops "
+              "within segments and left segments.json (sub-maps rebuilt from odometry.tum with config.yaml's "
+              "submaps settings; a keypose's segment is that of its reference position moved into the map frame)",
+}
+
+
+@dataclass
+class Evaluation:
+    """The result of :func:`evaluate_run`."""
+
+    map_dir: Path
+    reference: Reference
+    alignment: str  # "SE(3)" or "translation only"
+    optimised: metrics.TrajectoryMetrics
+    odometry: metrics.TrajectoryMetrics | None
+    loops: loops_mod.LoopMetrics | None
+    settings: dict
+    notes: list[str] = field(default_factory=list)
+    files: dict[str, str] = field(default_factory=dict)
+    loop_rows: list[dict] = field(default_factory=list, repr=False)
+    segments: object | None = field(default=None, repr=False)  # Segments in the map frame, or None
+
+    @property
+    def ate_after(self) -> float:
+        """ATE RMSE (m) of the optimised trajectory."""
+        return self.optimised.ate["rmse"]
+
+    @property
+    def ate_before(self) -> float | None:
+        """ATE RMSE (m) of the odometry alone (None without ``odometry.tum``)."""
+        return None if self.odometry is None else self.odometry.ate["rmse"]
+
+    @property
+    def precision(self) -> float | None:
+        return None if self.loops is None else self.loops.precision
+
+    @property
+    def recall(self) -> float | None:
+        return None if self.loops is None else self.loops.recall
+
+    def to_dict(self) -> dict:
+        return {
+            "map_dir": str(self.map_dir),
+            "reference": self.reference.to_dict(),
+            "alignment": self.alignment,
+            "alignment_method": "Umeyama rigid fit (rotation + translation, no scale) of positions, evo",
+            "headline": {"ate_before_m": self.ate_before, "ate_after_m": self.ate_after,
+                         "precision": self.precision, "recall": self.recall},
+            "trajectories": {"odometry": None if self.odometry is None else self.odometry.to_dict(),
+                             "optimised": self.optimised.to_dict()},
+            "loops": None if self.loops is None else self.loops.to_dict(),
+            "settings": self.settings,
+            "definitions": DEFINITIONS,
+            "notes": self.notes,
+            "files": self.files,
+        }
+
+    def summary(self) -> dict:
+        """A few lines for a person (the CLI prints them)."""
+
+        def m(x, fmt="{:.3f} m"):
+            return "-" if x is None else fmt.format(x)
+
+        opt, odo = self.optimised, self.odometry
+        out = {"reference": f"{self.reference.source} ({len(self.reference)} records, {self.alignment} alignment)",
+               "matched": f"{len(opt.association)} of {opt.association.estimate_records} poses "
+                          f"(within {opt.association.tolerance_s} s)",
+               "ATE before -> after": f"{m(self.ate_before)} -> {m(self.ate_after)}"}
+        for key in opt.rpe:
+            before = None if odo is None else odo.rpe[key]["rmse"]
+            out[f"RPE {key} before -> after"] = f"{m(before, '{:.4f} m')} -> {m(opt.rpe[key]['rmse'], '{:.4f} m')}"
+        d0 = None if odo is None else odo.drift
+        out["drift before -> after"] = (
+            f"{m(d0 and d0['translation_pct'], '{:.2f} %')} -> {m(opt.drift['translation_pct'], '{:.2f} %')}, "
+            f"{m(d0 and d0['rotation_deg_per_m'], '{:.4f} deg/m')} -> {m(opt.drift['rotation_deg_per_m'], '{:.4f} deg/m')}")
+        if self.loops is not None:
+            lp = self.loops
+            out["loops"] = (f"{lp.accepted} accepted, {lp.true_accepted} true; precision {m(lp.precision, '{:.2f}')}, "
+                            f"recall {m(lp.recall, '{:.2f}')}")
+        if "report.md" in self.files:
+            out["report"] = self.files["report.md"]
+        return out
+
+
+def evaluate_run(
+    map_dir: str | Path,
+    reference: str | Path | Reference,
+    *,
+    topic: str | None = None,
+    tolerance_s: float = metrics.DEFAULT_TOLERANCE_S,
+    out_dir: str | Path | None = None,
+    rpe_deltas: Sequence[float] = metrics.RPE_DELTAS_M,
+    drift_lengths: Sequence[float] = metrics.DRIFT_LENGTHS_M,
+    drift_step_m: float = metrics.DRIFT_STEP_M,
+    revisit_radius_m: float = loops_mod.REVISIT_RADIUS_M,
+    write_report: bool = True,
+) -> Evaluation:
+    """Evaluate the output folder ``map_dir`` of ``slam-pr map`` against ``reference`` (a TUM
+    file, a bag, read from ``topic``, or a loaded :class:`Reference`).
+
+    Writes ``evaluation.json``, ``report.md`` and PNG figures into ``out_dir`` (default
+    ``map_dir``) unless ``write_report`` is False.
+
+    Raises:
+        InputError: a missing folder, ``trajectory.tum`` or reference, a reference with nothing
+            usable, or too few poses paired with it.
+    """
+    from slam_pr.io.tum import read_tum
+
+    if tolerance_s < 0:
+        raise ValueError("tolerance_s must be >= 0")
+    map_dir = Path(map_dir)
+    if not map_dir.is_dir():
+        raise InputError("map output folder not found", file=map_dir)
+    trajectory = map_dir / "trajectory.tum"
+    if not trajectory.is_file():
+        raise InputError("no trajectory.tum here: not an output folder of slam-pr map", file=map_dir)
+    ref = reference if isinstance(reference, Reference) else load_reference(reference, topic)
+    notes: list[str] = []
+    cfg = _map_config(map_dir, notes)
+
+    def measure(name: str, path: Path) -> metrics.TrajectoryMetrics:
+        stamps, poses = read_tum(path)
+        try:
+            return metrics.evaluate_trajectory(
+                name, ref.stamps_ns, ref.positions, ref.poses, stamps, poses, tolerance_s=tolerance_s,
+                rpe_deltas=rpe_deltas, drift_lengths=drift_lengths, drift_step_m=drift_step_m)
+        except ValueError as e:
+            raise InputError(f"against the reference {ref.path}: {e}", file=path) from None
+
+    optimised = measure("optimised", trajectory)
+    odometry_file = map_dir / "odometry.tum"
+    odometry = measure("odometry", odometry_file) if odometry_file.is_file() else None
+    odom_stamps = odom_positions = None
+    if odometry is None:
+        notes.append("no odometry.tum: no 'before' figures and no loop recall")
+    else:
+        odom_stamps, odom_poses = read_tum(odometry_file)
+        odom_positions = odom_poses[:, :3, 3]
+
+    segments = None
+    if (map_dir / "segments.json").is_file():
+        from slam_pr.segments import Segments
+
+        segments = Segments.load(map_dir / "segments.json")
+
+    loop_rows: list[dict] = []
+    loops = None
+    loops_file = map_dir / "loops.csv"
+    if loops_file.is_file():
+        loop_rows = loops_mod.read_loops(loops_file)
+        if ref.has_orientation:
+            segment_of = None
+            if segments is not None and len(segments) and cfg.candidates.same_segment:
+                to_map = invert(optimised.alignment)  # reference frame -> map frame
+
+                def segment_of(positions):
+                    return segments.label((positions @ to_map[:3, :3].T + to_map[:3, 3])[:, :2])
+
+            lookup = loops_mod.StampLookup(ref.stamps_ns, ref.poses, int(round(tolerance_s * 1e9)))
+            loops = loops_mod.loop_metrics(
+                loop_rows, lookup, odom_stamps, odom_positions, submap_distance=cfg.submaps.distance,
+                submap_max_scans=cfg.submaps.max_scans, exclude_recent=cfg.candidates.exclude_recent,
+                revisit_radius_m=revisit_radius_m, segment_of=segment_of)
+        else:
+            notes.append("loops not judged: the reference has positions only, and a loop's correctness needs "
+                         "reference orientations")
+    else:
+        notes.append("no loops.csv: loops not judged")
+
+    ev = Evaluation(
+        map_dir=map_dir, reference=ref, alignment="SE(3)" if ref.has_orientation else "translation only",
+        optimised=optimised, odometry=odometry, loops=loops,
+        settings={"tolerance_s": tolerance_s, "rpe_deltas_m": [float(d) for d in rpe_deltas],
+                  "rpe_relative_tolerance": metrics.RPE_REL_TOL, "drift_lengths_m": [float(x) for x in drift_lengths],
+                  "drift_step_m": drift_step_m, "revisit_radius_m": revisit_radius_m,
+                  "loop_true_within": {"translation_m": loops_mod.FALSE_TRANSLATION_M,
+                                       "yaw_deg": loops_mod.FALSE_YAW_DEG}},
+        notes=notes, loop_rows=loop_rows, segments=segments,
+    )
+    if write_report:
+        from slam_pr.evaluation.report import write_report as write
+
+        ev.files = write(ev, Path(out_dir) if out_dir is not None else map_dir)
+    return ev
+
+
+def _map_config(map_dir: Path, notes: list[str]):
+    from slam_pr.config_io import load_model
+    from slam_pr.mapping.config import MapConfig
+
+    path = map_dir / "config.yaml"
+    if not path.is_file():
+        notes.append("no config.yaml: the default mapping settings are assumed for recall")
+        return MapConfig()
+    return load_model(MapConfig, path)
+

@@ -1,0 +1,129 @@
+"""The reference a run is judged against: a TUM file, or a topic of a bag.
+
+- A TUM file (``stamp x y z qx qy qz qw``, :func:`slam_pr.io.tum.read_tum`): full poses.
+- A bag with a ``nav_msgs/Odometry`` topic (``/ground_truth`` when the bag has one, as
+  ``slam-pr simulate`` writes): full poses at ``header.stamp``.
+- A bag with a ``sensor_msgs/NavSatFix`` topic (``/gnss``): positions only, in a local
+  East-North-Up frame at the first usable fix (:func:`slam_pr.io.gnss.geodetic_to_enu`). Which
+  datum does not matter: every metric aligns the estimate onto the reference first. Fixes
+  without a fix (status < 0) are left out by the reader.
+
+Without ``topic`` a bag's reference is, in this order: ``/ground_truth`` (Odometry), the only
+Odometry topic, ``/gnss`` (NavSatFix), the only NavSatFix topic. Anything else (several
+candidates, none, a topic of another type, too few records) is an :class:`InputError` naming the
+file and topic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slam_pr.errors import InputError
+
+BAG_SUFFIXES = (".bag", ".mcap", ".db3")
+DEFAULT_ODOMETRY_TOPIC = "/ground_truth"
+DEFAULT_GNSS_TOPIC = "/gnss"
+MIN_RECORDS = 3  # an alignment needs three positions
+
+
+@dataclass
+class Reference:
+    """Reference positions (and poses where the source has orientations).
+
+    Attributes:
+        stamps_ns: (N,) int64, strictly increasing.
+        positions: (N, 3) float64 metres in the reference frame.
+        poses: (N, 4, 4) float64 body-to-reference-frame poses, or None (positions only).
+        path: the file or bag read. topic: the bag topic, None for a TUM file.
+        source: what was read, in words (``"TUM file"``, ``"nav_msgs/Odometry"``, ...).
+        frame: the reference frame in words (for plots and the report).
+        datum: the ENU origin (lat, lon, alt) of a GNSS reference, else None.
+    """
+
+    stamps_ns: np.ndarray
+    positions: np.ndarray
+    poses: np.ndarray | None
+    path: str
+    topic: str | None
+    source: str
+    frame: str
+    datum: dict | None = None
+
+    @property
+    def has_orientation(self) -> bool:
+        return self.poses is not None
+
+    def __len__(self) -> int:
+        return len(self.stamps_ns)
+
+    def to_dict(self) -> dict:
+        return {
+            "path": self.path, "topic": self.topic, "source": self.source, "frame": self.frame,
+            "kind": "poses" if self.has_orientation else "positions only", "records": len(self),
+            **({"datum": self.datum} if self.datum is not None else {}),
+        }
+
+
+def load_reference(path: str | Path, topic: str | None = None) -> Reference:
+    """Read the reference at ``path`` (TUM file or bag), from ``topic`` for a bag."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("reference not found", file=path)
+    if path.is_dir() or path.suffix.lower() in BAG_SUFFIXES:
+        return _from_bag(path, topic)
+    if topic is not None:
+        raise InputError(f"a reference topic ({topic}) applies to a bag, not to a TUM file", file=path)
+    from slam_pr.io.tum import read_tum
+
+    stamps, poses = read_tum(path)
+    _enough(len(stamps), "poses", path, None)
+    return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), None, "TUM file", "reference")
+
+
+def _from_bag(path: Path, topic: str | None) -> Reference:
+    from slam_pr.io.bag import open_bag
+    from slam_pr.io.reference import NAVSATFIX, ODOMETRY, read_navsatfix, read_odometry
+
+    with open_bag(path) as reader:
+        if topic is None:
+            topic = _default_topic(reader.topics, reader.name, ODOMETRY, NAVSATFIX)
+        kind = reader.require_topic(topic, [ODOMETRY, NAVSATFIX])
+        if kind == ODOMETRY:
+            stamps, poses = read_odometry(reader, topic)
+            _enough(len(stamps), "poses", reader.name, topic)
+            return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), topic, "nav_msgs/Odometry", "reference")
+        fixes = read_navsatfix(reader, topic)
+        _enough(len(fixes), f"fixes ({fixes.dropped} without a fix left out)", reader.name, topic)
+    from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
+
+    datum = GeodeticDatum(float(fixes.lat[0]), float(fixes.lon[0]), float(fixes.alt[0]))
+    enu = geodetic_to_enu(fixes.lat, fixes.lon, fixes.alt, datum)
+    return Reference(fixes.stamps_ns, enu, None, str(path), topic, "sensor_msgs/NavSatFix", "ENU at the first fix",
+                     datum=datum.to_dict())
+
+
+def _default_topic(topics: dict[str, str], name: str, odometry: str, navsatfix: str) -> str:
+    odom = [t for t, kind in topics.items() if kind == odometry]
+    fixes = [t for t, kind in topics.items() if kind == navsatfix]
+    if DEFAULT_ODOMETRY_TOPIC in odom:
+        return DEFAULT_ODOMETRY_TOPIC
+    if len(odom) == 1:
+        return odom[0]
+    if odom:
+        raise InputError(f"several {odometry} topics ({', '.join(odom)}); choose one with --reference-topic", file=name)
+    if DEFAULT_GNSS_TOPIC in fixes:
+        return DEFAULT_GNSS_TOPIC
+    if len(fixes) == 1:
+        return fixes[0]
+    if fixes:
+        raise InputError(f"several {navsatfix} topics ({', '.join(fixes)}); choose one with --reference-topic", file=name)
+    listing = ", ".join(f"{t} ({k})" for t, k in topics.items()) or "none"
+    raise InputError(f"no {odometry} or {navsatfix} topic to use as the reference (topics: {listing})", file=name)
+
+
+def _enough(n: int, what: str, file: str | Path, topic: str | None) -> None:
+    if n < MIN_RECORDS:
+        raise InputError(f"only {n} usable {what}; a reference needs at least {MIN_RECORDS}", file=file, topic=topic)

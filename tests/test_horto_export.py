@@ -1,0 +1,244 @@
+"""``slam-pr export``: a mapped bag as a HORTO-3DLM sequence with the loop-closed trajectory as
+ground truth.
+
+One short simulated bag (one 6 m orchard row driven out and back, OS1-16, ~340 scans, so every
+place of the row is revisited more than 100 scans later) is mapped once by ``slam-pr map
+--export-horto``; the tests read that export back, compare its clouds with the simulator's
+perfectly deskewed ones, train and evaluate a tiny model on it, and check the CLI's errors.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from pr_model.horto import read_eval, read_sequence, read_triplets
+from slam_pr.geometry import invert, pose_matrix, rotation_angle_deg, rpy_to_matrix
+from slam_pr.io.tum import read_tum, write_tum
+from slam_pr.sim.config import SensorParams, SimConfig, TrajectoryParams, WorldParams
+
+TINY = dict(cr=0.16, num_points=1000, d=64)  # as tests/test_training.py
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """(simulation result, map dir, export dir): simulated with ``horto/`` (true poses, perfectly
+    deskewed scans), then ``slam-pr map --export-horto``."""
+    from typer.testing import CliRunner
+
+    from slam_pr.cli import app
+    from slam_pr.sim.sequence import simulate
+
+    base = tmp_path_factory.mktemp("horto_export")
+    cfg = SimConfig(
+        world=WorldParams(kind="orchard", rows=1, row_length=6.0),
+        sensor=SensorParams(name="os16"),
+        trajectory=TrajectoryParams(laps=2, start_pause=0.0, row_speed=1.5, turn_speed=0.8),
+    )
+    sim = simulate(cfg, base / "sim", horto=True)
+    map_dir, export_dir = base / "map", base / "export"
+    res = CliRunner().invoke(app, ["map", str(sim.bag), "--out", str(map_dir), "-q", "--segments",
+                                   str(sim.out_dir / "segments.json"), "--export-horto", str(export_dir)])
+    assert res.exit_code == 0, res.output
+    return sim, map_dir, export_dir
+
+
+def test_the_export_holds_the_trajectory_labels_and_constrained_tuples(exported) -> None:
+    from slam_pr.horto_export import read_export_info
+    from slam_pr.segments import Segments
+
+    sim, map_dir, export_dir = exported
+    seq = read_sequence(export_dir)
+    stamps, poses = read_tum(map_dir / "trajectory.tum")
+    assert len(seq) == len(stamps) == sim.num_scans
+    assert np.array_equal(seq.poses, poses) and np.array_equal(seq.positions, poses[:, :3, 3])
+    assert np.array_equal(seq.timestamps, stamps)
+    segments = Segments.load(map_dir / "segments.json")  # the map frame
+    assert np.array_equal(seq.labels, segments.label(poses[:, :2, 3]))
+    truth = read_sequence(sim.out_dir / "horto")  # the simulator's labels of the true poses
+    assert np.mean(seq.labels == truth.labels) > 0.9 and len(np.unique(seq.labels)) == 3
+
+    xy, labels = seq.positions[:, :2], seq.labels
+    triplets = read_triplets(seq)
+    assert len(triplets.anchors) >= 8
+    for a, pos, neg in zip(triplets.anchors, triplets.positives, triplets.negatives):
+        assert len(pos) and len(neg)
+        assert np.all(np.linalg.norm(xy[pos] - xy[a], axis=1) <= 2.0) and np.all(labels[pos] == labels[a])
+        assert np.all(pos <= a - 100)  # another revisit
+        assert np.all(np.linalg.norm(xy[neg] - xy[a], axis=1) > 10.0) and np.all(labels[neg] != labels[a])
+        assert np.all(labels[neg] >= 0)
+    loops = read_eval(seq)
+    assert len(loops.anchors) > 50
+    for q, pos in zip(loops.anchors, loops.positives):
+        assert np.all(np.linalg.norm(xy[pos] - xy[q], axis=1) <= 10.0) and np.all(labels[pos] == labels[q])
+
+    # gps.txt: the nearest fix, ENU at the first fix; the world frame is ENU at another datum
+    t_truth, world = read_tum(sim.out_dir / "ground_truth.tum")
+    assert seq.gps is not None and seq.gps.shape == (len(seq), 3)
+    offset = world[:, :3, 3] - seq.gps
+    assert np.abs(offset - np.median(offset, axis=0)).max() < 0.3  # RTK noise and up to 0.1 s to a fix
+
+    info = read_export_info(seq)
+    assert info["cloud"] == "scan" and info["labels"].endswith("segments.json")
+    assert info["counts"]["triplet_anchors"] == len(triplets.anchors) and info["gps"]["datum"]["lat"] != 0
+
+
+def test_deskewing_with_the_trajectory_matches_the_true_motion(exported) -> None:
+    """Point for point (the export keeps the bag's point order), the exported scans agree with the
+    simulator's scans deskewed by the true motion far better than the raw points do. They are as
+    good as the trajectory's scan-to-scan motion: KISS-ICP's on a 16-beam scan is a few cm off."""
+    from slam_pr.io.bag import open_bag
+
+    sim, _, export_dir = exported
+    seq, truth = read_sequence(export_dir), read_sequence(sim.out_dir / "horto")
+    errors = []
+    with open_bag(sim.bag) as bag:
+        for k, scan in enumerate(bag):
+            if k % 3:
+                continue
+            ours, true = seq.read_scan(k), truth.read_scan(k)
+            assert ours.shape == true.shape and np.array_equal(ours[:, 3], true[:, 3])
+            errors.append([np.linalg.norm(p - true[:, :3], axis=1).mean() for p in (ours[:, :3], scan.points)])
+    ours, raw = np.array(errors).T
+    assert raw.mean() > 0.08  # motion blur worth removing
+    assert ours.mean() < 0.05 and ours.mean() < 0.5 * raw.mean(), (ours.mean(), raw.mean())
+    assert np.mean(ours < raw) > 0.8 and np.median(ours / raw) < 0.5
+
+
+def test_pose_interpolation_is_slerp_and_lerp() -> None:
+    from slam_pr.horto_export import PoseInterpolator, deskew
+
+    a = np.eye(4)
+    b = pose_matrix(np.array([1.0, 2.0, 0.0]), rpy_to_matrix(0.0, 0.0, np.radians(40)))
+    stamps = np.array([1_000_000_000, 1_100_000_000, 1_200_000_000], dtype=np.int64)
+    c = b @ invert(a) @ b  # constant velocity
+    traj = PoseInterpolator(stamps, np.array([a, b, c]))
+    at = traj.at(np.array([0.0, 0.05, 0.1, 0.15, -0.05]))
+    assert np.allclose(at[0], a) and np.allclose(at[2], b)
+    assert np.allclose(at[1][:3, 3], [0.5, 1.0, 0.0]) and rotation_angle_deg(at[1][:3, :3]) == pytest.approx(20)
+    assert rotation_angle_deg(at[3][:3, :3]) == pytest.approx(60) and rotation_angle_deg(at[4][:3, :3]) == pytest.approx(20)
+    # a point seen at the second stamp from pose b, deskewed into the first stamp's frame
+    p = np.array([[3.0, -1.0, 0.5]])
+    moved = deskew(p, np.array([0.1]), int(stamps[0]), a, traj)
+    assert np.allclose(moved, p @ b[:3, :3].T + b[:3, 3])
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_a_tiny_model_trains_and_evaluates_on_the_export(exported, tmp_path) -> None:
+    from pr_model.checkpoint import load_model
+    from pr_model.eval.protocol import evaluate_sequence
+    from pr_model.train.config import TrainConfig
+    from pr_model.train.trainer import train
+
+    _, _, export_dir = exported
+    cfg = TrainConfig.parse(dict(model="spvsoap3d", model_config=TINY, mode="batch_hard", epochs=1, batch_size=8,
+                                 val_fraction=0.0, augment_rotation=False, device="cpu", seed=0))
+    result = train(cfg, [export_dir], tmp_path / "run")
+    (data,) = result.history["data"]
+    assert data["tuple_source"] == "triplet/ground_truth_ar0.5m_nr10m_pr2m.pkl"  # the exported tuples as-is
+    assert np.isfinite(result.history["epochs"][0]["loss"])
+    seq = read_sequence(export_dir)
+    res = evaluate_sequence(load_model(result.last_checkpoint), seq, r_th=10.0, window=100, stride=4)
+    assert res["queries"] > 20 and 0.0 <= res["recall@1"] <= 1.0 and 0.0 <= res["recall@1%"] <= 1.0
+
+
+def test_merged_clouds_hold_the_scan_and_its_neighbours(exported, tmp_path) -> None:
+    """On the first 60 poses (``skip_bad`` passes over the bag's later scans): each merged cloud
+    contains its own scan (to the voxel) and more, in the scan's frame."""
+    from scipy.spatial import cKDTree
+
+    from slam_pr.horto_export import MergeParams, export_horto
+
+    sim, map_dir, export_dir = exported
+    part = tmp_path / "map"
+    part.mkdir()
+    stamps, poses = read_tum(map_dir / "trajectory.tum")
+    write_tum(part / "trajectory.tum", stamps[:60], poses[:60])
+    shutil.copy(map_dir / "segments.json", part)
+    params = MergeParams(max_points=30_000, voxel=0.05)
+    calls = []
+    (tmp_path / "merged").mkdir()
+    (tmp_path / "merged" / "stale.txt").write_text("an earlier export\n")
+    merged = export_horto(sim.bag, part, tmp_path / "merged", cloud="merged", merge=params, skip_bad=True,
+                          overwrite=True, progress=lambda done, total, info="": calls.append((done, total)))
+    assert len(merged) == 60 and calls[-1] == (60, 60)
+    assert not (tmp_path / "merged" / "stale.txt").exists()  # replaced whole
+    scans = read_sequence(export_dir)
+    sizes = []
+    for k in (5, 30, 55):
+        cloud, own = merged.read_scan(k), scans.read_scan(k)
+        near = np.hypot(own[:, 0], own[:, 1]) <= params.radius
+        distance, _ = cKDTree(cloud[:, :3]).query(own[near, :3])
+        assert distance.max() <= params.voxel * np.sqrt(3) + 1e-6
+        sizes.append((len(cloud), len(own)))
+    assert all(len_merged <= params.max_points for len_merged, _ in sizes)
+    assert all(len_merged > 1.5 * len_own for len_merged, len_own in sizes), sizes
+
+
+def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
+    env = {**os.environ, "COLUMNS": "1000"}  # so that rich does not wrap the error line
+    return subprocess.run([sys.executable, "-m", "slam_pr.cli", *args], capture_output=True, text=True, cwd=cwd,
+                          env=env)
+
+
+def test_cli_errors_are_one_line_and_an_export_is_never_destroyed(exported, tmp_path) -> None:
+    sim, map_dir, export_dir = exported
+    # a folder that is not a map
+    res = _cli("export", str(sim.bag), "--map", str(tmp_path), "--out", str(tmp_path / "x"), "-q", cwd=tmp_path)
+    assert res.returncode == 1 and "trajectory.tum" in res.stderr and "Traceback" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+
+    # a map of another bag: same scans, stamps 1 ns off
+    other = tmp_path / "other_map"
+    other.mkdir()
+    stamps, poses = read_tum(map_dir / "trajectory.tum")
+    write_tum(other / "trajectory.tum", stamps + 1, poses)
+    res = _cli("export", str(sim.bag), "--map", str(other), "--out", str(tmp_path / "y"), "-q", cwd=tmp_path)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1, res.stderr
+    assert str(other / "trajectory.tum") in res.stderr and str(sim.bag) in res.stderr
+    assert not (tmp_path / "y").exists()
+
+    # an existing export stays as it was without --overwrite ...
+    before = {p: p.stat().st_mtime_ns for p in export_dir.rglob("*")}
+    res = _cli("export", str(sim.bag), "--map", str(map_dir), "--out", str(export_dir), "-q", cwd=tmp_path)
+    assert res.returncode == 1 and "not empty" in res.stderr and "--overwrite" in res.stderr
+    assert {p: p.stat().st_mtime_ns for p in export_dir.rglob("*")} == before
+    # ... also when asked of slam-pr map, which refuses before it maps
+    res = _cli("map", str(sim.bag), "--out", str(tmp_path / "map2"), "--export-horto", str(export_dir), "-q",
+               cwd=tmp_path)
+    assert res.returncode == 1 and "not empty" in res.stderr and not (tmp_path / "map2").exists()
+    assert {p: p.stat().st_mtime_ns for p in export_dir.rglob("*")} == before
+    # ... and so does the map when an export would replace it
+    res = _cli("export", str(sim.bag), "--map", str(map_dir), "--out", str(map_dir.parent), "--overwrite", "-q",
+               cwd=tmp_path)
+    assert res.returncode == 1 and "replace" in res.stderr and (map_dir / "trajectory.tum").is_file()
+
+
+def test_the_export_command_derives_segments_from_the_trajectory_without_a_file(exported, tmp_path) -> None:
+    from typer.testing import CliRunner
+
+    from slam_pr.cli import app
+    from slam_pr.horto_export import read_export_info
+    from slam_pr.segments import Segments
+
+    sim, map_dir, _ = exported
+    bare = tmp_path / "map"
+    bare.mkdir()
+    for name in ("trajectory.tum", "config.yaml"):
+        shutil.copy(map_dir / name, bare)
+    res = CliRunner().invoke(app, ["export", str(sim.bag), "--map", str(bare), "--out", str(tmp_path / "out"), "-q"])
+    assert res.exit_code == 0, res.output
+    seq = read_sequence(tmp_path / "out")
+    assert read_export_info(seq)["labels"] == "derived from the trajectory"
+    segments = Segments.load(map_dir / "segments.json")
+    truth = segments.label(seq.positions[:, :2])
+    row = next(s.id for s in segments if s.kind == "row")
+    (in_row,) = np.unique(seq.labels[truth == row])  # the row drives are one derived row
+    turn = np.bincount(seq.labels[(truth != row) & (seq.labels >= 0)]).argmax()
+    assert in_row >= 0 and turn != in_row  # and the far turn is another segment
