@@ -13,6 +13,7 @@ $(VENV)/.installed: pyproject.toml scripts/setup.sh
 demo: setup
 	$(VENV)/bin/slam-pr simulate --world orchard --sensor vlp32 --laps 2 --out $(OUT)
 	$(VENV)/bin/slam-pr map $(OUT)/orchard_vlp32.bag --segments $(OUT)/segments.json --out $(OUT)/map
+	$(VENV)/bin/slam-pr evaluate $(OUT)/map --reference $(OUT)/ground_truth.tum
 
 test: setup
 	$(VENV)/bin/python -m pytest
@@ -20,6 +21,7 @@ test: setup
 bench: setup
 	$(VENV)/bin/python scripts/bench_sim.py
 	$(VENV)/bin/python scripts/bench_map.py
+	$(VENV)/bin/python scripts/bench_suite.py
 
 clean:
 	rm -rf out .pytest_cache

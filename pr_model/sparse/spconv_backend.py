@@ -50,7 +50,8 @@ def to_spconv(x: SparseTensor):
         raise ValueError("spconv needs non-negative indices; shift the cloud by a multiple of 16 first")
     # a multiple of 16 per axis, so spconv's strided outputs (floor((D - k) / s) + 1) keep every cell
     shape = ((idx[:, 1:].max(0).values // 16 + 1) * 16).tolist()
-    return spconv.SparseConvTensor(x.feats, idx.int(), shape, int(idx[:, 0].max()) + 1)
+    # contiguous: spconv reads the index buffer as row-major, and a strided view gives wrong pairs
+    return spconv.SparseConvTensor(x.feats.contiguous(), idx.int().contiguous(), shape, int(idx[:, 0].max()) + 1)
 
 
 def _sorted_feats(indices: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:

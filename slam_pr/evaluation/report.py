@@ -64,8 +64,10 @@ def plot_top_view(path: Path, ev) -> None:
     from matplotlib.collections import LineCollection
 
     plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(11, 7), dpi=110)
     ref = ev.reference
+    # Sized to the site: rows are long and narrow, and a fixed figure would be mostly margin.
+    span = np.ptp(ref.positions[:, :2], axis=0) + 10.0
+    fig, ax = plt.subplots(figsize=(12, float(np.clip(9.0 * span[1] / span[0], 3.5, 10.0)) + 1.0), dpi=110)
     if ev.segments is not None and len(ev.segments):
         draw_segments(ax, transform_segments(ev.segments, ev.optimised.alignment, ref.frame))
     ax.plot(ref.positions[:, 0], ref.positions[:, 1], color="black", lw=1.6, alpha=0.55,
@@ -107,11 +109,10 @@ def plot_top_view(path: Path, ev) -> None:
     ax.set_xlabel(f"x [m] ({ref.frame})")
     ax.set_ylabel("y [m]")
     ax.set_title(f"{ev.map_dir.name}: top view, {ev.alignment} alignment onto the reference")
-    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, framealpha=0.85)
     ax.grid(alpha=0.25)
-    fig.tight_layout()
     with atomic_path(Path(path)) as tmp:
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", bbox_inches="tight")  # equal aspect leaves margins: crop them
     plt.close(fig)
 
 
