@@ -122,14 +122,13 @@ def evaluate(
     """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
     from pr_model.eval.protocol import describe_sequence, evaluate_sequence, plot_range_sweep, range_sweep, write_json
     from pr_model.horto import read_sequence
-    from pr_model.train.data import sequence_name
+    from pr_model.train.data import sequence_names
 
     net = _load(checkpoint, model, device)
     label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
               "r_th": r_th, "window": window, "sequences": {}}
-    for path in data:
-        name = sequence_name(path)
+    for path, name in zip(data, sequence_names(data)):
         seq = read_sequence(path)
         desc = describe_sequence(net, seq, batch_size, progress=True)
         res = evaluate_sequence(net, seq, r_th, window, descriptors=desc)

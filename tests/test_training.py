@@ -336,3 +336,13 @@ def test_cli_help_and_a_clear_error_for_an_unknown_setting(sequences, tmp_path):
     assert "epoch: unknown setting" in bad.stderr and "did you mean 'epochs'" in bad.stderr
     assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "run").exists()
+
+
+def test_sequence_names_tell_same_named_folders_apart(tmp_path):
+    """The simulator writes every sequence to <out>/horto: reports and folds must not merge them."""
+    from pr_model.train.data import sequence_names
+
+    a, b, c = tmp_path / "orchard" / "horto", tmp_path / "tunnel" / "horto", tmp_path / "gh" / "extracted"
+    assert sequence_names([a, b, c]) == ["orchard/horto", "tunnel/horto", "gh"]
+    with pytest.raises(PRModelError, match="given twice"):
+        sequence_names([a, a])

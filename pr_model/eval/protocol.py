@@ -329,14 +329,12 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
     from pr_model.errors import PRModelError
     from pr_model.models import model_class
     from pr_model.train.config import CheckpointEntry, TrainConfig
-    from pr_model.train.data import sequence_name
+    from pr_model.train.data import sequence_names
     from pr_model.train.trainer import resolve_device, train
 
     out_dir = Path(out_dir)
     paths = [Path(s) for s in sequences]
-    names = [sequence_name(p) for p in paths]
-    if len(set(names)) != len(names):
-        raise PRModelError(f"sequence names must differ (they name the table's columns): {', '.join(names)}")
+    names = sequence_names(paths)
     if len(paths) < 2 and any(isinstance(m, TrainConfig) and model_class(m.model).trainable for m in models.values()):
         raise PRModelError("leave-one-out training needs at least two sequences")
     entries: dict[str, Any] = {}

@@ -47,7 +47,7 @@ import torch
 from torch.utils.data import Dataset, Sampler
 
 from pr_model.data.tuples import TupleParams, build_triplets, loop_ground_truth
-from pr_model.errors import DatasetError
+from pr_model.errors import DatasetError, PRModelError
 from pr_model.horto import HortoSequence, Triplets, read_sequence, read_triplets
 
 
@@ -55,6 +55,23 @@ def sequence_name(path: str | Path) -> str:
     """The sequence's name: its folder, or the folder above ``extracted/``."""
     path = Path(path).resolve()
     return path.parent.name if path.name == "extracted" else path.name
+
+
+def sequence_names(paths: Sequence[str | Path]) -> list[str]:
+    """One distinct name per sequence, for tables and reports: :func:`sequence_name`, prefixed
+    with the folders above it where two would be equal (``a/horto`` and ``b/horto`` become
+    ``a/horto`` and ``b/horto``, not ``horto`` twice)."""
+    folders = [Path(p).resolve() for p in paths]
+    folders = [p.parent if p.name == "extracted" else p for p in folders]
+    names = [p.name for p in folders]
+    depth = 1
+    while len(set(names)) < len(names) and depth < 16:
+        counts = {n: names.count(n) for n in names}
+        names = ["/".join(p.parts[-(depth + 1):]) if counts[n] > 1 else n for p, n in zip(folders, names)]
+        depth += 1
+    if len(set(names)) < len(names):
+        raise PRModelError(f"the same sequence is given twice: {', '.join(map(str, paths))}")
+    return names
 
 
 @dataclass(frozen=True)
@@ -169,7 +186,7 @@ def load_training_data(data_dirs: Sequence[str | Path], params: TupleParams, *, 
                        val_r_th: float = 10.0, seed: int = 0) -> TrainingData:
     """Open each sequence, get its tuples and split its segments into training and validation."""
     sequences = []
-    for index, path in enumerate(data_dirs):
+    for index, (path, name) in enumerate(zip(data_dirs, sequence_names(data_dirs))):
         seq = read_sequence(path)
         labels = sequence_labels(seq)
         triplets, source = sequence_tuples(seq, params)
@@ -178,7 +195,7 @@ def load_training_data(data_dirs: Sequence[str | Path], params: TupleParams, *, 
         rng = np.random.default_rng([seed, index])
         val_segments = choose_validation_segments(labels, labels[queries], val_fraction, rng)
         val_queries = queries[np.isin(labels[queries], val_segments)]
-        ts = TrainingSequence(sequence_name(path), seq, labels, triplets, source, val_segments, val_queries)
+        ts = TrainingSequence(name, seq, labels, triplets, source, val_segments, val_queries)
         ts.tuples = split_tuples(index, triplets, seq.positions, labels, val_segments, params.neg_radius)
         sequences.append(ts)
     return TrainingData(sequences)
@@ -322,5 +339,6 @@ def negative_mask(batch: dict[str, Any], neg_radius: float) -> torch.Tensor:
 __all__ = [
     "TrainTuple", "TrainingData", "TrainingSequence", "TupleBatchSampler", "TupleCollate", "TupleDataset",
     "choose_validation_segments", "load_training_data", "negative_mask", "rotate_z90", "sequence_name",
+    "sequence_names",
     "sequence_tuples", "split_tuples", "validation_segment_count",
 ]

@@ -1,0 +1,143 @@
+"""Make, and check, the default SPVSoAP3D (``pr_model/weights/spvsoap3d_default.pt``).
+
+Three steps, each a subcommand, so that the shipped weights can be reproduced and their claim
+re-checked on any machine:
+
+    python scripts/default_model.py data    --root out/default_model      # simulate the sequences
+    python scripts/default_model.py train   --root out/default_model      # pr-model train, committed config
+    python scripts/default_model.py compare --root out/default_model      # recall on unseen sequences
+
+``data`` simulates the training sequences (all three worlds, VLP-32 and OS-64, two laps each, so
+every row is revisited in the other direction) and the test sequences (other seeds, hence other
+worlds: other plant shapes, gaps and headland objects) with ``slam-pr simulate --horto``: one
+deskewed scan per pose, the kind of cloud ``slam-pr map`` describes for dense sensors. The bags
+are deleted (the HORTO folders are what training reads).
+
+``train`` runs the project's own trainer with ``pr_model/weights/spvsoap3d_default.train.yaml``
+(seed inside), validation on held-out segments of the training sequences only. ``--install``
+copies the best checkpoint to the package.
+
+``compare`` evaluates, with the paper's protocol (``pr_model.eval.protocol``, r_th = 10 m, window
+100 scans), the default model, Scan Context and the same network untrained (same config and seed)
+on the test sequences, and writes ``compare.json`` and ``compare.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "pr_model" / "weights" / "spvsoap3d_default.train.yaml"
+TRAIN = [("orchard", "vlp32", 11), ("polytunnel", "os64", 12), ("greenhouse", "os64", 13)]
+TEST = [("orchard", "vlp32", 21), ("polytunnel", "os64", 22), ("greenhouse", "os64", 23), ("polytunnel", "vlp32", 24)]
+
+
+def sequence_dir(root: Path, split: str, world: str, sensor: str, seed: int) -> Path:
+    return root / split / f"{world}_{sensor}_s{seed}"
+
+
+def horto_dirs(root: Path, split: str) -> list[Path]:
+    specs = TRAIN if split == "train" else TEST
+    return [sequence_dir(root, split, *spec) / "horto" for spec in specs]
+
+
+def cmd_data(args: argparse.Namespace) -> None:
+    for split, specs in (("train", TRAIN), ("test", TEST)):
+        for world, sensor, seed in specs:
+            out = sequence_dir(args.root, split, world, sensor, seed)
+            if (out / "horto" / "positions.txt").is_file():
+                print(f"{out}: already there")
+                continue
+            subprocess.run([sys.executable, "-m", "slam_pr.cli", "simulate", "--world", world, "--sensor", sensor,
+                            "--seed", str(seed), "--laps", "2", "--horto", "--out", str(out), "-q"], check=True)
+            if not args.keep_bags:
+                for bag in out.glob("*.bag"):
+                    bag.unlink()
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    from pr_model.train.config import TrainConfig, read_yaml
+    from pr_model.train.trainer import train
+
+    cfg = TrainConfig.parse(read_yaml(CONFIG), str(CONFIG))
+    result = train(cfg, horto_dirs(args.root, "train"), args.out, resume=args.resume, progress=True)
+    print(f"best validation recall@1 {result.best_recall}; checkpoint {result.checkpoint}")
+    if args.install:
+        from pr_model.checkpoint import PRETRAINED
+
+        shutil.copyfile(result.checkpoint, PRETRAINED)
+        print(f"installed {PRETRAINED}")
+
+
+def cmd_compare(args: argparse.Namespace) -> None:
+    import math
+
+    import torch
+
+    from pr_model.checkpoint import load_model
+    from pr_model.eval.protocol import describe_sequence, evaluate_sequence
+    from pr_model.models import build_model
+
+    models = {}
+    if "spvsoap3d" in args.models:
+        models["default SPVSoAP3D"] = trained = load_model(args.checkpoint)
+        torch.manual_seed(0)  # any initialisation is "untrained"; this one is reproducible
+        models["untrained SPVSoAP3D"] = build_model(trained.name, **trained.config).eval()
+    if "scancontext" in args.models:
+        models["scancontext"] = build_model("scancontext")
+    table: dict[str, dict[str, dict]] = {name: {} for name in models}
+    args.out.mkdir(parents=True, exist_ok=True)
+    for path in horto_dirs(args.root, "test"):
+        seq = path.parent.name
+        for name, model in models.items():
+            desc = describe_sequence(model, path, progress=True)
+            table[name][seq] = evaluate_sequence(model, path, descriptors=desc)
+            print(f"{seq:28s} {name:22s} R@1 {table[name][seq]['recall@1']:.3f}  "
+                  f"R@1% {table[name][seq]['recall@1%']:.3f}", flush=True)
+    seqs = [p.parent.name for p in horto_dirs(args.root, "test")]
+    previous = args.out / "compare.json"
+    if previous.is_file():  # keep the models of an earlier run that this one did not evaluate
+        table = json.loads(previous.read_text())["results"] | table
+    lines = ["| model | " + " | ".join(seqs) + " | MEAN |", "|---" * (len(seqs) + 2) + "|"]
+    for name, rows in table.items():
+        r1 = [rows[s]["recall@1"] for s in seqs]
+        mean = sum(r1) / len(r1) if all(not math.isnan(v) for v in r1) else math.nan
+        lines.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in r1) + f" | **{mean:.3f}** |")
+    md = "recall@1 (r_th 10 m, window 100 scans) on unseen simulated sequences\n\n" + "\n".join(lines) + "\n"
+    (args.out / "compare.json").write_text(json.dumps({"checkpoint": str(args.checkpoint), "results": table},
+                                                      indent=1, default=float) + "\n")
+    (args.out / "compare.md").write_text(md)
+    print(md)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="step", required=True)
+    p = sub.add_parser("data", help="simulate the training and test sequences")
+    p.add_argument("--root", type=Path, default=Path("out/default_model"))
+    p.add_argument("--keep-bags", action="store_true")
+    p = sub.add_parser("train", help="train with the committed config")
+    p.add_argument("--root", type=Path, default=Path("out/default_model"))
+    p.add_argument("--out", type=Path, default=Path("out/default_model/run"))
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--install", action="store_true", help="copy the best checkpoint to pr_model/weights/")
+    p = sub.add_parser("compare", help="default model vs Scan Context vs untrained, on the test sequences")
+    p.add_argument("--root", type=Path, default=Path("out/default_model"))
+    p.add_argument("--checkpoint", type=Path, default=ROOT / "pr_model" / "weights" / "spvsoap3d_default.pt")
+    p.add_argument("--out", type=Path, default=Path("out/default_model/compare"))
+    p.add_argument("--models", nargs="+", default=["spvsoap3d", "scancontext"], choices=["spvsoap3d", "scancontext"],
+                   help="spvsoap3d: the default model and the same network untrained")
+    args = parser.parse_args()
+    {"data": cmd_data, "train": cmd_train, "compare": cmd_compare}[args.step](args)
+
+
+if __name__ == "__main__":
+    main()
