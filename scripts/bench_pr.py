@@ -55,7 +55,8 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the CLIs do: no spin-waiting threads
+# OpenMP's default wait policy, as `pr-model` runs. (slam-pr sets PASSIVE, and describes with one
+# torch thread for that reason: see slam_pr.mapping.descriptors.)
 
 import numpy as np  # noqa: E402
 

@@ -241,3 +241,28 @@ def test_the_global_map_keeps_one_point_per_voxel_of_all_submaps() -> None:
     out = global_map(SimpleNamespace(submaps=subs), shifted, 0.25)
     assert len(np.unique(np.floor(out / 0.25).astype(np.int64), axis=0)) == len(out)  # one point per voxel
     assert abs(len(out) - len(voxels)) <= 0.01 * len(voxels)  # every occupied voxel kept
+
+
+def test_describer_uses_its_threads_without_changing_the_callers():
+    """descriptor.threads holds during a description only: torch's thread count is process-wide."""
+    import torch
+
+    from slam_pr.mapping.descriptors import Describer, DescriptorParams
+
+    seen = []
+
+    class Probe:
+        def describe(self, cloud):
+            seen.append(torch.get_num_threads())
+            return np.zeros(4, np.float32)
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        d = Describer(DescriptorParams(model="scancontext", threads=1))
+        d.model = Probe()
+        d.describe(np.zeros((100, 4), np.float32))
+        assert seen == [1]
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

@@ -6,6 +6,11 @@ ships with ``pr_model`` is used (:func:`pr_model.checkpoint.load_pretrained`), a
 model with neither is an error rather than a silent untrained network, unless ``untrained`` is
 set (for measuring what training buys). The model describes the sub-map's descriptor cloud
 (keyframe scan or merged sub-map, :mod:`slam_pr.mapping.submaps`) in the keypose frame.
+
+Threads: one torch thread by default. ``slam-pr`` sets ``OMP_WAIT_POLICY=PASSIVE`` so that
+small_gicp's and torch's OpenMP threads do not spin against KISS-ICP; then every parallel region
+pays a wake-up, and the sparse convolution has about a thousand small ones per cloud. The default
+SPVSoAP3D takes 72 ms per VLP-32 scan on one thread and 450 ms on two (measured 2026-12-13).
 """
 
 from __future__ import annotations
@@ -26,21 +31,21 @@ class DescriptorParams(StrictModel):
     weights: Path | None = Field(None, description="checkpoint; None = the shipped default (spvsoap3d) or none")
     untrained: bool = Field(False, description="allow a learned model without weights (ablation only)")
     device: str = Field("cpu", description="torch device")
-    threads: int = Field(0, ge=0, le=256, description="torch threads; 0 = leave torch's setting")
+    threads: int = Field(
+        1, ge=0, le=256,
+        description="torch threads; 0 = leave torch's setting. One cloud at a time under OMP_WAIT_POLICY=PASSIVE "
+        "(which slam-pr sets) is fastest on one: a second thread's wake-ups cost more than it gains",
+    )
 
 
 class Describer:
     """The configured model, loaded once: ``describe(cloud) -> (d,) float32 | None``."""
 
     def __init__(self, params: DescriptorParams = DescriptorParams()) -> None:
-        import torch
-
         from pr_model.checkpoint import PRETRAINED, load_model
         from pr_model.errors import PRModelError
         from pr_model.models import build_model, model_class
 
-        if params.threads:
-            torch.set_num_threads(params.threads)
         try:
             cls = model_class(params.model)
             if params.weights is not None:
@@ -64,7 +69,17 @@ class Describer:
     def describe(self, cloud: np.ndarray) -> np.ndarray | None:
         if len(cloud) < MIN_POINTS:
             return None
-        return self.model.describe(cloud)
+        if not self.params.threads:
+            return self.model.describe(cloud)
+        import torch
+
+        # Only for this call: the thread count is process-wide, and the caller's is not ours to keep.
+        before = torch.get_num_threads()
+        torch.set_num_threads(self.params.threads)
+        try:
+            return self.model.describe(cloud)
+        finally:
+            torch.set_num_threads(before)
 
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """(M,) distances of one query descriptor to (M, d) database descriptors."""
