@@ -19,6 +19,7 @@ test: setup
 	$(VENV)/bin/python -m pytest
 
 bench: setup
+	$(VENV)/bin/pip install -q -e ".[peers]"  # KISS-SLAM, the side-by-side peer
 	$(VENV)/bin/python scripts/bench_sim.py
 	$(VENV)/bin/python scripts/bench_map.py
 	$(VENV)/bin/python scripts/bench_suite.py

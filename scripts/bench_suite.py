@@ -111,6 +111,7 @@ SIZE_KEYS = ("rows", "row_length", "laps", "max_scans")
 DEFAULT_SIZE = {"rows": None, "row_length": None, "laps": 2, "max_scans": None}  # None: the world's default
 QUICK_SIZE = {"rows": 1, "row_length": 10.0, "laps": 2, "max_scans": 120}
 SKIPPED_WEIGHTS = "skipped: default weights missing"
+SKIPPED_KISS_SLAM = "skipped: kiss-slam not installed (pip install -e '.[peers]')"
 
 
 # --- settings ---------------------------------------------------------------------------------
@@ -185,10 +186,15 @@ def map_config(system: str, sequence: str):
     return MapConfig.model_validate(data)
 
 
-def skip_reason(cfg) -> str | None:
-    """Why a run cannot start: the default SPVSoAP3D weights it needs are not installed."""
+def skip_reason(cfg, system: str = "") -> str | None:
+    """Why a run cannot start: the default SPVSoAP3D weights it needs are not installed, or
+    KISS-SLAM (an optional extra: ``pip install -e ".[peers]"``) is not."""
+    import importlib.util
+
     from pr_model.checkpoint import PRETRAINED
 
+    if SYSTEMS.get(system, {}).get("child") == "kiss-slam" and importlib.util.find_spec("kiss_slam") is None:
+        return SKIPPED_KISS_SLAM
     if cfg is not None and cfg.descriptor.model == "spvsoap3d" and cfg.descriptor.weights is None \
             and not cfg.descriptor.untrained and not PRETRAINED.is_file():
         return SKIPPED_WEIGHTS
@@ -376,7 +382,7 @@ def main(argv=None) -> int:
         for system in systems:
             out = Path(seq["folder"]) / "runs" / system
             mcfg = map_config(system, name)
-            reason = skip_reason(mcfg)
+            reason = skip_reason(mcfg, system)
             if reason:
                 print(f"[{name}] {system}: {reason}", flush=True)
                 results[system] = {"status": "skipped", "error": reason}

@@ -56,6 +56,9 @@ def test_every_system_has_a_row_with_sane_figures(run):
     rows = {r["system"]: r for r in res["rows"]}
     assert list(rows) == SYSTEMS and all(r["sequence"] == SEQUENCE for r in res["rows"])
     for name, r in rows.items():
+        if name == "kiss-slam" and importlib.util.find_spec("kiss_slam") is None:  # an optional extra
+            assert r["status"] == "skipped" and "kiss-slam not installed" in r["error"], r
+            continue
         assert r["status"] == "ok", r
         assert positive(r["ate_before_m"]) and positive(r["ate_after_m"]), r
         assert r["ate_after_m"] <= r["ate_max_m"]
