@@ -61,3 +61,21 @@ def atomic_write_bytes(final: str | Path, data: bytes) -> None:
     """Write ``data`` to ``final`` atomically."""
     with atomic_path(final) as tmp:
         tmp.write_bytes(data)
+
+
+def _json_fallback(x):
+    """numpy scalars and arrays as numbers and lists; anything else unknown (paths) as its str."""
+    import numpy as np
+
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    return str(x)
+
+
+def atomic_write_json(final: str | Path, data, *, indent: int = 1) -> None:
+    """``data`` as JSON (numpy values and paths included), written atomically."""
+    import json
+
+    atomic_write_text(final, json.dumps(data, indent=indent, default=_json_fallback) + "\n")

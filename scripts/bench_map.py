@@ -697,18 +697,10 @@ def _versions() -> dict:
 
 
 def _write(work: Path, report: dict, md: list[str]) -> None:
-    from pr_model.atomic import atomic_write_text
+    from pr_model.atomic import atomic_write_json, atomic_write_text
 
-    atomic_write_text(work / "bench_map.json", json.dumps(report, indent=1, default=_json_default) + "\n")
+    atomic_write_json(work / "bench_map.json", report)
     atomic_write_text(work / "bench_map.md", "\n".join(md) + "\n")
-
-
-def _json_default(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
 
 
 if __name__ == "__main__":

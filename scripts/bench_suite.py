@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
-import json
 import os
 import platform
 import shlex
@@ -304,7 +303,7 @@ def markdown_rows(seq: dict, rows: list[dict]) -> list[str]:
 
 
 def write_outputs(work: Path, report: dict, table: list[str]) -> None:
-    from pr_model.atomic import atomic_write_text
+    from pr_model.atomic import atomic_write_json, atomic_write_text
 
     r = report
     md = [f"# bench_suite ({r['date']})", "",
@@ -318,7 +317,7 @@ def write_outputs(work: Path, report: dict, table: list[str]) -> None:
     if r.get("report"):
         md += [f"Evaluation report of {r['report']['system']} on {r['report']['sequence']}: "
                f"`{r['report']['files'].get('report.md')}`", ""]
-    atomic_write_text(work / "bench_suite.json", json.dumps(r, indent=1, default=bm._json_default) + "\n")
+    atomic_write_json(work / "bench_suite.json", r)
     atomic_write_text(work / "bench_suite.md", "\n".join(md) + "\n")
 
 

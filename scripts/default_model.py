@@ -82,6 +82,7 @@ def cmd_compare(args: argparse.Namespace) -> None:
 
     import torch
 
+    from pr_model.atomic import atomic_write_json, atomic_write_text
     from pr_model.checkpoint import load_model
     from pr_model.eval.protocol import describe_sequence, evaluate_sequence
     from pr_model.models import build_model
@@ -112,9 +113,8 @@ def cmd_compare(args: argparse.Namespace) -> None:
         mean = sum(r1) / len(r1) if all(not math.isnan(v) for v in r1) else math.nan
         lines.append(f"| {name} | " + " | ".join(f"{v:.3f}" for v in r1) + f" | **{mean:.3f}** |")
     md = "recall@1 (r_th 10 m, window 100 scans) on unseen simulated sequences\n\n" + "\n".join(lines) + "\n"
-    (args.out / "compare.json").write_text(json.dumps({"checkpoint": str(args.checkpoint), "results": table},
-                                                      indent=1, default=float) + "\n")
-    (args.out / "compare.md").write_text(md)
+    atomic_write_json(args.out / "compare.json", {"checkpoint": str(args.checkpoint), "results": table})
+    atomic_write_text(args.out / "compare.md", md)
     print(md)
 
 

@@ -20,6 +20,20 @@ def small_config(**overrides) -> SimConfig:
     return SimConfig(**{**base, **overrides})
 
 
+@pytest.fixture(scope="session")
+def load_script():
+    """load_script("bench_map") -> scripts/bench_map.py imported as a module (scripts/ is no package)."""
+    import importlib.util
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(name, Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Small torch problems run faster on one thread, and are immune to a busy machine."""

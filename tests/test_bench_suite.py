@@ -25,11 +25,8 @@ SYSTEMS = ["kiss-icp", "slam-pr-scancontext", "kiss-slam"]
 
 
 @pytest.fixture(scope="module")
-def suite():
-    spec = importlib.util.spec_from_file_location("bench_suite", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def suite(load_script):
+    return load_script("bench_suite")
 
 
 def positive(x) -> bool:

@@ -106,20 +106,16 @@ def _from_bag(path: Path, topic: str | None) -> Reference:
 
 
 def _default_topic(topics: dict[str, str], name: str, odometry: str, navsatfix: str) -> str:
-    odom = [t for t, kind in topics.items() if kind == odometry]
-    fixes = [t for t, kind in topics.items() if kind == navsatfix]
-    if DEFAULT_ODOMETRY_TOPIC in odom:
-        return DEFAULT_ODOMETRY_TOPIC
-    if len(odom) == 1:
-        return odom[0]
-    if odom:
-        raise InputError(f"several {odometry} topics ({', '.join(odom)}); choose one with --reference-topic", file=name)
-    if DEFAULT_GNSS_TOPIC in fixes:
-        return DEFAULT_GNSS_TOPIC
-    if len(fixes) == 1:
-        return fixes[0]
-    if fixes:
-        raise InputError(f"several {navsatfix} topics ({', '.join(fixes)}); choose one with --reference-topic", file=name)
+    # Full poses first, then GNSS positions: the usual topic name, else the only one of the type.
+    for wanted, default in ((odometry, DEFAULT_ODOMETRY_TOPIC), (navsatfix, DEFAULT_GNSS_TOPIC)):
+        found = [t for t, kind in topics.items() if kind == wanted]
+        if default in found:
+            return default
+        if len(found) == 1:
+            return found[0]
+        if found:
+            raise InputError(f"several {wanted} topics ({', '.join(found)}); choose one with --reference-topic",
+                             file=name)
     listing = ", ".join(f"{t} ({k})" for t, k in topics.items()) or "none"
     raise InputError(f"no {odometry} or {navsatfix} topic to use as the reference (topics: {listing})", file=name)
 

@@ -14,12 +14,11 @@ Every file is written atomically.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
-from pr_model.atomic import atomic_path, atomic_write_text
+from pr_model.atomic import atomic_path, atomic_write_json, atomic_write_text
 from slam_pr.plots import _pyplot, draw_segments
 from slam_pr.segments import Segment, Segments
 
@@ -37,17 +36,9 @@ def write_report(ev, out_dir: str | Path) -> dict[str, str]:
     plot_top_view(out / TOP_VIEW, ev)
     plot_errors(out / ERROR_PLOT, ev)
     data = ev.to_dict() | {"files": files}
-    atomic_write_text(out / "evaluation.json", json.dumps(data, indent=1, default=_json_default) + "\n")
+    atomic_write_json(out / "evaluation.json", data)
     atomic_write_text(out / "report.md", markdown(ev))
     return files
-
-
-def _json_default(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    return str(x)
 
 
 def transform_segments(segments: Segments, T: np.ndarray, frame: str) -> Segments:
