@@ -66,6 +66,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pr_model.atomic import atomic_write_json, atomic_write_text
 from slam_pr.evaluation.loops import (
     FALSE_TRANSLATION_M, FALSE_YAW_DEG, is_false_loop, loop_errors, relative_error, yaw_deg,
 )
@@ -169,7 +170,7 @@ def simulate_cached(name: str, cfg, folder: Path) -> dict:
         "world": cfg.world.kind, "sensor": cfg.sensor.name, "gnss": cfg.resolved().gnss.mode,
         "simulate_s": round(time.perf_counter() - t0, 1),
     }
-    marker.write_text(json.dumps(info, indent=1) + "\n")
+    atomic_write_json(marker, info)  # the marker says "complete": never half-written
     info["reused"] = False
     return info
 
@@ -339,7 +340,7 @@ def child_main(args) -> None:
 
     res["self_peak_memory_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     res["own_peak_memory_mb"] = own_peak_memory_mb()
-    (out / "result.json").write_text(json.dumps(res, indent=1) + "\n")
+    atomic_write_json(out / "result.json", res)
 
 
 def own_peak_memory_mb() -> float | None:
@@ -400,7 +401,7 @@ def run_child(name: str, seq: dict, out: Path, args, extra: list[str] | tuple[st
     if result.get("own_peak_memory_mb"):  # the child's own peak, not this process's (see own_peak_memory_mb)
         info["wait4_peak_memory_mb"] = info["peak_memory_mb"]
         info["peak_memory_mb"] = result["own_peak_memory_mb"]
-    process_file.write_text(json.dumps(info, indent=1) + "\n")
+    atomic_write_json(process_file, info)
     return info | {"status": "ok"} | result
 
 
@@ -697,7 +698,6 @@ def _versions() -> dict:
 
 
 def _write(work: Path, report: dict, md: list[str]) -> None:
-    from pr_model.atomic import atomic_write_json, atomic_write_text
 
     atomic_write_json(work / "bench_map.json", report)
     atomic_write_text(work / "bench_map.md", "\n".join(md) + "\n")

@@ -79,3 +79,21 @@ def test_foreign_or_unsafe_checkpoint_is_refused(tmp_path):
     torch.save({"weights": torch.zeros(2)}, other)
     with pytest.raises(DatasetError, match="not a pr_model checkpoint"):
         load_checkpoint(other)
+
+
+@pytest.mark.parametrize("name", ["spvsoap3d", "logg3d"])
+def test_crop_radius_ignores_what_lies_beyond_it(name):
+    torch.manual_seed(0)
+    model = build_model(name, **TINY, crop_radius=12.0)
+    model.eval()
+    near = cloud(0)
+    near = near[np.hypot(near[:, 0], near[:, 1]) < 12.0]
+    far = cloud(1, 2000)
+    far[:, :2] += 40.0  # a shed across the headland, beyond the crop
+    assert np.array_equal(model.describe(near), model.describe(np.concatenate([near, far])))
+    uncropped = build_model(name, **TINY)
+    uncropped.load_state_dict(model.state_dict())
+    uncropped.eval()
+    assert not np.allclose(uncropped.describe(near), uncropped.describe(np.concatenate([near, far])))
+    with pytest.raises((PRModelError, ValueError), match="crop_radius"):
+        build_model(name, **TINY, crop_radius=0.0)

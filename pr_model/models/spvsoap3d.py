@@ -1,6 +1,7 @@
 """SPVSoAP3D (the paper's model) and LOGG3D-Net (its closest baseline), on one SPVCNN backbone.
 
-Input pipeline (both): ``num_points`` (10 000) points sampled without replacement
+Input pipeline (both): optionally only the points within ``crop_radius`` (2-D, m; None keeps all,
+as the paper), then ``num_points`` (10 000) points sampled without replacement
 (deterministically at test time), voxelised at ``voxel_size`` (0.1 m) with one point per voxel,
 coordinates shifted to start at 0 per cloud. Features are normalised, unlike the reference
 (raw metric x y z and raw intensity): x y z / ``xyz_scale`` (30 m) and intensity / its 99th
@@ -40,12 +41,20 @@ from pr_model.sparse import SparseTensor, batch_sparse, sparse_quantize
 class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
 
-    def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, **config: Any) -> None:
-        super().__init__(num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, **config)
+    def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, crop_radius: float | None = None,
+                 **config: Any) -> None:
+        if crop_radius is not None and crop_radius <= 0:
+            raise ValueError(f"crop_radius must be > 0 m (or None), got {crop_radius}")
+        super().__init__(num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius,
+                         **config)
         self.num_points, self.voxel_size, self.xyz_scale = num_points, voxel_size, xyz_scale
+        self.crop_radius = crop_radius
 
     def preprocess(self, points: np.ndarray, *, train: bool = False, rng: np.random.Generator | None = None):
         pts = as_cloud(points)
+        if self.crop_radius is not None:
+            near = pts[np.hypot(pts[:, 0], pts[:, 1]) < self.crop_radius]
+            pts = near if len(near) else pts[:1]
         pts = pts[sample_indices(len(pts), self.num_points, rng if train else None)]
         coords, _, first = sparse_quantize(pts[:, :3], self.voxel_size)
         coords = coords - coords.min(axis=0)
@@ -88,10 +97,11 @@ class SPVSoAP3D(_VoxelModel):
         num_points: int = 10_000,
         voxel_size: float = 0.1,
         xyz_scale: float = 30.0,
+        crop_radius: float | None = None,
     ) -> None:
         super().__init__(
-            num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, cr=cr, c=c, d=d, fc=fc, log=log,
-            pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout,
+            num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius, cr=cr, c=c,
+            d=d, fc=fc, log=log, pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout,
         )
         self.backbone = SPVCNN(cr=cr, in_channels=4, out_channels=c, dropout=dropout)  # F
         self.pool = SecondOrderAveragePooling()  # F-bar
@@ -116,9 +126,11 @@ class LOGG3D(_VoxelModel):
         num_points: int = 10_000,
         voxel_size: float = 0.1,
         xyz_scale: float = 30.0,
+        crop_radius: float | None = None,
     ) -> None:
         super().__init__(
-            num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, cr=cr, c=c, power=power, dropout=dropout
+            num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius, cr=cr, c=c,
+            power=power, dropout=dropout,
         )
         self.backbone = SPVCNN(cr=cr, in_channels=4, out_channels=c, dropout=dropout)
         self.pool = SecondOrderMaxPooling()
