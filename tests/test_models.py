@@ -95,5 +95,7 @@ def test_crop_radius_ignores_what_lies_beyond_it(name):
     uncropped.load_state_dict(model.state_dict())
     uncropped.eval()
     assert not np.allclose(uncropped.describe(near), uncropped.describe(np.concatenate([near, far])))
+    with pytest.raises(ValueError, match="no point within crop_radius"):
+        model.describe(far)  # nothing near the sensor: an error, not a descriptor of a stray point
     with pytest.raises((PRModelError, ValueError), match="crop_radius"):
         build_model(name, **TINY, crop_radius=0.0)

@@ -53,8 +53,10 @@ class _VoxelModel(PlaceRecognitionModel):
     def preprocess(self, points: np.ndarray, *, train: bool = False, rng: np.random.Generator | None = None):
         pts = as_cloud(points)
         if self.crop_radius is not None:
-            near = pts[np.hypot(pts[:, 0], pts[:, 1]) < self.crop_radius]
-            pts = near if len(near) else pts[:1]
+            pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < self.crop_radius]
+            if not len(pts):
+                raise ValueError(f"no point within crop_radius {self.crop_radius} m of the cloud's origin: "
+                                 "no descriptor can be computed")
         pts = pts[sample_indices(len(pts), self.num_points, rng if train else None)]
         coords, _, first = sparse_quantize(pts[:, :3], self.voxel_size)
         coords = coords - coords.min(axis=0)
