@@ -698,7 +698,6 @@ def _versions() -> dict:
 
 
 def _write(work: Path, report: dict, md: list[str]) -> None:
-
     atomic_write_json(work / "bench_map.json", report)
     atomic_write_text(work / "bench_map.md", "\n".join(md) + "\n")
 

@@ -28,6 +28,9 @@ small orchard is simulated with ``slam_pr.sim`` (VLP-32) and ``--num-scans`` swe
 drive are written as a temporary HORTO-3DLM sequence with their segment labels. Each scan is cut
 to ``--points`` points (a seeded random subset) before it is described.
 
+OpenMP keeps its default wait policy, as under ``pr-model`` (slam-pr sets PASSIVE, and describes
+on one torch thread for that reason: see ``slam_pr.mapping.descriptors``).
+
 Every timing is wall-clock (median) and also process CPU time, which the load of other processes
 hardly changes: on a shared machine it is the steadier of the two.
 
@@ -55,10 +58,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-# OpenMP's default wait policy, as `pr-model` runs. (slam-pr sets PASSIVE, and describes with one
-# torch thread for that reason: see slam_pr.mapping.descriptors.)
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 TARGET_MS = 100.0
 PAPER = {"cr": 0.64}

@@ -47,18 +47,25 @@ def horto_dirs(root: Path, split: str) -> list[Path]:
     return [sequence_dir(root, split, *spec) / "horto" for spec in specs]
 
 
+def simulate_horto(out: Path, world: str, sensor: str, seed: int, *size: str, keep_bags: bool = False) -> None:
+    """``slam-pr simulate --horto`` of two laps into ``out`` (``size``: more simulate flags), unless
+    ``out/horto`` is already complete; the bag is deleted unless ``keep_bags`` (training and
+    testing read the HORTO folder only)."""
+    if (out / "horto" / "positions.txt").is_file():
+        print(f"{out}: already there")
+        return
+    subprocess.run([sys.executable, "-m", "slam_pr.cli", "simulate", "--world", world, "--sensor", sensor,
+                    "--seed", str(seed), "--laps", "2", *size, "--horto", "--out", str(out), "-q"], check=True)
+    if not keep_bags:
+        for bag in out.glob("*.bag"):
+            bag.unlink()
+
+
 def cmd_data(args: argparse.Namespace) -> None:
     for split, specs in (("train", TRAIN), ("test", TEST)):
         for world, sensor, seed in specs:
-            out = sequence_dir(args.root, split, world, sensor, seed)
-            if (out / "horto" / "positions.txt").is_file():
-                print(f"{out}: already there")
-                continue
-            subprocess.run([sys.executable, "-m", "slam_pr.cli", "simulate", "--world", world, "--sensor", sensor,
-                            "--seed", str(seed), "--laps", "2", "--horto", "--out", str(out), "-q"], check=True)
-            if not args.keep_bags:
-                for bag in out.glob("*.bag"):
-                    bag.unlink()
+            simulate_horto(sequence_dir(args.root, split, world, sensor, seed), world, sensor, seed,
+                           keep_bags=args.keep_bags)
 
 
 def cmd_train(args: argparse.Namespace) -> None:

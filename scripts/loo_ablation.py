@@ -15,14 +15,16 @@ A finished fold is reused when the run is repeated, so an interrupted run contin
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from default_model import simulate_horto  # noqa: E402 -- the same simulate-and-convert step
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "scripts" / "loo_ablation.yaml"
 SEQUENCES = [("orchard", "vlp32", 31), ("polytunnel", "os64", 32), ("greenhouse", "os64", 33), ("orchard", "os64", 34)]
-SIZE = ["--rows", "2", "--row-length", "30", "--laps", "2"]
+SIZE = ("--rows", "2", "--row-length", "30")  # two laps, as every simulate_horto sequence
 
 
 def horto_dirs(root: Path) -> list[Path]:
@@ -31,14 +33,7 @@ def horto_dirs(root: Path) -> list[Path]:
 
 def cmd_data(args: argparse.Namespace) -> None:
     for (world, sensor, seed), horto in zip(SEQUENCES, horto_dirs(args.root)):
-        if (horto / "positions.txt").is_file():
-            print(f"{horto}: already there")
-            continue
-        subprocess.run([sys.executable, "-m", "slam_pr.cli", "simulate", "--world", world, "--sensor", sensor,
-                        "--seed", str(seed), *SIZE, "--horto", "--out", str(horto.parent), "-q"], check=True)
-        if not args.keep_bags:  # training and testing read the HORTO folder only
-            for bag in horto.parent.glob(f"{world}_{sensor}.bag"):
-                bag.unlink()
+        simulate_horto(horto.parent, world, sensor, seed, *SIZE, keep_bags=args.keep_bags)
 
 
 def cmd_run(args: argparse.Namespace) -> None:
