@@ -177,3 +177,32 @@ def test_the_robot_never_drives_through_the_structure(kind):
     mast = np.concatenate([poses[:, :3, 3] - [0.0, 0.0, h] for h in (0.0, 0.4, 0.8)]).astype(np.float32)
     clearance = scene.compute_distance(o3d.core.Tensor(mast)).numpy()
     assert clearance.min() > 0.3, f"{kind}: {clearance.min():.2f} m at {mast[np.argmin(clearance)]}"
+
+
+def test_mixed_pixels_put_leaf_returns_in_the_air_behind_the_leaf(small_sim):
+    """With ``mixed_pixels``, a share of leaf returns lands between the leaf and what lies behind
+    it, off every surface; without it (the default) returns lie on the surfaces."""
+    import dataclasses
+
+    import open3d as o3d
+
+    sim = small_sim
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(sim.world.mesh.vertices), o3d.core.Tensor(sim.world.mesh.faces))
+    cruise = int(np.argmin(np.abs(sim.poses[:, 0, 3] - sim.world.row_length / 2)))
+
+    def in_the_air(fraction: float) -> float:
+        lidar = Lidar(dataclasses.replace(sim.spec, mixed_pixels=fraction), sim.lidar.caster, np.random.default_rng(3))
+        scan = lidar.sweep(sim.trajectory, cruise, 0)
+        xyz = scan.deskewed()[:, :3].astype(np.float64)
+        xyz = xyz[np.linalg.norm(xyz, axis=1) < 20.0] @ scan.pose[:3, :3].T + scan.pose[:3, 3]
+        gap = scene.compute_distance(o3d.core.Tensor(xyz.astype(np.float32))).numpy()
+        return float(np.mean(gap > 0.3))
+
+    from slam_pr.sim.config import SensorParams
+    from slam_pr.sim.sequence import sensor_spec
+
+    assert SPECS["vlp32"].mixed_pixels == 0.0 and sensor_spec(small_config()).mixed_pixels == 0.0
+    assert sensor_spec(small_config(sensor=SensorParams(mixed_pixels=0.5))).mixed_pixels == 0.5
+    plain, mixed = in_the_air(0.0), in_the_air(0.5)
+    assert plain < 0.01 and mixed > 0.04, (plain, mixed)  # measured: 0.0 and 0.07

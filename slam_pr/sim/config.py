@@ -59,6 +59,9 @@ class SensorParams(_Strict):
     range_noise: float | None = Field(None, ge=0.0, le=0.5, description="m, 1-sigma; None = sensor default")
     dropout: float | None = Field(None, ge=0.0, le=0.9, description="random return loss; None = sensor default")
     max_range: float | None = Field(None, gt=1.0, le=300.0, description="m; None = sensor default")
+    mixed_pixels: float | None = Field(
+        None, ge=0.0, le=1.0, description="fraction of leaf returns blended with what lies behind; None = sensor default (0)"
+    )
 
 
 class GnssParams(_Strict):

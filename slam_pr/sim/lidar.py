@@ -45,6 +45,10 @@ class LidarSpec:
     elevation_error_deg: float = 0.08
     azimuth_error_deg: float = 0.05
     range_bias: float = 0.015
+    # Mixed pixels: the fraction of leaf returns whose beam footprint also covers what lies behind
+    # the leaf, so that the sensor reports a range in between (a uniform blend of the leaf's and
+    # the next surface's). They streak along the beams, fixed to the sensor rather than the world.
+    mixed_pixels: float = 0.0
 
     @property
     def beams(self) -> int:
@@ -177,7 +181,20 @@ class Lidar:
             offset[passed] += step
             r2, m2, c2 = self.caster.cast(origins[passed] + dirs[passed] * offset[passed, None], dirs[passed])
             rng[passed], material[passed], cos_inc[passed] = r2, m2, c2
-        return rng + offset, material, cos_inc
+        rng = rng + offset
+        if self.spec.mixed_pixels > 0:
+            self._mix_leaf_edges(rng, material, origins, dirs)
+        return rng, material, cos_inc
+
+    def _mix_leaf_edges(self, rng: np.ndarray, material: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> None:
+        """Turn ``spec.mixed_pixels`` of the leaf returns into mixed pixels, in place."""
+        mixed = (material == _LEAF) & np.isfinite(rng) & (self.rng.uniform(size=rng.shape) < self.spec.mixed_pixels)
+        idx = np.flatnonzero(mixed)
+        start = rng[idx] + 0.01
+        behind, _, _ = self.caster.cast(origins[idx] + dirs[idx] * start[:, None], dirs[idx])
+        # Nothing behind within reach: the blend is with open sky, up to 5 m past the leaf.
+        far = np.where(np.isfinite(behind), start + behind, start + 5.0)
+        rng[idx] += self.rng.uniform(size=len(idx)) * (far - rng[idx])
 
     def stamp_offsets_ns(self, count: int) -> np.ndarray:
         """``header.stamp`` of sweeps 0..count-1, ns after the sequence start."""
