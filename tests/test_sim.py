@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_pr.sim.config import SimConfig, WorldParams
+from slam_pr.sim.config import SensorParams, SimConfig, WorldParams
 from slam_pr.sim.lidar import SPECS, Lidar
 from slam_pr.sim.mesh import RayCaster
+from slam_pr.sim.sequence import sensor_spec
 from slam_pr.sim.trajectory import plan, traversals
 from slam_pr.sim.worlds import build_world
 from slam_pr.sim.worlds.base import plant_rows_y
@@ -198,9 +199,6 @@ def test_mixed_pixels_put_leaf_returns_in_the_air_behind_the_leaf(small_sim):
         xyz = xyz[np.linalg.norm(xyz, axis=1) < 20.0] @ scan.pose[:3, :3].T + scan.pose[:3, 3]
         gap = scene.compute_distance(o3d.core.Tensor(xyz.astype(np.float32))).numpy()
         return float(np.mean(gap > 0.3))
-
-    from slam_pr.sim.config import SensorParams
-    from slam_pr.sim.sequence import sensor_spec
 
     assert SPECS["vlp32"].mixed_pixels == 0.0 and sensor_spec(small_config()).mixed_pixels == 0.0
     assert sensor_spec(small_config(sensor=SensorParams(mixed_pixels=0.5))).mixed_pixels == 0.5
