@@ -1,8 +1,9 @@
 # The paper's Table III (its SPVSoAP3D ablation rows and baselines), leave-one-out over the four
 # small simulated sequences of `python scripts/loo_ablation.py data`, at a 2-core CPU budget:
 # every learned row gets the same small training (cr 0.16 backbones, 4096 points, in-batch hard
-# mining, 2 epochs of at most 192 tuples, lr 5e-4) -- a few minutes
-# per fold instead of the paper's 50 epochs on a GPU. Rows are as the paper names them.
+# mining, 2 epochs of at most 192 tuples, lr 5e-4): about a minute of training per model and fold
+# (a fold of all eight rows, testing included, took 25-30 min on 2 cores) instead of the paper's
+# 50 epochs on a GPU. Rows are as the paper names them.
 models:
   "SPVSoAP3D (stages 1-2)": &spv
     model: spvsoap3d
