@@ -11,6 +11,9 @@ Sequences (simulated once into ``--work`` and reused while their settings do not
 - ``greenhouse``: greenhouse world, VLP-32, 2 laps, GNSS-denied (``gnss.mode`` auto = none
   indoors). VLP-32 for both, so that every system sees the same sensor; its ``header.stamp``
   is the end of the sweep.
+- ``orchard-gaps``: the orchard with 12 gaps of 2 s in the recording (``recording.gaps``:
+  sweeps a recorder dropped, about 8 % of them), not in the default run. ``kiss-icp`` there is
+  plain KISS-ICP, as the other systems see it; slam-pr bridges the gaps (README, "Missing scans").
 
 Systems, each in its own child process (its time and peak memory, ``VmHWM`` since its exec,
 are its own; ``wait4``'s ``ru_maxrss`` only for a child that died; one that crashes or runs past
@@ -72,7 +75,8 @@ from slam_pr.evaluation.loops import (
 )
 from slam_pr.geometry import rotation_angle_deg
 
-SEQUENCES = ("orchard", "greenhouse")
+SEQUENCES = ("orchard", "greenhouse", "orchard-gaps")
+DEFAULT_SEQUENCES = ("orchard", "greenhouse")
 SYSTEMS = ("kiss-icp", "slam-pr", "slam-pr-derived", "slam-pr-global", "kiss-slam")
 DEFAULT_SYSTEMS = ("kiss-icp", "slam-pr", "kiss-slam")
 LABELS = {
@@ -129,10 +133,12 @@ def ate(gt_stamps: np.ndarray, gt_poses: np.ndarray, est_stamps: np.ndarray, est
 
 
 def sequence_config(name: str, max_scans: int | None):
-    from slam_pr.sim.config import SensorParams, SimConfig, WorldParams
+    from slam_pr.sim.config import RecordingParams, SensorParams, SimConfig, WorldParams
 
     if name == "orchard":
         cfg = SimConfig()
+    elif name == "orchard-gaps":
+        cfg = SimConfig(recording=RecordingParams(gaps=12, gap_length=2.0))
     elif name == "greenhouse":
         cfg = SimConfig(world=WorldParams(kind="greenhouse"), sensor=SensorParams(name="vlp32"))
     else:
@@ -602,7 +608,7 @@ def details(results: dict) -> list[str]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=list(SEQUENCES))
+    ap.add_argument("--sequences", nargs="+", choices=SEQUENCES, default=list(DEFAULT_SEQUENCES))
     ap.add_argument("--systems", nargs="+", choices=SYSTEMS, default=list(DEFAULT_SYSTEMS))
     ap.add_argument("--work", default="out/bench_map", help="cache of simulated sequences and the results")
     ap.add_argument("--max-scans", type=int, default=None, help="simulate only this many scans (quick runs)")

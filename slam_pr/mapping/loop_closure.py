@@ -32,6 +32,7 @@ from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.odometry import Odometry
 from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
+from slam_pr.mapping.scan_clock import ScanClock
 from slam_pr.mapping.segment_source import FileSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
 from slam_pr.mapping.verification import verify
@@ -108,6 +109,7 @@ class LoopClosure:
         )
         self.builder = SubmapBuilder(cfg.submaps, self._on_submap)
         self._odometry: Odometry | None = None
+        self.clock = ScanClock()
         self.loops: list[Loop] = []
         self.stamps_ns: list[int] = []
         self.scan_poses: list[np.ndarray] = []  # odometry pose per scan
@@ -140,10 +142,11 @@ class LoopClosure:
             timestamps = timestamps[finite]
         if intensity is not None:
             intensity = np.asarray(intensity)[finite]
+        periods, gap_s = self._step(stamp_ns)
         t = time.perf_counter()
-        pose, deskewed = self._odometry.register(points[finite], timestamps, intensity)
+        pose, deskewed = self._odometry.register(points[finite], timestamps, intensity, periods)
         self.timer.add("odometry", t)
-        self._add(pose, deskewed, stamp_ns)
+        self._add(pose, deskewed, stamp_ns, gap_s)
         return pose
 
     def add_pose(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
@@ -158,7 +161,7 @@ class LoopClosure:
         points = points[np.isfinite(points).all(axis=1)]
         if points.shape[1] == 3:
             points = np.column_stack([points, np.zeros(len(points))])
-        self._add(pose, points, stamp_ns)
+        self._add(pose, points, stamp_ns, self._step(stamp_ns)[1])
 
     def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray) -> None:
         """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance).
@@ -183,16 +186,22 @@ class LoopClosure:
                 left.append((stamp, enu, cov))  # its keypose may come later
         self._fixes = left
 
-    def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
+    def _step(self, stamp_ns: int) -> tuple[float, float]:
+        """Check the next scan's stamp; return the scan periods since the previous scan (1 but
+        after a gap) and the seconds missing in between (0 but after a gap)."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
         if self.stamps_ns and stamp_ns <= self.stamps_ns[-1]:
             raise ValueError(f"scan stamp {stamp_ns} ns is not after the previous one ({self.stamps_ns[-1]} ns)")
+        periods = self.clock.step(stamp_ns)
+        return periods, (periods - 1.0) * self.clock.period_s if periods > 1.0 else 0.0
+
+    def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int, gap_s: float) -> None:
         t = time.perf_counter()
         index = len(self.stamps_ns)
         self.stamps_ns.append(int(stamp_ns))
         self.scan_poses.append(pose.copy())
-        self.builder.add(index, pose, points)
+        self.builder.add(index, pose, points, gap_s)
         self.scan_submap.append(len(self.builder.submaps) - 1)
         self.timer.add("submaps", t)
 
@@ -203,7 +212,7 @@ class LoopClosure:
 
     def _on_submap(self, sub: Submap) -> None:
         t = time.perf_counter()
-        self.graph.add_keypose(sub.keypose)
+        self.graph.add_keypose(sub.keypose, sub.gap_before_s)
         self.segments.add(sub.keypose)
         self._attach_fixes()
         t = self.timer.add("graph", t)
@@ -296,6 +305,8 @@ class LoopClosure:
             "verified": len(self.loops),
             "accepted": self.num_accepted,
             "unregistered_scans": 0 if self._odometry is None else self._odometry.unregistered,
+            "gaps": self.clock.gaps,
+            "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
         }
         return MapResult(
             stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=np.array(self.scan_poses).reshape(-1, 4, 4),

@@ -7,6 +7,18 @@ sweep (normalised time 1), so its pose is the sensor pose at the sweep's last po
 pose reported here is moved to the stamp with the constant-velocity motion of that scan, so
 ``odometry.tum`` holds the pose at ``header.stamp`` whatever the driver's convention.
 
+Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
+start ICP from the motion of one scan period, a metre or more behind the robot after a second's
+gap, and in a row of trunks a metre apart ICP then settles on the wrong trunk. With
+``bridge_gaps`` ICP starts from the last scan's motion repeated over the gap (constant
+velocity), and from that guess turned about z (``GAP_YAW_HYPOTHESES_DEG``); the adaptive
+threshold is not fed this one extrapolated deviation, and the motion kept for the next
+prediction and for deskewing is the gap's motion per period. Measured on the default orchard
+(one lap, 173 m, 2026-12-13), ATE after SE(3) alignment: with a 1 s gap every 15 s, 6.4 m
+without bridging and 0.033 m with it, as with no gap; with 2 s gaps, 12.1 m and 0.38 m (the
+robot's rocking, a few deg/s, extrapolated over 2 s still leaves an occasional bridge a trunk,
+1 m, off). The pose graph gives the odometry across a gap a looser factor, and loops correct it.
+
 Defaults: a 50 m range (returns beyond it are sparse canopy edges seen through several rows)
 and KISS-ICP's 1 m map voxel. A 0.5 m voxel resolves trunks better but costs 4x the time
 (200 ms against 45 ms a VLP-32 scan on 2 cores), more than mapping can spend.
@@ -15,12 +27,19 @@ and KISS-ICP's 1 m map voxel. A 0.5 m voxel resolves trunks better but costs 4x 
 from __future__ import annotations
 
 import numpy as np
+import small_gicp
 from pydantic import Field
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert
+from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
+# After a gap, ICP also starts from the bridged guess turned by these angles about the sensor's
+# z: a robot entering a headland turn during a 1 s gap turns 15-20 deg more than constant
+# velocity predicts. The start whose result has the most scan points near the local map wins;
+# a turned start must beat the bridged guess by the margin.
+GAP_YAW_HYPOTHESES_DEG = (0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0)
+GAP_HYPOTHESIS_MARGIN = 0.02
 
 
 class OdometryParams(StrictModel):
@@ -33,6 +52,7 @@ class OdometryParams(StrictModel):
     min_motion: float = Field(0.1, ge=0.0, le=5.0, description="m, KISS-ICP: smaller motions do not update the threshold")
     max_iterations: int = Field(500, ge=1, le=5000, description="ICP iterations per scan")
     num_threads: int = Field(0, ge=0, le=256, description="KISS-ICP threads; 0 = all cores")
+    bridge_gaps: bool = Field(True, description="after missing scans, predict with the motion over the whole gap")
 
 
 class Odometry:
@@ -56,9 +76,10 @@ class Odometry:
         self.params = params
         self._kiss = KissICP(cfg)
         self.unregistered = 0  # scans with too few points, given the predicted pose
+        self.bridged = 0  # scans registered from a guess bridging a gap
 
     def register(
-        self, points: np.ndarray, times: np.ndarray | None, intensity: np.ndarray | None = None
+        self, points: np.ndarray, times: np.ndarray | None, intensity: np.ndarray | None = None, periods: float = 1.0
     ) -> tuple[np.ndarray, np.ndarray]:
         """Register one sweep.
 
@@ -66,6 +87,7 @@ class Odometry:
             points: (N, 3) float64 in the sensor frame, as measured (not deskewed), finite.
             times: (N,) seconds relative to ``header.stamp`` (any sign), or None without deskew.
             intensity: (N,) or None (then 0).
+            periods: scan periods since the previous sweep (1 unless scans are missing).
 
         Returns:
             pose: (4, 4) sensor pose at ``header.stamp`` in the odometry frame.
@@ -81,11 +103,15 @@ class Odometry:
         values = np.zeros(len(points)) if intensity is None else np.asarray(intensity, np.float64)[valid]
         stamp_s, norm = sweep_times(None if times is None or not self.params.deskew else np.asarray(times)[valid])
         norm = np.zeros(0) if norm is None else norm  # KISS-ICP: empty times = no deskew
+        gap = periods > 1.0 and self.params.bridge_gaps
         if len(points) < MIN_POINTS:
             self.unregistered += 1
-            kiss.last_pose = kiss.last_pose @ kiss.last_delta
+            kiss.last_pose = kiss.last_pose @ (_se3_power(kiss.last_delta, periods) if gap else kiss.last_delta)
             return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
-        frame, _ = kiss.register_frame(points, norm)
+        if gap:
+            frame = self._register_across_gap(points, norm, periods)
+        else:
+            frame, _ = kiss.register_frame(points, norm)
         shift = stamp_shift(kiss.last_delta, stamp_s)
         pose = kiss.last_pose @ shift
         if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
@@ -94,6 +120,32 @@ class Odometry:
         if len(frame) != len(values):  # not expected; never pair intensities with the wrong points
             values = np.zeros(len(frame))
         return pose, np.column_stack([frame, values])
+
+    def _register_across_gap(self, points: np.ndarray, norm: np.ndarray, periods: float) -> np.ndarray:
+        """KISS-ICP's ``register_frame`` with the guess and the motion model of a gap (see the
+        module docstring); returns the deskewed frame."""
+        kiss = self._kiss
+        frame = kiss.preprocessor.preprocess(points, norm, kiss.last_delta)
+        source, downsampled = kiss.voxelize(frame)
+        sigma = kiss.adaptive_threshold.get_threshold()
+        guess = kiss.last_pose @ _se3_power(kiss.last_delta, periods)
+        tree = small_gicp.KdTree(np.asarray(kiss.local_map.point_cloud()), 1)
+        best, pose = -1.0, guess
+        for yaw in GAP_YAW_HYPOTHESES_DEG:
+            turned = guess @ pose_matrix(np.zeros(3), rpy_to_matrix(0.0, 0.0, np.radians(yaw)))
+            found = kiss.registration.align_points_to_map(
+                points=source, voxel_map=kiss.local_map, initial_guess=turned, max_correspondance_distance=3 * sigma,
+                kernel=sigma,
+            )
+            _, sq = tree.batch_nearest_neighbor_search(source @ found[:3, :3].T + found[:3, 3], 1)
+            score = float(np.mean(np.asarray(sq) < (0.5 * self.params.voxel_size) ** 2))
+            if score > best + (GAP_HYPOTHESIS_MARGIN if yaw else 0.0):
+                best, pose = score, found
+        kiss.local_map.update(downsampled, pose)
+        kiss.last_delta = _se3_power(invert(kiss.last_pose) @ pose, 1.0 / periods)
+        kiss.last_pose = pose
+        self.bridged += 1
+        return frame
 
     @staticmethod
     def _at_stamp(pose_end: np.ndarray, delta: np.ndarray, stamp_s: float) -> np.ndarray:

@@ -23,6 +23,10 @@ Factors
   rotation sigma ``max(floor, rot_deg_per_sqrt_m * sqrt(d))`` (a random walk in heading, as
   scan-matching error accumulates per scan) and translation sigma ``max(floor, trans_frac * d)``
   (a scale error proportional to distance, as ICP in repetitive rows slips along the row).
+  Where scans are missing between the two keyposes (``gap_s`` seconds of them, see
+  ``scan_clock.py``) the odometry across the gap is an extrapolation: each sigma grows, added
+  in quadrature, by ``odom_gap_rot_sigma_deg_per_s`` and ``odom_gap_trans_sigma_m_per_s`` times
+  the gap, so a loop can move a bridge that settled a trunk off without bending the rows.
 * Loops: ``BetweenFactorPose3(i, j, T_i_j)`` with the Gaussian model of the given information,
   wrapped in a robust M-estimator applied to the whitened (Mahalanobis) error norm, in two stages:
 
@@ -111,6 +115,12 @@ class GraphParams(StrictModel):
     )
     odom_trans_sigma_floor_m: float = Field(
         0.01, gt=0.0, le=10.0, description="odometry translation sigma at least this, m"
+    )
+    odom_gap_rot_sigma_deg_per_s: float = Field(
+        2.0, ge=0.0, le=90.0, description="extra odometry rotation sigma per second of missing scans, deg/s"
+    )
+    odom_gap_trans_sigma_m_per_s: float = Field(
+        0.5, ge=0.0, le=10.0, description="extra odometry translation sigma per second of missing scans, m/s"
     )
     prior_rot_sigma_deg: float = Field(
         0.01, gt=0.0, le=10.0, description="prior on the first keypose: rotation sigma, deg"
@@ -294,14 +304,19 @@ class PoseGraph:
             raise ValueError(f"{what}: keypose {k} does not exist (have {self.num_keyposes})")
         return k
 
-    def _odometry_noise(self, distance: float):
+    def _odometry_noise(self, distance: float, gap_s: float):
         p = self.params
-        rot = np.radians(max(p.odom_rot_sigma_floor_deg, p.odom_rot_sigma_deg_per_sqrt_m * np.sqrt(distance)))
-        trans = max(p.odom_trans_sigma_floor_m, p.odom_trans_sigma_frac * distance)
+        rot = np.radians(np.hypot(max(p.odom_rot_sigma_floor_deg, p.odom_rot_sigma_deg_per_sqrt_m * np.sqrt(distance)),
+                                  p.odom_gap_rot_sigma_deg_per_s * gap_s))
+        trans = np.hypot(max(p.odom_trans_sigma_floor_m, p.odom_trans_sigma_frac * distance),
+                         p.odom_gap_trans_sigma_m_per_s * gap_s)
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot, rot, rot, trans, trans, trans]))
 
-    def add_keypose(self, odom_pose: np.ndarray) -> int:
-        """Add the next keypose from its odometry pose ``T_map_k`` (4x4); return its index."""
+    def add_keypose(self, odom_pose: np.ndarray, gap_s: float = 0.0) -> int:
+        """Add the next keypose from its odometry pose ``T_map_k`` (4x4); return its index.
+        ``gap_s``: seconds of scans missing since the previous keypose (loosens the odometry)."""
+        if not (np.isfinite(gap_s) and gap_s >= 0.0):
+            raise ValueError(f"gap_s must be a finite number of seconds >= 0, got {gap_s}")
         k = self.num_keyposes
         pose = _checked_pose(odom_pose, f"keypose {k} odometry")
         if k == 0:
@@ -311,7 +326,7 @@ class PoseGraph:
             initial = pose
         else:
             delta = self._odom[-1].between(pose)
-            noise = self._odometry_noise(float(np.linalg.norm(delta.translation())))
+            noise = self._odometry_noise(float(np.linalg.norm(delta.translation())), float(gap_s))
             self._add(gtsam.BetweenFactorPose3(k - 1, k, delta, noise))
             self._edges.append((k - 1, k, delta, noise))
             initial = self._estimate.atPose3(k - 1).compose(delta)

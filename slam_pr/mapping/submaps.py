@@ -25,6 +25,11 @@ keypose (KISS-ICP jumped mid sub-map), so it takes part in no loop. Normal drivi
 few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse were
 0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used.
 
+Gaps: a scan that follows missing ones (``gap_s`` > 0, see ``scan_clock.py``) starts a new
+sub-map, which records the gap, so that no cloud spans a bridged gap and the pose graph can
+loosen the odometry across it; the jump test skips that scan (constant velocity over one period
+does not predict it).
+
 Only finished sub-maps hold clouds, so memory grows with the number of sub-maps (tens of kB
 each at 0.2 m voxels), not with the number of scans.
 """
@@ -66,6 +71,7 @@ class Submap:
     cloud: np.ndarray | None = None  # (M, 3) float32, keypose frame, voxel-downsampled
     reliable: bool = True  # False when the odometry jumped inside it
     descriptor_cloud: np.ndarray | None = None  # (P, 4) float32 x y z intensity, keypose frame
+    gap_before_s: float = 0.0  # s of scans missing just before the keypose
 
     @property
     def finished(self) -> bool:
@@ -73,7 +79,7 @@ class Submap:
 
 
 class SubmapBuilder:
-    """Feed ``add(index, pose, points)`` per scan; ``on_finished(submap)`` fires when a sub-map
+    """Feed ``add(index, pose, points[, gap_s])`` per scan; ``on_finished(submap)`` fires when a sub-map
     closes (and from ``flush`` for the last one)."""
 
     def __init__(self, params: SubmapParams, on_finished: Callable[[Submap], None]) -> None:
@@ -93,20 +99,24 @@ class SubmapBuilder:
     def current(self) -> Submap | None:
         return self.submaps[-1] if self.submaps and not self.submaps[-1].finished else None
 
-    def add(self, index: int, pose: np.ndarray, points: np.ndarray) -> None:
-        """One registered scan: global index, odometry pose, deskewed (M, 4) x y z intensity."""
+    def add(self, index: int, pose: np.ndarray, points: np.ndarray, gap_s: float = 0.0) -> None:
+        """One registered scan: global index, odometry pose, deskewed (M, 4) x y z intensity,
+        and the seconds of scans missing before it."""
         from kiss_icp.voxelization import voxel_down_sample
 
+        if gap_s > 0.0:
+            self._history = []
         jumped = self._jumped(pose)
         if self._last_position is not None:
             self.path += float(np.linalg.norm(pose[:3, 3] - self._last_position))
         self._last_position = pose[:3, 3].copy()
         sub = self.current
-        if sub is not None and (self.path - sub.path_start >= self.params.distance or len(sub.scans) >= self.params.max_scans):
+        if sub is not None and (gap_s > 0.0 or self.path - sub.path_start >= self.params.distance
+                                or len(sub.scans) >= self.params.max_scans):
             self._finish(sub)
             sub = None
         if sub is None:
-            sub = Submap(index=len(self.submaps), keypose=pose.copy(), path_start=self.path)
+            sub = Submap(index=len(self.submaps), keypose=pose.copy(), path_start=self.path, gap_before_s=gap_s)
             self.submaps.append(sub)
             if self._merge is None:
                 self._merge = len(points) < self.params.sparse_scan_points

@@ -64,6 +64,13 @@ class SensorParams(_Strict):
     )
 
 
+class RecordingParams(_Strict):
+    """What reaches the bag: a recorder under load drops messages."""
+
+    gaps: int = Field(0, ge=0, le=1000, description="runs of sweeps lost before the bag, at random times")
+    gap_length: float = Field(1.0, gt=0.0, le=60.0, description="s, length of each gap")
+
+
 class GnssParams(_Strict):
     """NavSatFix at ``rate`` Hz. ``auto`` is RTK outdoors and none inside the greenhouse."""
 
@@ -76,6 +83,7 @@ class SimConfig(_Strict):
     sensor: SensorParams = SensorParams()
     trajectory: TrajectoryParams = TrajectoryParams()
     gnss: GnssParams = GnssParams()
+    recording: RecordingParams = RecordingParams()
     seed: int = Field(0, description="noise and trajectory seed; the world has its own")
     format: BagFormat = "ros1"
     max_scans: int | None = Field(None, ge=1, description="stop early (tests, previews)")

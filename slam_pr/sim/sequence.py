@@ -22,7 +22,7 @@ from slam_pr.io.bag_writer import BagWriter
 from slam_pr.io.gnss import GeodeticDatum, enu_to_geodetic
 from slam_pr.io.tum import write_tum
 from slam_pr.sim import gnss as gnss_sim
-from slam_pr.sim.config import SimConfig
+from slam_pr.sim.config import RecordingParams, SimConfig
 from slam_pr.sim.lidar import SPECS, Lidar, LidarSpec, SimScan
 from slam_pr.sim.mesh import RayCaster
 from slam_pr.sim.trajectory import Trajectory, plan
@@ -87,8 +87,10 @@ class Simulation:
         count = max(0, int(self.trajectory.duration * self.spec.rate_hz) - 1)
         if self.config.max_scans is not None:
             count = min(count, self.config.max_scans)
-        self.num_scans = count
-        self.stamps_ns = START_NS + self.lidar.stamp_offsets_ns(count)
+        self.sweep_indices = _recorded(count, self.spec.rate_hz, self.config.recording,
+                                       np.random.default_rng([self.config.seed, 3]))
+        self.num_scans = len(self.sweep_indices)
+        self.stamps_ns = START_NS + self.lidar.stamp_offsets_ns(count)[self.sweep_indices]
         self.poses = self.trajectory.poses((self.stamps_ns - START_NS) * 1e-9)
         self.fixes: gnss_sim.GnssFixes | None = None
         if self.config.gnss.mode != "none":
@@ -103,8 +105,20 @@ class Simulation:
         return GeodeticDatum(*self.world.datum)
 
     def sweeps(self) -> Iterator[SimScan]:
-        for k in range(self.num_scans):
-            yield self.lidar.sweep(self.trajectory, k, START_NS)
+        for k in self.sweep_indices:
+            yield self.lidar.sweep(self.trajectory, int(k), START_NS)
+
+
+def _recorded(count: int, rate_hz: float, recording: RecordingParams, rng: np.random.Generator) -> np.ndarray:
+    """Indices of the sweeps that reach the bag: all but ``recording.gaps`` runs of
+    ``recording.gap_length`` seconds each, starting at random after the first 10 s (a recorder
+    dropping messages under load; runs may overlap)."""
+    keep = np.ones(count, dtype=bool)
+    first, length = int(10 * rate_hz), max(1, round(recording.gap_length * rate_hz))
+    if recording.gaps and count > first + length:
+        for start in rng.integers(first, count - length, size=recording.gaps):
+            keep[start : start + length] = False
+    return np.flatnonzero(keep)
 
 
 def _twist(trajectory: Trajectory, t: float, dt: float = 0.01) -> np.ndarray:
@@ -180,7 +194,7 @@ def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, pro
         num_scans=sim.num_scans,
         num_fixes=0 if fixes is None else len(fixes.stamps_ns),
         path_length=float(np.interp((sim.stamps_ns[-1] - START_NS) * 1e-9, sim.trajectory.t, sim.trajectory.s)) if sim.num_scans else 0.0,
-        duration=sim.num_scans / sim.spec.rate_hz,
+        duration=(int(sim.stamps_ns[-1] - sim.stamps_ns[0]) * 1e-9 + 1.0 / sim.spec.rate_hz) if sim.num_scans else 0.0,
         mean_points=points_total / max(1, sim.num_scans),
     )
     record = {

@@ -1,0 +1,139 @@
+"""Missing scans (a recorder dropping messages): found from the stamps, bridged by the odometry,
+kept out of sub-map clouds and weighed by the pose graph; and simulated."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import small_config
+from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
+from slam_pr.mapping.odometry import Odometry, OdometryParams
+from slam_pr.mapping.pose_graph import GraphParams, PoseGraph
+from slam_pr.mapping.scan_clock import ScanClock
+from slam_pr.mapping.submaps import SubmapBuilder, SubmapParams
+from slam_pr.sim.config import RecordingParams
+from slam_pr.sim.sequence import START_NS, Simulation
+
+
+def _pose(x: float, y: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+    return pose_matrix(np.array([x, y, 0.0]), rpy_to_matrix(0.0, 0.0, yaw))
+
+
+def test_the_clock_finds_gaps_through_stamp_jitter() -> None:
+    rng = np.random.default_rng(0)
+    steps = np.full(120, 100_000_000) + rng.integers(-3_000_000, 3_000_000, 120)  # 10 Hz, +-3 ms
+    steps[40] += 900_000_000  # 9 scans lost: a 1 s step
+    steps[90] += 200_000_000  # 2 lost
+    clock = ScanClock()
+    periods = [clock.step(int(t)) for t in np.cumsum(steps)]
+    gaps = [i for i, p in enumerate(periods) if p != 1.0]
+    assert gaps == [40, 90]
+    assert periods[40] == pytest.approx(10.0, abs=0.1) and periods[90] == pytest.approx(3.0, abs=0.1)
+    assert clock.gaps == 2 and clock.longest_gap_s == pytest.approx(1.0, abs=0.01)
+    assert clock.missing_s == pytest.approx(0.9 + 0.2, abs=0.02)
+
+
+@pytest.fixture(scope="module")
+def sweeps(small_sim):
+    """The first 200 sweeps of the small orchard: (stamp, points, times), and true poses."""
+    out = []
+    for scan, _ in zip(small_sim.sweeps(), range(200)):
+        r = scan.records.reshape(-1)
+        r = r[np.isfinite(r["x"])]
+        out.append((scan.stamp_ns, np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)))
+    truth = invert(small_sim.poses[0]) @ small_sim.poses[: len(out)]
+    return out, truth
+
+
+def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
+    scans, truth = sweeps
+    odo, clock, err = Odometry(OdometryParams(bridge_gaps=bridge)), ScanClock(), []
+    for i, (stamp, points, times) in enumerate(scans):
+        if i not in lost:
+            pose, _ = odo.register(points, times, None, clock.step(stamp))
+            err.append(np.linalg.norm(pose[:3, 3] - truth[i][:3, 3]))
+    return max(err)
+
+
+def test_odometry_bridges_a_one_second_gap_where_plain_kiss_icp_loses_a_metre(sweeps) -> None:
+    """1.3 m driven in the gap: KISS-ICP's one-period guess lags by a trunk spacing and ICP
+    settles on the wrong trunk; the bridged guess keeps the odometry as good as without a gap."""
+    lost = set(range(60, 70))
+    clean = _odometry_error(sweeps, set(), True)
+    bridged, plain = _odometry_error(sweeps, lost, True), _odometry_error(sweeps, lost, False)
+    assert bridged < max(0.2, 1.5 * clean), (bridged, clean)
+    assert plain > 0.5 > bridged, (plain, bridged)
+
+
+def test_a_gap_starts_a_new_submap_without_marking_a_jump() -> None:
+    done: list = []
+    builder = SubmapBuilder(SubmapParams(distance=3.0), done.append)
+    x = 0.0
+    for i in range(40):
+        gap = 1.0 if i == 15 else 0.0
+        x += 0.1 + 1.3 * gap  # the robot drove on while its scans were lost
+        builder.add(i, _pose(x), np.column_stack([np.random.default_rng(i).uniform(-10, 10, (300, 3)), np.zeros(300)]), gap)
+    builder.flush()
+    starts = [s.scans[0] for s in done]
+    assert 15 in starts
+    after = done[starts.index(15)]
+    assert after.gap_before_s == 1.0 and all(s.gap_before_s == 0.0 for s in done if s is not after)
+    assert all(s.reliable for s in done)
+
+
+def test_the_graph_puts_a_bridge_error_into_the_gap_not_into_the_rows() -> None:
+    """Ten keyposes 3 m apart; the odometry across a gap before keypose 5 is 1 m short, and a
+    loop from 0 to 9 says where 9 truly is. Told of the gap, the graph moves the keyposes after
+    it as a block; not told, it spreads the metre over every step."""
+    truth = [_pose(3.0 * k) for k in range(10)]
+    odom = [_pose(3.0 * k - (1.0 if k >= 5 else 0.0)) for k in range(10)]
+    info = np.diag([1 / np.radians(0.5) ** 2] * 3 + [1 / 0.05**2] * 3)
+
+    def solve(gap_s: float) -> np.ndarray:
+        g = PoseGraph(GraphParams())
+        for k, o in enumerate(odom):
+            g.add_keypose(o, gap_s if k == 5 else 0.0)
+        g.add_loop(0, 9, invert(truth[0]) @ truth[9], info)
+        poses = g.optimize()
+        return np.array([np.linalg.norm(p[:3, 3] - t[:3, 3]) for p, t in zip(poses, truth)])
+
+    told, untold = solve(2.0), solve(0.0)
+    assert told.max() < 0.1, told
+    assert untold.max() > 0.3, untold
+    with pytest.raises(ValueError, match="gap_s"):
+        PoseGraph(GraphParams()).add_keypose(np.eye(4), -1.0)
+
+
+def test_recording_gaps_drop_whole_sweeps_with_their_stamps_and_poses() -> None:
+    full = Simulation(small_config())
+    sim = Simulation(small_config(recording=RecordingParams(gaps=2, gap_length=1.0)))
+    period = full.spec.period_ns
+    assert set(sim.stamps_ns) < set(full.stamps_ns)
+    lost = full.num_scans - sim.num_scans
+    assert 10 <= lost <= 20  # two runs of 10 sweeps, which may overlap
+    steps = np.diff(sim.stamps_ns)
+    assert steps.max() >= 11 * period and np.sum(steps // period - 1) == lost
+    j = int(np.argmax(steps)) + 1  # the first sweep after a gap
+    scan = sim.lidar.sweep(sim.trajectory, int(sim.sweep_indices[j]), START_NS)
+    assert scan.stamp_ns == sim.stamps_ns[j]
+    assert np.allclose(scan.pose, sim.poses[j])
+
+
+def test_loop_closure_counts_bridges_and_splits_at_each_gap(sweeps) -> None:
+    from slam_pr.mapping.config import MapConfig
+    from slam_pr.mapping.loop_closure import LoopClosure
+
+    scans, _ = sweeps
+    lost = set(range(30, 35)) | set(range(60, 70))
+    lc = LoopClosure(MapConfig())
+    kept = [i for i in range(100) if i not in lost]
+    for i in kept:
+        stamp, points, times = scans[i]
+        lc.process_scan(points, times, stamp)
+    result = lc.finish()
+    assert result.counts["gaps"] == 2 and result.counts["bridged_scans"] == 2
+    after = {kept.index(35), kept.index(70)}  # the first scans after the gaps, as mapped
+    starts = {s.scans[0]: s for s in lc.submaps}
+    assert after <= set(starts)
+    assert [round(starts[k].gap_before_s, 2) for k in sorted(after)] == [0.5, 1.0]
