@@ -111,7 +111,7 @@ def test_recording_gaps_drop_whole_sweeps_with_their_stamps_and_poses() -> None:
     period = full.spec.period_ns
     assert set(sim.stamps_ns) < set(full.stamps_ns)
     lost = full.num_scans - sim.num_scans
-    assert 10 <= lost <= 20  # two runs of 10 sweeps, which may overlap
+    assert 10 <= lost <= 20 and sim.lost_scans == lost  # two runs of 10 sweeps, which may overlap
     steps = np.diff(sim.stamps_ns)
     assert steps.max() >= 11 * period and np.sum(steps // period - 1) == lost
     j = int(np.argmax(steps)) + 1  # the first sweep after a gap

@@ -42,6 +42,7 @@ class SimResult:
     bag: Path
     config: SimConfig  # resolved
     num_scans: int
+    lost_scans: int  # swept but not recorded (``recording.gaps``)
     num_fixes: int
     path_length: float  # m
     duration: float  # s
@@ -54,6 +55,7 @@ class SimResult:
             "sensor": self.config.sensor.name,
             "laps": self.config.trajectory.laps,
             "scans": self.num_scans,
+            "lost_scans": self.lost_scans,
             "gnss_fixes": self.num_fixes,
             "path_length_m": round(self.path_length, 1),
             "duration_s": round(self.duration, 1),
@@ -90,6 +92,7 @@ class Simulation:
         self.sweep_indices = _recorded(count, self.spec.rate_hz, self.config.recording,
                                        np.random.default_rng([self.config.seed, 3]))
         self.num_scans = len(self.sweep_indices)
+        self.lost_scans = count - self.num_scans
         self.stamps_ns = START_NS + self.lidar.stamp_offsets_ns(count)[self.sweep_indices]
         self.poses = self.trajectory.poses((self.stamps_ns - START_NS) * 1e-9)
         self.fixes: gnss_sim.GnssFixes | None = None
@@ -192,6 +195,7 @@ def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, pro
         bag=path,
         config=cfg,
         num_scans=sim.num_scans,
+        lost_scans=sim.lost_scans,
         num_fixes=0 if fixes is None else len(fixes.stamps_ns),
         path_length=float(np.interp((sim.stamps_ns[-1] - START_NS) * 1e-9, sim.trajectory.t, sim.trajectory.s)) if sim.num_scans else 0.0,
         duration=(int(sim.stamps_ns[-1] - sim.stamps_ns[0]) * 1e-9 + 1.0 / sim.spec.rate_hz) if sim.num_scans else 0.0,
