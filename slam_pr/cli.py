@@ -181,8 +181,10 @@ def map_(
     with progress_bar("map", enabled=not quiet) as update:
         run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, progress=update)
     counts = run.run["counts"]
+    gaps = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
+                                 f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
     _print_summary("mapped", {
-        "scans": counts["scans"], "sub-maps": counts["submaps"], "loops verified": counts["verified"],
+        "scans": counts["scans"], **gaps, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
         "loops accepted": counts["accepted"], "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })

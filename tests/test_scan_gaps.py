@@ -133,7 +133,29 @@ def test_loop_closure_counts_bridges_and_splits_at_each_gap(sweeps) -> None:
         lc.process_scan(points, times, stamp)
     result = lc.finish()
     assert result.counts["gaps"] == 2 and result.counts["bridged_scans"] == 2
+    assert result.counts["longest_gap_ms"] == pytest.approx(1100, abs=5)
     after = {kept.index(35), kept.index(70)}  # the first scans after the gaps, as mapped
     starts = {s.scans[0]: s for s in lc.submaps}
     assert after <= set(starts)
     assert [round(starts[k].gap_before_s, 2) for k in sorted(after)] == [0.5, 1.0]
+
+
+def test_the_cli_reports_the_gaps_of_a_bag_and_maps_it_as_well(tmp_path) -> None:
+    """A bag with half a second of sweeps missing: ``slam-pr map`` says so, bridges it, and its
+    odometry stays as close to the ground truth as without the gap."""
+    from typer.testing import CliRunner
+
+    from slam_pr.cli import app
+    from slam_pr.io.tum import read_tum
+    from slam_pr.sim.sequence import simulate
+
+    sim = simulate(small_config(max_scans=140, recording=RecordingParams(gaps=1, gap_length=0.5)), tmp_path / "sim")
+    assert sim.lost_scans == 5
+    res = CliRunner().invoke(app, ["map", str(sim.bag), "--out", str(tmp_path / "map")])
+    assert res.exit_code == 0, res.output
+    assert "gaps in the scans" in res.output and "1 (longest 0.6 s), 1 bridged" in res.output
+    stamps, odometry = read_tum(tmp_path / "map" / "odometry.tum")
+    truth_stamps, truth = read_tum(sim.out_dir / "ground_truth.tum")
+    assert np.array_equal(stamps, truth_stamps)
+    err = np.linalg.norm((invert(truth[0]) @ truth)[:, :3, 3] - odometry[:, :3, 3], axis=1)
+    assert err.max() < 0.2, err.max()

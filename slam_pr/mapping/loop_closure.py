@@ -306,6 +306,7 @@ class LoopClosure:
             "accepted": self.num_accepted,
             "unregistered_scans": 0 if self._odometry is None else self._odometry.unregistered,
             "gaps": self.clock.gaps,
+            "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
         }
         return MapResult(
