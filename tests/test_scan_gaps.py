@@ -66,6 +66,17 @@ def test_odometry_bridges_a_one_second_gap_where_plain_kiss_icp_loses_a_metre(sw
     assert plain > 0.5 > bridged, (plain, bridged)
 
 
+def test_scattered_single_drops_are_bridged_as_well(sweeps) -> None:
+    """A third of the scans lost, most one at a time (a recorder under load): bridged, the
+    odometry stays as good as with every scan; plain KISS-ICP lags after each drop."""
+    rng = np.random.default_rng(0)
+    lost = {int(i) for i in np.flatnonzero(rng.uniform(size=len(sweeps[0])) < 0.3) if i > 10}
+    clean = _odometry_error(sweeps, set(), True)
+    bridged, plain = _odometry_error(sweeps, lost, True), _odometry_error(sweeps, lost, False)
+    assert bridged < max(0.2, 1.5 * clean), (bridged, clean)
+    assert plain > 1.5 * bridged, (plain, bridged)
+
+
 def test_a_gap_starts_a_new_submap_without_marking_a_jump() -> None:
     done: list = []
     builder = SubmapBuilder(SubmapParams(distance=3.0), done.append)

@@ -11,9 +11,10 @@ Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KI
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
 gap, and in a row of trunks a metre apart ICP then settles on the wrong trunk. With
 ``bridge_gaps`` ICP starts from the last scan's motion repeated over the gap (constant
-velocity), and from that guess turned about z (``GAP_YAW_HYPOTHESES_DEG``); the adaptive
-threshold is not fed this one extrapolated deviation, and the motion kept for the next
-prediction and for deskewing is the gap's motion per period. Measured on the default orchard
+velocity), and after longer gaps also from that guess turned about z
+(``GAP_YAW_HYPOTHESES_DEG``); the adaptive threshold is not fed this one extrapolated
+deviation, and the motion kept for the next prediction and for deskewing is the gap's motion
+per period. Measured on the default orchard
 (one lap, 173 m, 2026-12-13), ATE after SE(3) alignment: with a 1 s gap every 15 s, 6.4 m
 without bridging and 0.033 m with it, as with no gap; with 2 s gaps, 12.1 m and 0.38 m (the
 robot's rocking, a few deg/s, extrapolated over 2 s still leaves an occasional bridge a trunk,
@@ -34,12 +35,15 @@ from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
-# After a gap, ICP also starts from the bridged guess turned by these angles about the sensor's
-# z: a robot entering a headland turn during a 1 s gap turns 15-20 deg more than constant
-# velocity predicts. The start whose result has the most scan points near the local map wins;
-# a turned start must beat the bridged guess by the margin.
+# After a gap of at least GAP_HYPOTHESES_FROM periods, ICP also starts from the bridged guess
+# turned by these angles about the sensor's z: a robot entering a headland turn during a 1 s gap
+# turns 15-20 deg more than constant velocity predicts. The start whose result has the most scan
+# points near the local map wins; a turned start must beat the bridged guess by the margin. A
+# scan or two missing (a few degrees of turn at most) is bridged from the guess alone, so
+# scattered single drops do not cost seven registrations each.
 GAP_YAW_HYPOTHESES_DEG = (0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0)
 GAP_HYPOTHESIS_MARGIN = 0.02
+GAP_HYPOTHESES_FROM = 4.0
 
 
 class OdometryParams(StrictModel):
@@ -129,14 +133,18 @@ class Odometry:
         source, downsampled = kiss.voxelize(frame)
         sigma = kiss.adaptive_threshold.get_threshold()
         guess = kiss.last_pose @ _se3_power(kiss.last_delta, periods)
-        tree = small_gicp.KdTree(np.asarray(kiss.local_map.point_cloud()), 1)
+        yaws = GAP_YAW_HYPOTHESES_DEG if periods >= GAP_HYPOTHESES_FROM else (0.0,)
+        tree = small_gicp.KdTree(np.asarray(kiss.local_map.point_cloud()), 1) if len(yaws) > 1 else None
         best, pose = -1.0, guess
-        for yaw in GAP_YAW_HYPOTHESES_DEG:
+        for yaw in yaws:
             turned = guess @ pose_matrix(np.zeros(3), rpy_to_matrix(0.0, 0.0, np.radians(yaw)))
             found = kiss.registration.align_points_to_map(
                 points=source, voxel_map=kiss.local_map, initial_guess=turned, max_correspondance_distance=3 * sigma,
                 kernel=sigma,
             )
+            if tree is None:
+                pose = found
+                break
             _, sq = tree.batch_nearest_neighbor_search(source @ found[:3, :3].T + found[:3, 3], 1)
             score = float(np.mean(np.asarray(sq) < (0.5 * self.params.voxel_size) ** 2))
             if score > best + (GAP_HYPOTHESIS_MARGIN if yaw else 0.0):
