@@ -61,6 +61,14 @@ def pose_matrix(translation: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     return out
 
 
+def turn_z(angle: float) -> np.ndarray:
+    """(4, 4) rotation by ``angle`` radians about z, no translation."""
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.eye(4)
+    out[:2, :2] = [[c, -s], [s, c]]
+    return out
+
+
 def rpy_to_matrix(roll: np.ndarray, pitch: np.ndarray, yaw: np.ndarray) -> np.ndarray:
     """Z-Y-X (yaw, then pitch, then roll) Euler angles in radians -> (..., 3, 3) rotations."""
     roll, pitch, yaw = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in (roll, pitch, yaw)))

@@ -32,7 +32,7 @@ import small_gicp
 from pydantic import Field
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
+from slam_pr.geometry import invert, turn_z
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
 # After a gap of at least GAP_HYPOTHESES_FROM periods, ICP also starts from the bridged guess
@@ -137,7 +137,7 @@ class Odometry:
         tree = small_gicp.KdTree(np.asarray(kiss.local_map.point_cloud()), 1) if len(yaws) > 1 else None
         best, pose = -1.0, guess
         for yaw in yaws:
-            turned = guess @ pose_matrix(np.zeros(3), rpy_to_matrix(0.0, 0.0, np.radians(yaw)))
+            turned = guess @ turn_z(np.radians(yaw))
             found = kiss.registration.align_points_to_map(
                 points=source, voxel_map=kiss.local_map, initial_guess=turned, max_correspondance_distance=3 * sigma,
                 kernel=sigma,

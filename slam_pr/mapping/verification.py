@@ -60,7 +60,7 @@ import small_gicp
 from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import rotation_angle_deg
+from slam_pr.geometry import rotation_angle_deg, turn_z
 
 
 class VerificationParams(StrictModel):
@@ -147,13 +147,6 @@ def _check(points: np.ndarray, name: str) -> np.ndarray:
     return points
 
 
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    out = np.eye(4)
-    out[:2, :2] = [[c, -s], [s, c]]
-    return out
-
-
 def _distances(target: _Cloud, source: _Cloud, T: np.ndarray, threads: int) -> np.ndarray:
     """Distance of each source point, moved by T, to its nearest target point."""
     _, sq = target.tree.batch_nearest_neighbor_search(source.points() @ T[:3, :3].T + T[:3, 3], threads)
@@ -233,7 +226,7 @@ def verify(
 
     scores, poses = [], []
     for h in range(p.yaw_hypotheses):
-        turned = init @ _rot_z(2.0 * np.pi * h / p.yaw_hypotheses)
+        turned = init @ turn_z(2.0 * np.pi * h / p.yaw_hypotheses)
         T = _align(*coarse, turned, p.coarse_max_correspondence, p.coarse_iterations, p).T_target_source
         scores.append(float(np.mean(_distances(*mid, T, p.num_threads) < p.mid_voxel)))
         poses.append(T)
