@@ -26,10 +26,12 @@ def test_the_clock_finds_gaps_through_stamp_jitter() -> None:
     steps[40] += 900_000_000  # 9 scans lost: a 1 s step
     steps[90] += 200_000_000  # 2 lost
     clock = ScanClock()
-    periods = [clock.step(int(t)) for t in np.cumsum(steps)]
+    found = [clock.step(int(t)) for t in np.cumsum(steps)]
+    periods = [f.periods for f in found]
     gaps = [i for i, p in enumerate(periods) if p != 1.0]
     assert gaps == [40, 90]
     assert periods[40] == pytest.approx(10.0, abs=0.1) and periods[90] == pytest.approx(3.0, abs=0.1)
+    assert found[40].gap_s == pytest.approx(0.9, abs=0.01) and found[39].gap_s == 0.0
     assert clock.gaps == 2 and clock.longest_gap_s == pytest.approx(1.0, abs=0.01)
     assert clock.missing_s == pytest.approx(0.9 + 0.2, abs=0.02)
 
@@ -51,7 +53,7 @@ def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
     odo, clock, err = Odometry(OdometryParams(bridge_gaps=bridge)), ScanClock(), []
     for i, (stamp, points, times) in enumerate(scans):
         if i not in lost:
-            pose, _ = odo.register(points, times, None, clock.step(stamp))
+            pose, _ = odo.register(points, times, None, clock.step(stamp).periods)
             err.append(np.linalg.norm(pose[:3, 3] - truth[i][:3, 3]))
     return max(err)
 

@@ -32,7 +32,7 @@ from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.odometry import Odometry
 from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
-from slam_pr.mapping.scan_clock import ScanClock
+from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
 from slam_pr.mapping.verification import verify
@@ -142,11 +142,11 @@ class LoopClosure:
             timestamps = timestamps[finite]
         if intensity is not None:
             intensity = np.asarray(intensity)[finite]
-        periods, gap_s = self._step(stamp_ns)
+        step = self._step(stamp_ns)
         t = time.perf_counter()
-        pose, deskewed = self._odometry.register(points[finite], timestamps, intensity, periods)
+        pose, deskewed = self._odometry.register(points[finite], timestamps, intensity, step.periods)
         self.timer.add("odometry", t)
-        self._add(pose, deskewed, stamp_ns, gap_s)
+        self._add(pose, deskewed, stamp_ns, step.gap_s)
         return pose
 
     def add_pose(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
@@ -161,7 +161,7 @@ class LoopClosure:
         points = points[np.isfinite(points).all(axis=1)]
         if points.shape[1] == 3:
             points = np.column_stack([points, np.zeros(len(points))])
-        self._add(pose, points, stamp_ns, self._step(stamp_ns)[1])
+        self._add(pose, points, stamp_ns, self._step(stamp_ns).gap_s)
 
     def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray) -> None:
         """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance).
@@ -186,15 +186,13 @@ class LoopClosure:
                 left.append((stamp, enu, cov))  # its keypose may come later
         self._fixes = left
 
-    def _step(self, stamp_ns: int) -> tuple[float, float]:
-        """Check the next scan's stamp; return the scan periods since the previous scan (1 but
-        after a gap) and the seconds missing in between (0 but after a gap)."""
+    def _step(self, stamp_ns: int) -> Step:
+        """Check the next scan's stamp; the gap before it, if any (:class:`ScanClock`)."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
         if self.stamps_ns and stamp_ns <= self.stamps_ns[-1]:
             raise ValueError(f"scan stamp {stamp_ns} ns is not after the previous one ({self.stamps_ns[-1]} ns)")
-        periods = self.clock.step(stamp_ns)
-        return periods, (periods - 1.0) * self.clock.period_s if periods > 1.0 else 0.0
+        return self.clock.step(stamp_ns)
 
     def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int, gap_s: float) -> None:
         t = time.perf_counter()

@@ -12,15 +12,23 @@ predecessor by, so that odometry bridges the gap and the pose graph weighs it (s
 from __future__ import annotations
 
 from collections import deque
+from typing import NamedTuple
 
 import numpy as np
 
 
+class Step(NamedTuple):
+    """What :meth:`ScanClock.step` found before a scan."""
+
+    periods: float  # scan periods since the previous scan: 1.0 unless a gap (about k + 1 after k missing)
+    gap_s: float  # seconds missing beyond one period: 0.0 unless a gap
+
+
 class ScanClock:
-    """``step(stamp_ns)`` returns how many scan periods lie between this stamp and the last when
-    that is more than ``gap_factor`` (about k + 1 after k missing scans), else 1.0, as it is while
-    the period is not yet known (the first ``min_steps`` steps). The period is the median of the last ``window``
-    steps, so stamp jitter and the gaps themselves do not move it."""
+    """``step(stamp_ns)`` tells how many scan periods lie between this stamp and the last when
+    that is more than ``gap_factor``, and the seconds missing; otherwise, and while the period is
+    not yet known (the first ``min_steps`` steps), 1 period and 0 s. The period is the median of
+    the last ``window`` steps, so stamp jitter and the gaps themselves do not move it."""
 
     def __init__(self, gap_factor: float = 1.5, window: int = 50, min_steps: int = 3) -> None:
         if gap_factor <= 1.0:
@@ -37,20 +45,21 @@ class ScanClock:
         """The median step so far, seconds; None before ``min_steps`` steps."""
         return float(np.median(self._steps)) * 1e-9 if len(self._steps) >= self.min_steps else None
 
-    def step(self, stamp_ns: int) -> float:
+    def step(self, stamp_ns: int) -> Step:
         stamp_ns = int(stamp_ns)
         last, self._last = self._last, stamp_ns
         if last is None:
-            return 1.0
+            return Step(1.0, 0.0)
         dt = stamp_ns - last
         period = self.period_s
         self._steps.append(dt)
         if period is None or period <= 0.0:
-            return 1.0
+            return Step(1.0, 0.0)
         periods = dt * 1e-9 / period
-        if periods > self.gap_factor:
-            self.gaps += 1
-            self.missing_s += dt * 1e-9 - period
-            self.longest_gap_s = max(self.longest_gap_s, dt * 1e-9)
-            return periods
-        return 1.0
+        if periods <= self.gap_factor:
+            return Step(1.0, 0.0)
+        gap_s = dt * 1e-9 - period
+        self.gaps += 1
+        self.missing_s += gap_s
+        self.longest_gap_s = max(self.longest_gap_s, dt * 1e-9)
+        return Step(periods, gap_s)
