@@ -181,10 +181,17 @@ def map_(
     with progress_bar("map", enabled=not quiet) as update:
         run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, progress=update)
     counts = run.run["counts"]
-    gaps = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
+    notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
+    jumps = run.run["odometry_jumps"]
+    if jumps:
+        worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))
+        first_s = (jumps[0]["stamp_ns"] - run.result.stamps_ns[0]) / 1e9
+        notes["odometry jumps"] = (f"{len(jumps)} (largest {worst['translation_m']:.2f} m / "
+                                  f"{worst['rotation_deg']:.1f}°): the trajectory from scan {jumps[0]['scan']} "
+                                  f"({first_s:.1f} s) on is suspect; run.json lists them")
     _print_summary("mapped", {
-        "scans": counts["scans"], **gaps, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
+        "scans": counts["scans"], **notes, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
         "loops accepted": counts["accepted"], "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })

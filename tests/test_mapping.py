@@ -10,6 +10,7 @@ on a short bag.
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -110,6 +111,33 @@ def test_loop_closure_removes_most_of_the_drift(mapped, sweeps) -> None:
     assert result.poses.shape == odometry.shape and np.isfinite(result.poses).all()
 
 
+def test_loops_across_an_odometry_jump_put_the_trajectory_back(sweeps, small_sim) -> None:
+    """KISS-ICP losing track jumps: here 0.8 m and 12 degrees in one scan, every pose after it
+    carried along (1.2 m ATE). The jump is reported; the odometry factor across it is loosened and
+    loops across it may correct the guess by the jump, so the revisits pull the rest back."""
+    stamps, truth, clouds, first = sweeps
+    at = len(truth) // 2
+    jump = np.eye(4)
+    jump[:3, :3] = rpy_to_matrix(0.0, 0.0, np.radians(12.0))
+    jump[0, 3] = 0.8
+    odometry = truth.copy()
+    odometry[at:] = truth[at - 1] @ jump @ invert(truth[at - 1]) @ truth[at:]
+    lc = LoopClosure(MapConfig(), FileSegments(small_sim.world.segments, first))
+    for stamp, pose, cloud in zip(stamps, odometry, clouds):
+        lc.add_pose(pose, cloud, int(stamp))
+    result = lc.finish()
+    reported = {j["scan"]: j for j in lc.odometry_jumps()}
+    assert at in reported and reported[at]["translation_m"] == pytest.approx(0.8, abs=0.05)
+    assert reported[at]["stamp_ns"] == stamps[at] and result.counts["odometry_jumps"] == len(reported)
+    errors = loop_errors(lc, truth)
+    assert len(errors) >= 5 and errors[:, 0].max() < 0.5 and errors[:, 1].max() < 2.0
+    spanning = [loop for loop in lc.loops if loop.accepted
+                and min(loop.query_scan, loop.match_scan) < at <= max(loop.query_scan, loop.match_scan)]
+    assert spanning, "no accepted loop joins the two sides of the jump"
+    before, after = ate(odometry, truth), ate(result.poses, truth)
+    assert before > 1.0 and after < 0.1 * before, (before, after)
+
+
 def test_the_segment_constraint_keeps_false_candidates_from_verification(sweeps, small_sim) -> None:
     """A false candidate is a place more than 5 m away. With candidates from any segment, more
     of them reach verification than with the constraint on."""
@@ -153,6 +181,29 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     with open(out / "loops.csv") as f:
         assert next(csv.reader(f))[:4] == ["query", "match", "query_scan", "match_scan"]
     assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
+    run = json.loads((out / "run.json").read_text())
+    assert run["odometry_jumps"] == [] and run["counts"]["odometry_jumps"] == 0
+    assert "odometry jumps" not in res.output
+
+
+def test_the_cli_reports_where_the_odometry_jumped(small_bag, tmp_path) -> None:
+    """With a jump threshold below KISS-ICP's scan-to-scan noise every departure counts: the
+    summary says so, and run.json lists each jump with its scan's stamp."""
+    from typer.testing import CliRunner
+
+    from slam_pr.cli import app
+    from slam_pr.io.tum import read_tum
+
+    config = tmp_path / "strict.yaml"
+    config.write_text("submaps:\n  max_jump: 0.001\n  max_jump_deg: 0.001\n")
+    out = tmp_path / "map"
+    res = CliRunner().invoke(app, ["map", str(small_bag.bag), "--out", str(out), "--quiet", "--config", str(config)])
+    assert res.exit_code == 0, res.output
+    jumps = json.loads((out / "run.json").read_text())["odometry_jumps"]
+    stamps, _ = read_tum(out / "odometry.tum")
+    assert len(jumps) >= 5 and all(stamps[j["scan"]] == j["stamp_ns"] for j in jumps)
+    assert all(j["translation_m"] > 0.001 or j["rotation_deg"] > 0.001 for j in jumps)
+    assert "odometry jumps" in res.output and "suspect" in res.output
 
 
 def test_an_interrupted_map_leaves_no_output_under_its_final_names(small_bag, tmp_path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 from slam_pr.io.bag import open_bag
@@ -133,3 +134,10 @@ def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
     jumped = [s for s in done if not s.reliable]
     assert len(jumped) >= 1 and all(set(s.scans) & {45, 46, 47} for s in jumped)
     assert sum(s.reliable for s in done) == len(done) - len(jumped) >= len(done) - 2
+    # The jump is kept for the report: at scan 45, by the half metre (the scans after it, back on
+    # the true path, depart from the jumped pose's prediction too).
+    assert builder.jumps[0].scan == 45 and builder.jumps[0].translation_m == pytest.approx(0.5, abs=0.02)
+    assert {j.scan for j in builder.jumps} <= {45, 46, 47}
+    # Each is charged to the sub-map whose odometry factor spans it: the one holding the scan before.
+    assert next(s for s in done if 44 in s.scans).jump_m >= builder.jumps[0].translation_m
+    assert sum(s.jump_m for s in done) == pytest.approx(sum(j.translation_m for j in builder.jumps))

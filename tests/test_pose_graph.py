@@ -327,3 +327,29 @@ def test_a_rank_deficient_loop_information_is_accepted() -> None:
     g.add_keypose(pose_matrix(np.array([3.0, 0, 0]), np.eye(3)))
     g.add_loop(0, 1, pose_matrix(np.array([3.0, 0, 0]), np.eye(3)), np.diag([1e4, 1e4, 0.0, 0.0, 400.0, 400.0]))
     assert np.all(np.isfinite(g.optimize()))
+
+
+def test_an_odometry_jump_is_corrected_where_it_happened() -> None:
+    """Ten keyposes 3 m apart along a row; between keyposes 4 and 5 the odometry jumped 1 m and
+    10 degrees, carrying every later pose along, and loops from 0 to 9 and 2 to 7 say where
+    they truly are. Told of the jump, the graph turns the poses after it back as a block (the
+    rows stay straight); not told, it bends every odometry step a little and stays off."""
+    truth = [pose_matrix([3.0 * k, 0.0, 0.0], np.eye(3)) for k in range(10)]
+    jump = pose_matrix([1.0, 0.0, 0.0], rpy_to_matrix(0.0, 0.0, np.radians(10.0)))
+    odom = [t if k < 5 else truth[4] @ jump @ invert(truth[4]) @ t for k, t in enumerate(truth)]
+    info = np.diag([1 / np.radians(0.5) ** 2] * 3 + [1 / 0.05**2] * 3)
+
+    def solve(jump_m: float, jump_deg: float) -> np.ndarray:
+        g = PoseGraph(GraphParams())
+        for k, o in enumerate(odom):
+            g.add_keypose(o, 0.0, *((jump_m, jump_deg) if k == 5 else (0.0, 0.0)))
+        for i, j in ((0, 9), (2, 7)):
+            g.add_loop(i, j, invert(truth[i]) @ truth[j], info)
+        poses = g.optimize()
+        return np.array([np.linalg.norm(p[:3, 3] - t[:3, 3]) for p, t in zip(poses, truth)])
+
+    told, untold = solve(1.0, 10.0), solve(0.0, 0.0)
+    assert told.max() < 0.1, told
+    assert untold.max() > 0.3, untold
+    with pytest.raises(ValueError, match="jump_deg"):
+        PoseGraph(GraphParams()).add_keypose(np.eye(4), 0.0, 0.0, float("nan"))

@@ -92,7 +92,7 @@ def test_a_gap_starts_a_new_submap_without_marking_a_jump() -> None:
     assert 15 in starts
     after = done[starts.index(15)]
     assert after.gap_before_s == 1.0 and all(s.gap_before_s == 0.0 for s in done if s is not after)
-    assert all(s.reliable for s in done)
+    assert all(s.reliable for s in done) and builder.jumps == []
 
 
 def test_the_graph_puts_a_bridge_error_into_the_gap_not_into_the_rows() -> None:

@@ -210,7 +210,9 @@ class LoopClosure:
 
     def _on_submap(self, sub: Submap) -> None:
         t = time.perf_counter()
-        self.graph.add_keypose(sub.keypose, sub.gap_before_s)
+        before = self.submaps[sub.index - 1] if sub.index else None  # its odometry reaches this keypose
+        self.graph.add_keypose(sub.keypose, sub.gap_before_s, before.jump_m if before else 0.0,
+                               before.jump_deg if before else 0.0)
         self.segments.add(sub.keypose)
         self._attach_fixes()
         t = self.timer.add("graph", t)
@@ -249,7 +251,9 @@ class LoopClosure:
             target, source = self.submaps[c.match], self.submaps[c.query]
             init = invert(estimates[c.match]) @ estimates[c.query]
             path = source.path_start - target.path_start
-            v = verify(target.cloud, source.cloud, init, cfg.verification, path_distance=path)
+            between = self.submaps[min(c.match, c.query):max(c.match, c.query)]
+            v = verify(target.cloud, source.cloud, init, cfg.verification, path_distance=path,
+                       jump_m=sum(s.jump_m for s in between), jump_deg=sum(s.jump_deg for s in between))
             loop = Loop(
                 query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
                 descriptor_distance=float(c.distance), query_segment=int(c.query_segment),
@@ -264,6 +268,12 @@ class LoopClosure:
         self.timer.add("verification", t)
 
     # -- output --------------------------------------------------------------------------
+    def odometry_jumps(self) -> list[dict]:
+        """Every scan whose odometry jumped (see ``submaps.py``), with its stamp: the trajectory
+        after it is suspect, and its sub-map took part in no loop."""
+        return [{"scan": j.scan, "stamp_ns": self.stamps_ns[j.scan], "translation_m": round(j.translation_m, 3),
+                 "rotation_deg": round(j.rotation_deg, 2)} for j in self.builder.jumps]
+
     @property
     def num_accepted(self) -> int:
         return sum(loop.accepted for loop in self.loops)
@@ -306,6 +316,7 @@ class LoopClosure:
             "gaps": self.clock.gaps,
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
+            "odometry_jumps": len(self.builder.jumps),
         }
         return MapResult(
             stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=np.array(self.scan_poses).reshape(-1, 4, 4),

@@ -80,6 +80,7 @@ def map_bag(
         "topic": scan_topic,
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
         "counts": result.counts | {"skipped_messages": skipped},
+        "odometry_jumps": lc.odometry_jumps(),
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
         "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),

@@ -27,6 +27,8 @@ Factors
   ``scan_clock.py``) the odometry across the gap is an extrapolation: each sigma grows, added
   in quadrature, by ``odom_gap_rot_sigma_deg_per_s`` and ``odom_gap_trans_sigma_m_per_s`` times
   the gap, so a loop can move a bridge that settled a trunk off without bending the rows.
+  Where the odometry jumped between them (``jump_m``, ``jump_deg``, see ``submaps.py``), each
+  sigma grows, in quadrature, by the jump itself: it may be all error.
 * Loops: ``BetweenFactorPose3(i, j, T_i_j)`` with the Gaussian model of the given information,
   wrapped in a robust M-estimator applied to the whitened (Mahalanobis) error norm, in two stages:
 
@@ -304,19 +306,21 @@ class PoseGraph:
             raise ValueError(f"{what}: keypose {k} does not exist (have {self.num_keyposes})")
         return k
 
-    def _odometry_noise(self, distance: float, gap_s: float):
+    def _odometry_noise(self, distance: float, gap_s: float, jump_m: float, jump_deg: float):
         p = self.params
-        rot = np.radians(np.hypot(max(p.odom_rot_sigma_floor_deg, p.odom_rot_sigma_deg_per_sqrt_m * np.sqrt(distance)),
-                                  p.odom_gap_rot_sigma_deg_per_s * gap_s))
-        trans = np.hypot(max(p.odom_trans_sigma_floor_m, p.odom_trans_sigma_frac * distance),
-                         p.odom_gap_trans_sigma_m_per_s * gap_s)
+        rot = np.radians(np.linalg.norm([max(p.odom_rot_sigma_floor_deg, p.odom_rot_sigma_deg_per_sqrt_m * np.sqrt(distance)),
+                                         p.odom_gap_rot_sigma_deg_per_s * gap_s, jump_deg]))
+        trans = np.linalg.norm([max(p.odom_trans_sigma_floor_m, p.odom_trans_sigma_frac * distance),
+                                p.odom_gap_trans_sigma_m_per_s * gap_s, jump_m])
         return gtsam.noiseModel.Diagonal.Sigmas(np.array([rot, rot, rot, trans, trans, trans]))
 
-    def add_keypose(self, odom_pose: np.ndarray, gap_s: float = 0.0) -> int:
+    def add_keypose(self, odom_pose: np.ndarray, gap_s: float = 0.0, jump_m: float = 0.0, jump_deg: float = 0.0) -> int:
         """Add the next keypose from its odometry pose ``T_map_k`` (4x4); return its index.
-        ``gap_s``: seconds of scans missing since the previous keypose (loosens the odometry)."""
-        if not (np.isfinite(gap_s) and gap_s >= 0.0):
-            raise ValueError(f"gap_s must be a finite number of seconds >= 0, got {gap_s}")
+        Since the previous keypose, ``gap_s`` seconds of scans were missing and the odometry
+        jumped by ``jump_m`` metres and ``jump_deg`` degrees; both loosen the odometry factor."""
+        for name, value in (("gap_s", gap_s), ("jump_m", jump_m), ("jump_deg", jump_deg)):
+            if not (np.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value}")
         k = self.num_keyposes
         pose = _checked_pose(odom_pose, f"keypose {k} odometry")
         if k == 0:
@@ -326,7 +330,8 @@ class PoseGraph:
             initial = pose
         else:
             delta = self._odom[-1].between(pose)
-            noise = self._odometry_noise(float(np.linalg.norm(delta.translation())), float(gap_s))
+            noise = self._odometry_noise(float(np.linalg.norm(delta.translation())), float(gap_s), float(jump_m),
+                                         float(jump_deg))
             self._add(gtsam.BetweenFactorPose3(k - 1, k, delta, noise))
             self._edges.append((k - 1, k, delta, noise))
             initial = self._estimate.atPose3(k - 1).compose(delta)

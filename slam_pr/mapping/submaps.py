@@ -23,7 +23,11 @@ Odometry failures: a scan whose pose departs from the constant-velocity predicti
 ``max_jump`` (m) or ``max_jump_deg`` marks its sub-map unreliable: its cloud does not fit its
 keypose (KISS-ICP jumped mid sub-map), so it takes part in no loop. Normal driving departs by a
 few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse were
-0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used.
+0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used. Each jump is
+kept (``jumps``: scan, metres, degrees) for the run's report, and added to ``jump_m`` and
+``jump_deg`` of the sub-map that held the scan before it: the odometry from that keypose to the
+next one has it, so the pose graph loosens that factor and verification allows a loop across it
+the correction it needs (the odometry may be that much off).
 
 Gaps: a scan that follows missing ones (``gap_s`` > 0, see ``scan_clock.py``) starts a new
 sub-map, which records the gap, so that no cloud spans a bridged gap and the pose graph can
@@ -38,7 +42,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from pydantic import Field
@@ -60,6 +64,14 @@ class SubmapParams(StrictModel):
     max_jump_deg: float = Field(5.0, gt=0.0, description="deg, the same for rotation")
 
 
+class Jump(NamedTuple):
+    """A scan whose odometry pose departed from the constant-velocity prediction."""
+
+    scan: int  # global scan index
+    translation_m: float
+    rotation_deg: float
+
+
 @dataclass
 class Submap:
     index: int
@@ -72,6 +84,8 @@ class Submap:
     reliable: bool = True  # False when the odometry jumped inside it
     descriptor_cloud: np.ndarray | None = None  # (P, 4) float32 x y z intensity, keypose frame
     gap_before_s: float = 0.0  # s of scans missing just before the keypose
+    jump_m: float = 0.0  # odometry jumps between this keypose and the next (summed)
+    jump_deg: float = 0.0
 
     @property
     def finished(self) -> bool:
@@ -93,6 +107,7 @@ class SubmapBuilder:
         self._merged_points = 0
         self._cloud_path = 0.0
         self._history: list[np.ndarray] = []
+        self.jumps: list[Jump] = []
         self._merge: bool | None = None if params.descriptor_input == "auto" else params.descriptor_input == "merged"
 
     @property
@@ -106,11 +121,14 @@ class SubmapBuilder:
 
         if gap_s > 0.0:
             self._history = []
-        jumped = self._jumped(pose)
+        jumped = self._jumped(index, pose)
+        sub = self.current
+        if jumped and sub is not None:  # the motion from its last scan to this one jumped
+            sub.jump_m += self.jumps[-1].translation_m
+            sub.jump_deg += self.jumps[-1].rotation_deg
         if self._last_position is not None:
             self.path += float(np.linalg.norm(pose[:3, 3] - self._last_position))
         self._last_position = pose[:3, 3].copy()
-        sub = self.current
         if sub is not None and (gap_s > 0.0 or self.path - sub.path_start >= self.params.distance
                                 or len(sub.scans) >= self.params.max_scans):
             self._finish(sub)
@@ -144,16 +162,18 @@ class SubmapBuilder:
             else:
                 sub.descriptor_cloud = in_key
 
-    def _jumped(self, pose: np.ndarray) -> bool:
-        """Whether ``pose`` departs from the constant-velocity prediction of the last two."""
+    def _jumped(self, index: int, pose: np.ndarray) -> bool:
+        """Whether ``pose`` departs from the constant-velocity prediction of the last two (and
+        if so, the jump is recorded)."""
         history, self._history = self._history, (self._history + [pose])[-2:]
         if len(history) < 2:
             return False
         deviation = invert(history[1] @ invert(history[0]) @ history[1]) @ pose
-        return bool(
-            np.linalg.norm(deviation[:3, 3]) > self.params.max_jump
-            or rotation_angle_deg(deviation[:3, :3]) > self.params.max_jump_deg
-        )
+        jump = Jump(index, float(np.linalg.norm(deviation[:3, 3])), rotation_angle_deg(deviation[:3, :3]))
+        if jump.translation_m <= self.params.max_jump and jump.rotation_deg <= self.params.max_jump_deg:
+            return False
+        self.jumps.append(jump)
+        return True
 
     def flush(self) -> None:
         """Close the sub-map in progress (end of the sequence)."""

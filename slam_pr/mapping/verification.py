@@ -194,6 +194,8 @@ def verify(
     init_T_target_source: np.ndarray,
     params: VerificationParams = VerificationParams(),
     path_distance: float | None = None,
+    jump_m: float = 0.0,
+    jump_deg: float = 0.0,
 ) -> Verification:
     """Register ``source`` to ``target`` from ``init_T_target_source`` and judge the loop.
 
@@ -203,7 +205,9 @@ def verify(
     registration adds to the guess may be at most ``rotation_floor + rotation_drift * path``: an
     odometry does not lose more heading than that between revisits, and a sub-map distorted by an
     odometry failure registers with a consistent wrong turn of several degrees (seen in the
-    simulated greenhouse: 7.5 deg at 0.70 overlap)."""
+    simulated greenhouse: 7.5 deg at 0.70 overlap). ``jump_m``, ``jump_deg``: the odometry's jumps on
+    that path (``submaps.py``), by which the guess may be off on top: added to ``max_correction``
+    and to the rotation allowed."""
     start = time.perf_counter()
     p = params
     target, source = _check(target, "target"), _check(source, "source")
@@ -257,13 +261,14 @@ def verify(
         failed.append(f"overlap {overlap:.2f} < {p.min_overlap:.2f}")
     if not rmse <= p.max_rmse:
         failed.append(f"rmse {rmse:.3f} m > {p.max_rmse} m")
-    if correction > p.max_correction:
-        failed.append(f"correction {correction:.1f} m > {p.max_correction} m")
+    if correction > p.max_correction + jump_m:
+        failed.append(f"correction {correction:.1f} m > {p.max_correction + jump_m:.1f} m")
     if path_distance is not None:
         turn = rotation_angle_deg(init[:3, :3].T @ T[:3, :3])
-        allowed = p.rotation_floor + p.rotation_drift * path_distance
+        allowed = p.rotation_floor + p.rotation_drift * path_distance + jump_deg
         if turn > allowed:
-            failed.append(f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m")
+            jumped = f" and {jump_deg:.1f} deg of odometry jumps" if jump_deg else ""
+            failed.append(f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m{jumped}")
     return Verification(
         accepted=not failed, reason="; ".join(failed) or "accepted", T_target_source=T, rmse=rmse, overlap=overlap,
         fitness=overlap, information=information, degeneracy=degeneracy, hypothesis=best,
