@@ -183,6 +183,8 @@ def map_(
     counts = run.run["counts"]
     notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
+    if counts["scan_rate_changes"]:
+        notes["scan rate changes"] = counts["scan_rate_changes"]
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))

@@ -36,6 +36,41 @@ def test_the_clock_finds_gaps_through_stamp_jitter() -> None:
     assert clock.missing_s == pytest.approx(0.9 + 0.2, abs=0.02)
 
 
+def test_a_change_of_scan_rate_is_a_new_period_not_a_run_of_gaps() -> None:
+    """10 Hz, then 5 Hz (a recorder keeping every other sweep, or a driver reconfigured), with
+    a real 1 s gap inside, then 10 Hz again. The first steps at 5 Hz look like gaps until five in
+    a row agree; then they are taken back, and only the real gap is counted."""
+    steps = [100_000_000] * 60 + [200_000_000] * 60 + [100_000_000] * 60
+    steps[90] = 1_200_000_000  # 5 sweeps at 5 Hz lost
+    clock = ScanClock()
+    found = [clock.step(int(t)) for t in np.cumsum(steps)]
+    flagged = [i for i, f in enumerate(found) if f.periods != 1.0]
+    assert flagged == [60, 61, 62, 63, 90], flagged  # bridged as 2 periods each until the 5th agreed
+    assert found[90].periods == pytest.approx(6.0) and found[90].gap_s == pytest.approx(1.0)
+    assert clock.gaps == 1 and clock.rate_changes == 2
+    assert clock.missing_s == pytest.approx(1.0) and clock.longest_gap_s == pytest.approx(1.2)
+    assert clock.period_s == pytest.approx(0.1)
+
+
+def test_loop_closure_counts_a_rate_change_and_keeps_its_submaps_whole() -> None:
+    """Mapped at 10 Hz then 5 Hz: one rate change, no gap, and only the four steps before the
+    change was recognised end a sub-map (as 25 would, until the median turned, without it)."""
+    from slam_pr.mapping.config import MapConfig
+    from slam_pr.mapping.loop_closure import LoopClosure
+
+    rng = np.random.default_rng(0)
+    lc = LoopClosure(MapConfig())
+    stamp, x = 0, 0.0
+    for i in range(120):
+        step = 100_000_000 if i < 40 else 200_000_000
+        stamp += step
+        x += 1.3 * step * 1e-9
+        lc.add_pose(_pose(x), rng.uniform(-20.0, 20.0, (2000, 3)), stamp)
+    result = lc.finish()
+    assert result.counts["scan_rate_changes"] == 1 and result.counts["gaps"] == 0
+    assert sum(s.gap_before_s > 0.0 for s in lc.submaps) == 4
+
+
 @pytest.fixture(scope="module")
 def sweeps(small_sim):
     """The first 200 sweeps of the small orchard: (stamp, points, times), and true poses."""
@@ -167,6 +202,7 @@ def test_the_cli_reports_the_gaps_of_a_bag_and_maps_it_as_well(tmp_path) -> None
     res = CliRunner().invoke(app, ["map", str(sim.bag), "--out", str(tmp_path / "map")])
     assert res.exit_code == 0, res.output
     assert "gaps in the scans" in res.output and "1 (longest 0.6 s), 1 bridged" in res.output
+    assert "scan rate changes" not in res.output
     stamps, odometry = read_tum(tmp_path / "map" / "odometry.tum")
     truth_stamps, truth = read_tum(sim.out_dir / "ground_truth.tum")
     assert np.array_equal(stamps, truth_stamps)

@@ -315,6 +315,7 @@ class LoopClosure:
             "unregistered_scans": 0 if self._odometry is None else self._odometry.unregistered,
             "gaps": self.clock.gaps,
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
+            "scan_rate_changes": self.clock.rate_changes,
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
             "odometry_jumps": len(self.builder.jumps),
         }
