@@ -46,14 +46,22 @@ class ScanClock:
         self._steps: deque[int] = deque(maxlen=window)
         self._off: deque[tuple[int, float]] = deque(maxlen=rate_change_steps)  # (step ns, gap s) off the period
         self._last: int | None = None
-        self._gap_steps: list[int] = []  # ns of every gap step counted
-        self.gaps = 0  # steps longer than gap_factor periods
-        self.missing_s = 0.0  # time in gaps beyond one period, summed
+        self._gaps: list[tuple[int, float]] = []  # (step ns, gap s) of every gap counted
         self.rate_changes = 0
 
     @property
+    def gaps(self) -> int:
+        """Steps longer than ``gap_factor`` periods."""
+        return len(self._gaps)
+
+    @property
+    def missing_s(self) -> float:
+        """Time in gaps beyond one period, summed."""
+        return sum(gap_s for _, gap_s in self._gaps)
+
+    @property
     def longest_gap_s(self) -> float:
-        return max(self._gap_steps, default=0) * 1e-9
+        return max((dt for dt, _ in self._gaps), default=0) * 1e-9
 
     @property
     def period_s(self) -> float | None:
@@ -80,9 +88,7 @@ class ScanClock:
             return Step(1.0, 0.0)
         if not gap_s:
             return Step(1.0, 0.0)  # a short step (a faster rate starting, or a stray stamp)
-        self.gaps += 1
-        self.missing_s += gap_s
-        self._gap_steps.append(dt)
+        self._gaps.append((dt, gap_s))
         return Step(periods, gap_s)
 
     def _rate_changed(self) -> bool:
@@ -93,11 +99,8 @@ class ScanClock:
         steps = [dt for dt, _ in self._off]
         if max(steps) > 1.1 * min(steps):
             return False
-        for _, gap_s in list(self._off)[:-1]:  # the newest was not counted yet
-            if gap_s:
-                self.gaps -= 1
-                self.missing_s -= gap_s
-                self._gap_steps.pop()
+        counted = sum(1 for _, gap_s in list(self._off)[:-1] if gap_s)  # the newest was not counted yet
+        del self._gaps[len(self._gaps) - counted:]
         self._steps.clear()
         self._steps.extend(steps)
         self._off.clear()

@@ -121,11 +121,13 @@ class SubmapBuilder:
 
         if gap_s > 0.0:
             self._history = []
-        jumped = self._jumped(index, pose)
+        jump = self._jump(index, pose)
         sub = self.current
-        if jumped and sub is not None:  # the motion from its last scan to this one jumped
-            sub.jump_m += self.jumps[-1].translation_m
-            sub.jump_deg += self.jumps[-1].rotation_deg
+        if jump is not None:
+            self.jumps.append(jump)
+            if sub is not None:  # the motion from its last scan to this one jumped
+                sub.jump_m += jump.translation_m
+                sub.jump_deg += jump.rotation_deg
         if self._last_position is not None:
             self.path += float(np.linalg.norm(pose[:3, 3] - self._last_position))
         self._last_position = pose[:3, 3].copy()
@@ -139,7 +141,7 @@ class SubmapBuilder:
             if self._merge is None:
                 self._merge = len(points) < self.params.sparse_scan_points
         rel = invert(sub.keypose) @ pose
-        sub.reliable &= not jumped
+        sub.reliable &= jump is None
         sub.scans.append(index)
         sub.relative_poses.append(rel)
         sub.path_length = self.path - sub.path_start
@@ -162,18 +164,17 @@ class SubmapBuilder:
             else:
                 sub.descriptor_cloud = in_key
 
-    def _jumped(self, index: int, pose: np.ndarray) -> bool:
-        """Whether ``pose`` departs from the constant-velocity prediction of the last two (and
-        if so, the jump is recorded)."""
+    def _jump(self, index: int, pose: np.ndarray) -> Jump | None:
+        """The jump of scan ``index`` if ``pose`` departs from the constant-velocity prediction
+        of the last two, else None."""
         history, self._history = self._history, (self._history + [pose])[-2:]
         if len(history) < 2:
-            return False
+            return None
         deviation = invert(history[1] @ invert(history[0]) @ history[1]) @ pose
         jump = Jump(index, float(np.linalg.norm(deviation[:3, 3])), rotation_angle_deg(deviation[:3, :3]))
         if jump.translation_m <= self.params.max_jump and jump.rotation_deg <= self.params.max_jump_deg:
-            return False
-        self.jumps.append(jump)
-        return True
+            return None
+        return jump
 
     def flush(self) -> None:
         """Close the sub-map in progress (end of the sequence)."""
