@@ -99,3 +99,35 @@ def test_crop_radius_ignores_what_lies_beyond_it(name):
         model.describe(far)  # nothing near the sensor: an error, not a descriptor of a stray point
     with pytest.raises((PRModelError, ValueError), match="crop_radius"):
         build_model(name, **TINY, crop_radius=0.0)
+
+
+def test_range_height_features_peak_at_their_centres_and_ignore_a_turn_about_z():
+    from pr_model.models.spvsoap3d import range_height_features
+
+    # Centres: ranges 0, 40/7, ..., 40 m; heights -1.5, -1.5 + 5/7, ..., 3.5 m.
+    pts = np.array([[0.0, 0.0, -1.5], [3 * 40 / 7, 0.0, 3.5], [0.0, -40.0, -1.5 + 2 * 5 / 7]], np.float32)
+    f = range_height_features(pts, 40.0, (-1.5, 3.5))
+    assert f.shape == (3, 16)
+    assert [int(np.argmax(row[:8])) for row in f] == [0, 3, 7] and [int(np.argmax(row[8:])) for row in f] == [0, 7, 2]
+    np.testing.assert_allclose(f[[0, 1, 2], [0, 3, 7]], 1.0, atol=1e-6)
+    turned = pts @ np.array([[np.cos(1.0), np.sin(1.0), 0], [-np.sin(1.0), np.cos(1.0), 0], [0, 0, 1]], np.float32)
+    np.testing.assert_allclose(range_height_features(turned, 40.0, (-1.5, 3.5)), f, atol=1e-5)
+
+
+def test_positional_features_are_pooled_beside_the_learned_ones(tmp_path):
+    torch.manual_seed(0)
+    model = build_model("spvsoap3d", **TINY, positional=True, fc=False, log=False, pn=False).eval()
+    assert model.descriptor_dim == (16 + 16) ** 2
+    item = model.preprocess(cloud(0))
+    with torch.no_grad():
+        pooled = model._pooled(model.collate([item]))[0].numpy()
+    phi = item[1][:, 4:].numpy().astype(np.float64)
+    assert phi.shape[1] == 16
+    # The lower-right block is the fixed features' own mean outer product: a radial profile of
+    # heights, as Scan Context's ring key measures it, whatever the network has learned.
+    np.testing.assert_allclose(pooled[16:, 16:], phi.T @ phi / len(phi), rtol=1e-4, atol=1e-7)
+    path = tmp_path / "positional.pt"
+    save_checkpoint(path, model, epoch=1)
+    again = load_model(path)
+    assert again.positional == 16 and again.config["pos_heights"] == [-1.5, 3.5]
+    np.testing.assert_allclose(again.describe(cloud(1)), model.describe(cloud(1)), atol=1e-6)

@@ -79,3 +79,20 @@ def test_head_l2_normalises_with_and_without_fc():
         out = Head(16, d)(mat)
         assert out.shape == (2, 256)
         torch.testing.assert_close(out.norm(dim=1), torch.ones(2))
+
+
+def test_matrix_functions_have_exact_finite_gradients_even_at_repeated_eigenvalues():
+    # Rank 3 plus a ridge: the eigenvalue 0.2 comes twice; eigh's own backward is wrong here.
+    a = torch.randn(2, 5, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+    spd = (a @ a.transpose(-1, -2) / 3 + 0.2 * torch.eye(5, dtype=torch.float64)).requires_grad_()
+    for stage in (LogEuclidean(eps=1e-3), MatrixPower(0.5)):
+        assert torch.autograd.gradcheck(lambda m: stage(0.5 * (m + m.transpose(-1, -2))), (spd,), eps=1e-6, atol=1e-5)
+    # A cloud whose features leave directions empty: F-bar has a repeated eigenvalue (here 0,
+    # three times), where eigh's own backward divides by zero gaps and returns NaN.
+    f = torch.zeros(4, 5, dtype=torch.float64)
+    f[:, 0], f[:, 1] = torch.tensor([1.0, 2.0, 0.5, 1.0]), torch.tensor([0.3, -0.2, 0.1, 0.4])
+    f.requires_grad_()
+    mat = SecondOrderAveragePooling()(f, torch.zeros(4, dtype=torch.long), 1)
+    weights = torch.arange(25, dtype=torch.float64).reshape(1, 5, 5)
+    (LogEuclidean(eps=1e-2)(mat) * weights).sum().backward()
+    assert torch.isfinite(f.grad).all()

@@ -221,6 +221,9 @@ def test_resume_continues_from_the_last_epoch(sequences, tmp_path):
     history = json.loads((run / "history.json").read_text())
     assert [e["epoch"] for e in history["epochs"]] == [1, 2]
     assert history["epochs"][0] == json.loads(json.dumps(first.history["epochs"][0]))
+    # The untrained model's validation is measured once, before the first epoch, and kept.
+    assert 0.0 <= first.history["initial"]["val"]["recall@1"] <= 1.0
+    assert history["initial"] == json.loads(json.dumps(first.history["initial"]))
     assert load_checkpoint(run / "last.pt")["epoch"] == 2 and second.epochs == 2
 
 
@@ -346,3 +349,13 @@ def test_sequence_names_tell_same_named_folders_apart(tmp_path):
     assert sequence_names([a, b, c]) == ["orchard/horto", "tunnel/horto", "gh"]
     with pytest.raises(PRModelError, match="given twice"):
         sequence_names([a, a])
+
+
+def test_a_diverging_run_stops_with_a_clear_error(sequences, tmp_path):
+    from pr_model.train.trainer import train
+
+    # AdamW moves every weight by about lr per step: at 1e30 the features overflow after a step.
+    cfg = tiny_config(lr=1e30, max_tuples_per_epoch=24, val_fraction=0.0)
+    with pytest.raises(PRModelError, match="diverged; lower lr"):
+        train(cfg, [sequences[0].root], tmp_path / "run")
+    assert not (tmp_path / "run" / "best.pt").exists()

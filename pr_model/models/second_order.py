@@ -6,8 +6,10 @@ SPVSoAP3D (paper Fig. 2), with the paper's symbols:
   centred). Pooled with a scatter over each cloud's own points, so a descriptor never depends
   on the other clouds in the batch (the reference code averaged over the zero-padded batch).
 - stage 3, :class:`LogEuclidean`: F-bar^e = U log(S) U^T from ``eigh`` of F-bar + eps I, with the
-  eigenvalues clamped at eps, for a stable forward and backward (the reference used an SVD
-  without epsilon).
+  eigenvalues clamped at eps, for a stable forward (the reference used an SVD without epsilon).
+  The backward is the Daleckii-Krein formula (:class:`_SymmetricFunction`), exact and finite at
+  repeated eigenvalues, where ``eigh``'s own backward is wrong or NaN; a cloud whose features
+  leave several directions empty has several eigenvalues equal to eps.
 - stage 4, :class:`PowerNorm`: F-bar^r = sign(v) |v|^h element-wise, h trainable and kept in
   [0, 1] by a sigmoid parametrisation, initialised at 0.75 (the reference's clamp was a no-op).
 - stage 5, :class:`Head`: flatten c^2 -> Linear(c^2, d) -> L2 = D.
@@ -52,13 +54,43 @@ class SecondOrderMaxPooling(nn.Module):
         return pooled.reshape(num_clouds, c, c)
 
 
-def _symmetric_function(mat: torch.Tensor, fn, eps: float, dtype: torch.dtype) -> torch.Tensor:
-    """U fn(max(S, eps)) U^T for symmetric (B, c, c) ``mat``, computed in ``dtype``."""
+class _SymmetricFunction(torch.autograd.Function):
+    """U f(S) U^T of a symmetric matrix with a backward that stays finite at repeated eigenvalues.
+
+    ``torch.linalg.eigh``'s own backward divides by the gaps between eigenvalues, so it returns
+    inf or NaN when two coincide (a cloud whose features leave several directions empty has
+    several eigenvalues equal to eps). Here the gradient is the Daleckii-Krein formula
+    U (K o U^T G U) U^T with K_ij = (f(s_i) - f(s_j)) / (s_i - s_j), and K_ij = f'(s_i) where
+    s_i and s_j coincide to within 1e-9 relative: the limit of the same divided difference.
+    """
+
+    @staticmethod
+    def forward(ctx, work: torch.Tensor, fn, dfn, eps: float) -> torch.Tensor:
+        s, u = torch.linalg.eigh(work)
+        s = s.clamp(min=eps)
+        fs = fn(s)
+        ctx.save_for_backward(s, u, fs)
+        ctx.dfn = dfn
+        return (u * fs[..., None, :]) @ u.transpose(-1, -2)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        s, u, fs = ctx.saved_tensors
+        ds = s[..., :, None] - s[..., None, :]
+        close = ds.abs() <= 1e-9 * torch.maximum(s[..., :, None].abs(), s[..., None, :].abs()).clamp(min=1e-30)
+        mean = 0.5 * (s[..., :, None] + s[..., None, :])
+        k = torch.where(close, ctx.dfn(mean), (fs[..., :, None] - fs[..., None, :]) / torch.where(close, 1.0, ds))
+        g = u.transpose(-1, -2) @ (0.5 * (grad + grad.transpose(-1, -2))) @ u
+        return u @ (k * g) @ u.transpose(-1, -2), None, None, None
+
+
+def _symmetric_function(mat: torch.Tensor, fn, dfn, eps: float, dtype: torch.dtype) -> torch.Tensor:
+    """U fn(max(S, eps)) U^T of ``mat`` + eps I for symmetric (B, c, c) ``mat``, computed in
+    ``dtype``; ``dfn`` is the derivative of ``fn``."""
     work = mat.to(dtype)
     work = 0.5 * (work + work.transpose(-1, -2))
     eye = torch.eye(work.shape[-1], dtype=dtype, device=work.device)
-    s, u = torch.linalg.eigh(work + eps * eye)
-    return ((u * fn(s.clamp(min=eps))[..., None, :]) @ u.transpose(-1, -2)).to(mat.dtype)
+    return _SymmetricFunction.apply(work + eps * eye, fn, dfn, eps).to(mat.dtype)
 
 
 class LogEuclidean(nn.Module):
@@ -69,7 +101,7 @@ class LogEuclidean(nn.Module):
         self.eps = eps
 
     def forward(self, mat: torch.Tensor) -> torch.Tensor:
-        return _symmetric_function(mat, torch.log, self.eps, torch.float64)
+        return _symmetric_function(mat, torch.log, torch.reciprocal, self.eps, torch.float64)
 
 
 class MatrixPower(nn.Module):
@@ -80,7 +112,8 @@ class MatrixPower(nn.Module):
         self.power, self.eps = power, eps
 
     def forward(self, mat: torch.Tensor) -> torch.Tensor:
-        return _symmetric_function(mat, lambda s: s.pow(self.power), self.eps, torch.float64)
+        p = self.power
+        return _symmetric_function(mat, lambda s: s.pow(p), lambda s: p * s.pow(p - 1), self.eps, torch.float64)
 
 
 class PowerNorm(nn.Module):

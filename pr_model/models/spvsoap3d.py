@@ -13,6 +13,16 @@ power normalisation (F-bar^r) -> FC + L2 (D). ``fc``, ``log`` and ``pn`` switch 
 the paper's ablation; with all three off the descriptor is the L2-normalised flattened F-bar.
 LOGG3D-Net (as the paper ran it) = SPVCNN -> second-order max pooling -> matrix power 0.5 ->
 flatten -> L2, no FC.
+
+``positional=True`` (not in the paper) pools 16 fixed features beside the c learned ones:
+Gaussian bumps on each voxel's 2-D range (8, from 0 to ``pos_max_range``) and height (8, over
+``pos_heights``, m in the sensor frame), see :func:`range_height_features`. F-bar is then
+(c + 16) x (c + 16): its fixed block is a radial profile of heights, what Scan Context's ring
+key measures and what tells look-alike rows apart, and its cross block says at which range and
+height each learned feature occurs. The learned features enter multiplied by a trainable
+per-channel gain that starts at 0.1, so that an untrained network is not swamped by its random
+features and training starts from the fixed features' descriptor. Why: README, "The default
+model".
 """
 
 from __future__ import annotations
@@ -38,8 +48,26 @@ from pr_model.models.spvcnn import SPVCNN
 from pr_model.sparse import SparseTensor, batch_sparse, sparse_quantize
 
 
+def range_height_features(points: np.ndarray, max_range: float, heights: Sequence[float], bins: int = 8) -> np.ndarray:
+    """(N, 2 * bins) fixed per-point features: Gaussian bumps on the 2-D range (``bins`` centres
+    from 0 to ``max_range``) and on the height z (``bins`` centres from ``heights[0]`` to
+    ``heights[1]``), each 0.53 x its spacing wide. Unchanged by a turn about z."""
+    r = np.hypot(points[:, 0], points[:, 1])
+    out = []
+    for value, lo, hi in ((r, 0.0, max_range), (points[:, 2], heights[0], heights[1])):
+        centres = np.linspace(lo, hi, bins)
+        sigma = 0.53 * (hi - lo) / (bins - 1)
+        out.append(np.exp(-0.5 * ((value[:, None] - centres) / sigma) ** 2))
+    return np.concatenate(out, axis=1).astype(np.float32)
+
+
 class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
+
+    positional: int = 0
+    """Width of the fixed range/height features appended after the 4 network inputs (0: none)."""
+    pos_max_range: float = 40.0
+    pos_heights: Sequence[float] = (-1.5, 3.5)
 
     def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, crop_radius: float | None = None,
                  **config: Any) -> None:
@@ -64,6 +92,9 @@ class _VoxelModel(PlaceRecognitionModel):
         scale = np.percentile(rep[:, 3], 99) if len(rep) else 0.0
         intensity = np.clip(rep[:, 3] / scale, 0.0, 1.5) if scale > 0 else np.zeros(len(rep), np.float32)
         feats = np.concatenate([rep[:, :3] / self.xyz_scale, intensity[:, None]], axis=1).astype(np.float32)
+        if self.positional:
+            feats = np.concatenate([feats, range_height_features(rep, self.pos_max_range, self.pos_heights,
+                                                                 self.positional // 2)], axis=1)
         return torch.from_numpy(coords), torch.from_numpy(feats)
 
     def collate(self, items: Sequence[Any]) -> SparseTensor:
@@ -78,7 +109,11 @@ class _VoxelModel(PlaceRecognitionModel):
 
     def _pooled(self, batch: SparseTensor) -> torch.Tensor:
         """Backbone features F of each cloud, pooled by ``self.pool`` into (B, c, c)."""
-        feats, index = self.backbone(batch)
+        if self.positional:
+            feats, index = self.backbone(batch.replace(batch.feats[:, :4]))
+            feats = torch.cat([feats * self.feature_gain, batch.feats[:, 4:]], dim=1)
+        else:
+            feats, index = self.backbone(batch)
         return self.pool(feats, index, int(index.max()) + 1)
 
 
@@ -100,17 +135,27 @@ class SPVSoAP3D(_VoxelModel):
         voxel_size: float = 0.1,
         xyz_scale: float = 30.0,
         crop_radius: float | None = None,
+        positional: bool = False,
+        pos_max_range: float = 40.0,
+        pos_heights: Sequence[float] = (-1.5, 3.5),
     ) -> None:
+        extra = {"positional": True, "pos_max_range": pos_max_range, "pos_heights": list(pos_heights)} if positional else {}
         super().__init__(
             num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius, cr=cr, c=c,
-            d=d, fc=fc, log=log, pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout,
+            d=d, fc=fc, log=log, pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout, **extra,
         )
+        if positional:
+            self.positional, self.pos_max_range, self.pos_heights = 16, float(pos_max_range), tuple(pos_heights)
+            # The learned features enter with a trainable per-channel gain that starts small, so
+            # training starts from the fixed features' descriptor (see the module docstring).
+            self.feature_gain = nn.Parameter(torch.full((c,), 0.1))
+        width = c + self.positional
         self.backbone = SPVCNN(cr=cr, in_channels=4, out_channels=c, dropout=dropout)  # F
         self.pool = SecondOrderAveragePooling()  # F-bar
         self.log = LogEuclidean(log_eps) if log else nn.Identity()  # F-bar^e
         self.pn = PowerNorm(pn_init) if pn else nn.Identity()  # F-bar^r
-        self.head = Head(c, d if fc else None)  # D
-        self._dim = d if fc else c * c
+        self.head = Head(width, d if fc else None)  # D
+        self._dim = d if fc else width * width
 
     def forward(self, batch: SparseTensor) -> torch.Tensor:
         return self.head(self.pn(self.log(self._pooled(batch))))

@@ -16,8 +16,8 @@ from one sequence and the hardest negative of each anchor is taken among the oth
 step that are valid negatives (another segment and farther than ``neg_radius``): 2 forwards per
 tuple, but the negatives are whatever else the batch holds, not 20 chosen per tuple.
 
-Output folder: ``train_config.yaml`` (the full config), ``history.json`` (per epoch: loss, the
-validation recalls, seconds, tuples/s), ``last.pt`` (every ``checkpoint_every`` epochs and after
+Output folder: ``train_config.yaml`` (the full config), ``history.json`` (the validation recalls of the
+initial model, then per epoch: loss, the validation recalls, seconds, tuples/s), ``last.pt`` (every ``checkpoint_every`` epochs and after
 the last, with the optimiser state, for ``resume=True``) and ``best.pt``; all written atomically.
 
 Multi-GPU: under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised (NCCL on
@@ -171,6 +171,13 @@ class _Display:
         if self.fn is not None:
             self.fn({"event": "step", "epoch": epoch, "step": step, "steps": steps, "loss": loss})
 
+    def initial(self, val: dict[str, Any]) -> None:
+        r1 = val.get("recall@1")
+        if self.console is not None and r1 is not None and math.isfinite(r1):
+            self.console.print(f"before training: val R@1 {r1:.3f}", highlight=False)
+        if self.fn is not None:
+            self.fn({"event": "initial", "val": val})
+
     def epoch_end(self, entry: dict[str, Any]) -> None:
         r1 = entry.get("val", {}).get("recall@1")
         self.val = "-" if r1 is None or not math.isfinite(r1) else f"{r1:.3f}"
@@ -211,7 +218,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
     ``resume=True`` continues from ``out_dir/last.pt`` (same config except :data:`RESUMABLE`;
     raising ``epochs`` trains longer). Without it an ``out_dir`` that already holds a run is an
     error. ``progress``: True for a rich progress bar, or a callable receiving
-    ``{"event": "step"|"epoch", ...}`` dicts.
+    ``{"event": "initial"|"step"|"epoch", ...}`` dicts.
     """
     from torch.utils.data import DataLoader
 
@@ -287,7 +294,15 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
         if ctx.main:
             atomic_write_text(out_dir / "train_config.yaml", config.to_yaml())
         describe_batch = config.batch_size * clouds_per_tuple
+        if ctx.main and start == 0:
+            # What training starts from: a run that never beats it has not helped.
+            t1 = time.perf_counter()
+            history["initial"] = {"val": validate(model, data, config, describe_batch),
+                                  "val_seconds": time.perf_counter() - t1}
+            _write_json(history_path, history)
         with _Display(progress, ctx.main) as display:
+            if "initial" in history and start == 0:
+                display.initial(history["initial"]["val"])
             for epoch in range(start, config.epochs):
                 torch.manual_seed(config.seed * 1_000_003 + epoch)  # dropout: same after a resume
                 sampler.set_epoch(epoch)
@@ -298,14 +313,21 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                 t0 = time.perf_counter()
                 loss_sum, count = 0.0, 0
                 for step, batch in enumerate(loader, start=1):
-                    desc = net(model.to_device(batch["clouds"], device))
-                    b = batch["size"]
-                    if lazy:
-                        negs = desc[2 * b :].reshape(b, batch["negatives"], -1)
-                        loss = lazy_triplet(desc[:b], desc[b : 2 * b], negs, config.margin)
-                    else:
-                        mask = negative_mask(batch, config.neg_radius).to(device)
-                        loss = batch_hard_triplet(desc[:b], desc[b : 2 * b], mask, config.margin)
+                    try:
+                        desc = net(model.to_device(batch["clouds"], device))
+                        b = batch["size"]
+                        if lazy:
+                            negs = desc[2 * b :].reshape(b, batch["negatives"], -1)
+                            loss = lazy_triplet(desc[:b], desc[b : 2 * b], negs, config.margin)
+                        else:
+                            mask = negative_mask(batch, config.neg_radius).to(device)
+                            loss = batch_hard_triplet(desc[:b], desc[b : 2 * b], mask, config.margin)
+                    except torch.linalg.LinAlgError:  # eigh of a non-finite F-bar
+                        loss = torch.tensor(math.nan)
+                    if not torch.isfinite(loss):
+                        raise PRModelError(f"the loss is {float(loss)} at epoch {epoch + 1}, step {step}: training "
+                                           f"diverged; lower lr (now {config.lr}); {last_path.name} holds the last "
+                                           "finished epoch, if any")
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     optimizer.step()

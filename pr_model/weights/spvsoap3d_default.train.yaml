@@ -3,21 +3,27 @@
 #   python scripts/default_model.py data  --root out/default_model    # the simulated sequences
 #   python scripts/default_model.py train --root out/default_model --install
 # (that is `pr-model train <the three training sequences> --config this file`). Differences from
-# the paper, all for a 2-core CPU budget (about 25 minutes of training): cr 0.16 (paper 0.64:
-# 8.9 M parameters, 35 MB, 3-4x slower per cloud), 4096 points (paper 10 000), in-batch hard
-# mining (paper LazyTriplet), lr 5e-4 (paper 1e-4), 5 epochs of 1024 tuples (paper 50 full
-# epochs). The run was planned for 8 epochs and stopped after the 5th, when validation recall@1
-# had levelled off (0.558, 0.563); epochs are seeded by their number, so this 5-epoch config
-# repeats that run.
+# the paper, all for a 2-core CPU budget or measured on the simulated rows (README, "The default
+# model"): cr 0.16 (paper 0.64), 4096 points (paper 10 000), 0.25 m voxels (paper 0.1 m), the
+# fixed range/height features pooled beside the learned ones (positional, not in the paper),
+# log eps 0.05 (a regularised matrix logarithm), in-batch hard mining (paper LazyTriplet),
+# margin 0.1 (paper 0.5), lr 5e-4 (paper 1e-4), one epoch of 512 tuples (paper 50 full epochs).
+# The run was planned for 6 epochs and stopped during the 3rd: validation recall@1 was 0.890
+# before training, 0.885 after epoch 1 and 0.842 after epoch 2. Epochs are seeded by their number,
+# so this 1-epoch config repeats epoch 1 of that run.
 model: spvsoap3d
 model_config:
   cr: 0.16
   num_points: 4096
+  voxel_size: 0.25
+  positional: true
+  log_eps: 0.05
 mode: batch_hard
 batch_size: 16
-epochs: 5
+epochs: 1
 lr: 0.0005
-max_tuples_per_epoch: 1024
+margin: 0.1
+max_tuples_per_epoch: 512
 val_stride: 4
 seed: 0
 device: cpu
