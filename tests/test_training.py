@@ -359,3 +359,23 @@ def test_a_diverging_run_stops_with_a_clear_error(sequences, tmp_path):
     with pytest.raises(PRModelError, match="diverged; lower lr"):
         train(cfg, [sequences[0].root], tmp_path / "run")
     assert not (tmp_path / "run" / "best.pt").exists()
+
+
+def test_a_frozen_backbone_keeps_its_weights_and_statistics_while_the_head_learns(sequences, tmp_path):
+    from pr_model.checkpoint import load_model
+    from pr_model.train.trainer import train
+
+    cfg = tiny_config(freeze_backbone=True, max_tuples_per_epoch=16, val_fraction=0.0, lr=1e-2)
+    result = train(cfg, [sequences[0].root], tmp_path / "run")
+    torch.manual_seed(cfg.seed)
+    start = cfg.build_model().state_dict()
+    after = load_model(result.last_checkpoint).state_dict()
+    backbone = [k for k in start if k.startswith("backbone.")]
+    assert any("running_mean" in k for k in backbone)
+    assert all(torch.equal(start[k], after[k]) for k in backbone)
+    assert not torch.equal(start["head.fc.weight"], after["head.fc.weight"])
+    with pytest.raises(PRModelError, match="no backbone"):
+        small = dict(image_size=64, column_channels=[8, 16, 16, 32, 32, 32, 32], d_model=32, heads=4,
+                     feedforward_dim=64, local_dim=64, clusters=8)
+        train(tiny_config(model="overlap_transformer", model_config=small, freeze_backbone=True),
+              [sequences[0].root], tmp_path / "ot")

@@ -57,6 +57,9 @@ class TrainConfig(BaseModel):
     )
     val_stride: int = Field(1, ge=1, description="describe every n-th database scan during validation")
     val_r_th: float = Field(10.0, gt=0, description="m; validation recall threshold (as the evaluation's r_th)")
+    freeze_backbone: bool = Field(
+        False, description="train only what follows the backbone (pooling gains, log, power norm, FC); the backbone "
+        "keeps its initial weights and BatchNorm statistics")
     seed: int = Field(0, description="seed of the split, the sampling, the augmentation and the weights")
     device: str = Field("auto", description="'auto' (cuda if available), 'cpu', 'cuda', 'cuda:1', ...")
     workers: int = Field(0, ge=0, description="DataLoader worker processes")

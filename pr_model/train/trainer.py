@@ -256,7 +256,12 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
 
         torch.manual_seed(config.seed)
         model = config.build_model().to(device)
-        optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        if config.freeze_backbone:
+            if not isinstance(getattr(model, "backbone", None), torch.nn.Module):
+                raise PRModelError(f"freeze_backbone: model {config.model!r} has no backbone to freeze")
+            model.backbone.requires_grad_(False)
+        trained = [p for p in model.parameters() if p.requires_grad]
+        optimizer = torch.optim.AdamW(trained, lr=config.lr, weight_decay=config.weight_decay)
         start = 0
         history: dict[str, Any] = {"epochs": []}
         best = -math.inf
@@ -310,6 +315,8 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                 steps = len(sampler)
                 display.epoch_start(epoch + 1, config.epochs, steps)
                 model.train()
+                if config.freeze_backbone:
+                    model.backbone.eval()  # its BatchNorm statistics stay as they are
                 t0 = time.perf_counter()
                 loss_sum, count = 0.0, 0
                 for step, batch in enumerate(loader, start=1):
