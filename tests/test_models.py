@@ -129,5 +129,7 @@ def test_positional_features_are_pooled_beside_the_learned_ones(tmp_path):
     path = tmp_path / "positional.pt"
     save_checkpoint(path, model, epoch=1)
     again = load_model(path)
-    assert again.positional == 16 and again.config["pos_heights"] == [-1.5, 3.5]
+    assert again.positional_width == 16 and again.config["pos_heights"] == [-1.5, 3.5]
     np.testing.assert_allclose(again.describe(cloud(1)), model.describe(cloud(1)), atol=1e-6)
+    with pytest.raises((PRModelError, ValueError), match="pos_heights"):
+        build_model("spvsoap3d", **TINY, positional=True, pos_heights=(2.0, 1.0))

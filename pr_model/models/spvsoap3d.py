@@ -64,7 +64,7 @@ def range_height_features(points: np.ndarray, max_range: float, heights: Sequenc
 class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
 
-    positional: int = 0
+    positional_width: int = 0
     """Width of the fixed range/height features appended after the 4 network inputs (0: none)."""
     pos_max_range: float = 40.0
     pos_heights: Sequence[float] = (-1.5, 3.5)
@@ -92,9 +92,9 @@ class _VoxelModel(PlaceRecognitionModel):
         scale = np.percentile(rep[:, 3], 99) if len(rep) else 0.0
         intensity = np.clip(rep[:, 3] / scale, 0.0, 1.5) if scale > 0 else np.zeros(len(rep), np.float32)
         feats = np.concatenate([rep[:, :3] / self.xyz_scale, intensity[:, None]], axis=1).astype(np.float32)
-        if self.positional:
+        if self.positional_width:
             feats = np.concatenate([feats, range_height_features(rep, self.pos_max_range, self.pos_heights,
-                                                                 self.positional // 2)], axis=1)
+                                                                 self.positional_width // 2)], axis=1)
         return torch.from_numpy(coords), torch.from_numpy(feats)
 
     def collate(self, items: Sequence[Any]) -> SparseTensor:
@@ -108,8 +108,9 @@ class _VoxelModel(PlaceRecognitionModel):
         return self._dim
 
     def _pooled(self, batch: SparseTensor) -> torch.Tensor:
-        """Backbone features F of each cloud, pooled by ``self.pool`` into (B, c, c)."""
-        if self.positional:
+        """Backbone features F of each cloud (and the fixed features, if any), pooled by
+        ``self.pool`` into (B, c + positional_width, c + positional_width)."""
+        if self.positional_width:
             feats, index = self.backbone(batch.replace(batch.feats[:, :4]))
             feats = torch.cat([feats * self.feature_gain, batch.feats[:, 4:]], dim=1)
         else:
@@ -139,17 +140,22 @@ class SPVSoAP3D(_VoxelModel):
         pos_max_range: float = 40.0,
         pos_heights: Sequence[float] = (-1.5, 3.5),
     ) -> None:
-        extra = {"positional": True, "pos_max_range": pos_max_range, "pos_heights": list(pos_heights)} if positional else {}
+        extra = {}
+        if positional:
+            if not (pos_max_range > 0 and len(pos_heights) == 2 and pos_heights[1] > pos_heights[0]):
+                raise ValueError(f"positional features need pos_max_range > 0 m and pos_heights (low, high) with "
+                                 f"low < high, got {pos_max_range} and {pos_heights}")
+            extra = {"positional": True, "pos_max_range": float(pos_max_range), "pos_heights": list(pos_heights)}
         super().__init__(
             num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius, cr=cr, c=c,
             d=d, fc=fc, log=log, pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout, **extra,
         )
         if positional:
-            self.positional, self.pos_max_range, self.pos_heights = 16, float(pos_max_range), tuple(pos_heights)
+            self.positional_width, self.pos_max_range, self.pos_heights = 16, float(pos_max_range), tuple(pos_heights)
             # The learned features enter with a trainable per-channel gain that starts small, so
             # training starts from the fixed features' descriptor (see the module docstring).
             self.feature_gain = nn.Parameter(torch.full((c,), 0.1))
-        width = c + self.positional
+        width = c + self.positional_width
         self.backbone = SPVCNN(cr=cr, in_channels=4, out_channels=c, dropout=dropout)  # F
         self.pool = SecondOrderAveragePooling()  # F-bar
         self.log = LogEuclidean(log_eps) if log else nn.Identity()  # F-bar^e
