@@ -16,9 +16,10 @@ from one sequence and the hardest negative of each anchor is taken among the oth
 step that are valid negatives (another segment and farther than ``neg_radius``): 2 forwards per
 tuple, but the negatives are whatever else the batch holds, not 20 chosen per tuple.
 
-Output folder: ``train_config.yaml`` (the full config), ``history.json`` (the validation recalls of the
-initial model, then per epoch: loss, the validation recalls, seconds, tuples/s), ``last.pt`` (every ``checkpoint_every`` epochs and after
-the last, with the optimiser state, for ``resume=True``) and ``best.pt``; all written atomically.
+Output folder: ``train_config.yaml`` (the full config), ``history.json`` (the validation recalls
+of the initial model, then per epoch: loss, the validation recalls, seconds, tuples/s),
+``last.pt`` (every ``checkpoint_every`` epochs and after the last, with the optimiser state, for
+``resume=True``) and ``best.pt``; all written atomically.
 
 Multi-GPU: under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised (NCCL on
 CUDA, gloo on CPU), each rank trains on every ``world_size``-th batch (DDP averages the
