@@ -48,7 +48,12 @@ from pr_model.models.spvcnn import SPVCNN
 from pr_model.sparse import SparseTensor, batch_sparse, sparse_quantize
 
 
-def range_height_features(points: np.ndarray, max_range: float, heights: Sequence[float], bins: int = 8) -> np.ndarray:
+POSITIONAL_BINS = 8
+"""Gaussian bumps per quantity (range, height) of the fixed features: 2 x 8 = 16 channels."""
+
+
+def range_height_features(points: np.ndarray, max_range: float, heights: Sequence[float],
+                          bins: int = POSITIONAL_BINS) -> np.ndarray:
     """(N, 2 * bins) fixed per-point features: Gaussian bumps on the 2-D range (``bins`` centres
     from 0 to ``max_range``) and on the height z (``bins`` centres from ``heights[0]`` to
     ``heights[1]``), each 0.53 x its spacing wide. Unchanged by a turn about z."""
@@ -65,9 +70,8 @@ class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
 
     positional_width: int = 0
-    """Width of the fixed range/height features appended after the 4 network inputs (0: none)."""
-    pos_max_range: float = 40.0
-    pos_heights: Sequence[float] = (-1.5, 3.5)
+    """Width of the fixed range/height features appended after the 4 network inputs (0: none);
+    a model that sets it also sets ``pos_max_range``, ``pos_heights`` and ``feature_gain``."""
 
     def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, crop_radius: float | None = None,
                  **config: Any) -> None:
@@ -93,8 +97,7 @@ class _VoxelModel(PlaceRecognitionModel):
         intensity = np.clip(rep[:, 3] / scale, 0.0, 1.5) if scale > 0 else np.zeros(len(rep), np.float32)
         feats = np.concatenate([rep[:, :3] / self.xyz_scale, intensity[:, None]], axis=1).astype(np.float32)
         if self.positional_width:
-            feats = np.concatenate([feats, range_height_features(rep, self.pos_max_range, self.pos_heights,
-                                                                 self.positional_width // 2)], axis=1)
+            feats = np.concatenate([feats, range_height_features(rep, self.pos_max_range, self.pos_heights)], axis=1)
         return torch.from_numpy(coords), torch.from_numpy(feats)
 
     def collate(self, items: Sequence[Any]) -> SparseTensor:
@@ -111,8 +114,9 @@ class _VoxelModel(PlaceRecognitionModel):
         """Backbone features F of each cloud (and the fixed features, if any), pooled by
         ``self.pool`` into (B, c + positional_width, c + positional_width)."""
         if self.positional_width:
-            feats, index = self.backbone(batch.replace(batch.feats[:, :4]))
-            feats = torch.cat([feats * self.feature_gain, batch.feats[:, 4:]], dim=1)
+            n = self.backbone.in_channels
+            feats, index = self.backbone(batch.replace(batch.feats[:, :n]))
+            feats = torch.cat([feats * self.feature_gain, batch.feats[:, n:]], dim=1)
         else:
             feats, index = self.backbone(batch)
         return self.pool(feats, index, int(index.max()) + 1)
@@ -151,7 +155,8 @@ class SPVSoAP3D(_VoxelModel):
             d=d, fc=fc, log=log, pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout, **extra,
         )
         if positional:
-            self.positional_width, self.pos_max_range, self.pos_heights = 16, float(pos_max_range), tuple(pos_heights)
+            self.positional_width = 2 * POSITIONAL_BINS
+            self.pos_max_range, self.pos_heights = float(pos_max_range), tuple(pos_heights)
             # The learned features enter with a trainable per-channel gain that starts small, so
             # training starts from the fixed features' descriptor (see the module docstring).
             self.feature_gain = nn.Parameter(torch.full((c,), 0.1))
