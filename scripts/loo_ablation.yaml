@@ -4,7 +4,7 @@
 # mining, 2 epochs of at most 192 tuples, lr 5e-4): about a minute of training per model and fold
 # (a fold of all eight rows, testing included, took 25-30 min on 2 cores) instead of the paper's
 # 50 epochs on a GPU. Rows are as the paper names them, plus one with the default model's fixed
-# range/height features (README, "The default model").
+# row-frame features (README, "The default model").
 models:
   "SPVSoAP3D (stages 1-2)": &spv
     model: spvsoap3d
@@ -26,7 +26,7 @@ models:
   "SPVSoAP3D +FC+LOG+PN":
     <<: *spv
     model_config: {cr: 0.16, num_points: 4096, crop_radius: 30.0}
-  "SPVSoAP3D +FC+LOG+PN, fixed range/height features (not in the paper)":
+  "SPVSoAP3D +FC+LOG+PN, fixed row-frame features (not in the paper)":
     <<: *spv
     model_config: {cr: 0.16, num_points: 4096, crop_radius: 30.0, positional: true, log_eps: 0.05}
   "LOGG3D-Net":

@@ -9,7 +9,7 @@ from pr_model.train.config import CheckpointEntry, CrossValidationConfig, TrainC
 
 PAPER_ROWS = {"SPVSoAP3D (stages 1-2)", "SPVSoAP3D +FC", "SPVSoAP3D +FC+LOG", "SPVSoAP3D +FC+LOG+PN",
               "LOGG3D-Net", "PointNetVLAD", "OverlapTransformer", "Scan Context"}
-POSITIONAL_ROW = "SPVSoAP3D +FC+LOG+PN, fixed range/height features (not in the paper)"
+POSITIONAL_ROW = "SPVSoAP3D +FC+LOG+PN, fixed row-frame features (not in the paper)"
 
 
 def test_the_config_holds_the_papers_rows_with_one_training_budget(load_script):

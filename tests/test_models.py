@@ -101,35 +101,63 @@ def test_crop_radius_ignores_what_lies_beyond_it(name):
         build_model(name, **TINY, crop_radius=0.0)
 
 
-def test_range_height_features_peak_at_their_centres_and_ignore_a_turn_about_z():
-    from pr_model.models.spvsoap3d import range_height_features
+def _turn(points: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return (points[:, :3] @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])).astype(np.float32)
 
-    # Centres: ranges 0, 40/7, ..., 40 m; heights -1.5, -1.5 + 5/7, ..., 3.5 m.
-    pts = np.array([[0.0, 0.0, -1.5], [3 * 40 / 7, 0.0, 3.5], [0.0, -40.0, -1.5 + 2 * 5 / 7]], np.float32)
-    f = range_height_features(pts, 40.0, (-1.5, 3.5))
-    assert f.shape == (3, 16)
-    assert [int(np.argmax(row[:8])) for row in f] == [0, 3, 7] and [int(np.argmax(row[8:])) for row in f] == [0, 7, 2]
-    np.testing.assert_allclose(f[[0, 1, 2], [0, 3, 7]], 1.0, atol=1e-6)
-    turned = pts @ np.array([[np.cos(1.0), np.sin(1.0), 0], [-np.sin(1.0), np.cos(1.0), 0], [0, 0, 1]], np.float32)
-    np.testing.assert_allclose(range_height_features(turned, 40.0, (-1.5, 3.5)), f, atol=1e-5)
+
+def _symmetric_fixed_block(points: np.ndarray) -> np.ndarray:
+    """The fixed block of F-bar as the model pools it: the cloud with its half-turned copy."""
+    from pr_model.models.row_frame import row_frame_features, turn_permutation
+
+    phi = row_frame_features(points, 40.0, (-1.5, 3.5)).astype(np.float64)
+    perm = turn_permutation()
+    both = np.concatenate([phi, phi[:, perm]])
+    return both.T @ both / len(both)
+
+
+def test_row_frame_features_follow_the_row_and_pool_the_same_for_any_turn_about_z():
+    from pr_model.models.row_frame import AXIS_BINS, WIDTH, row_frame_features
+
+    # Two rows of trunks, 6 m either side of the sensor, 60 m long: the row frame's x runs along them.
+    x = np.arange(-30.0, 30.0, 0.5)
+    rows = np.concatenate([np.stack([x, np.full_like(x, side), np.zeros_like(x)], 1) for side in (-6.0, 6.0)])
+    f = row_frame_features(_turn(rows, 0.7), 40.0, (-1.5, 3.5))
+    assert f.shape == (len(rows), WIDTH)
+    # No float32 subnormals (the far tails of the bumps): pooling those is tens of times slower.
+    assert np.all((f == 0) | (np.abs(f) >= np.finfo(np.float32).tiny))
+    # Every point's y bump peaks at the centre nearest +-6 m, whatever the cloud's heading.
+    centres = np.linspace(-40, 40, AXIS_BINS)
+    nearest = {int(np.argmin(np.abs(centres - 6.0))), int(np.argmin(np.abs(centres + 6.0)))}
+    assert set(np.argmax(f[:, AXIS_BINS : 2 * AXIS_BINS], axis=1).tolist()) == nearest
+    # A cloud that is not symmetric (a shed at one end, on one side): pooled with its half-turned
+    # copy, the fixed block is the same at any heading, a revisit the other way included.
+    shed = np.stack(np.meshgrid(np.linspace(20, 24, 9), np.linspace(3, 8, 9), np.linspace(0, 2.5, 6)), -1).reshape(-1, 3)
+    scene = np.concatenate([rows, shed]).astype(np.float32)
+    block = _symmetric_fixed_block(scene)
+    for yaw in (0.3, np.pi / 2, np.pi, 4.0):
+        np.testing.assert_allclose(_symmetric_fixed_block(_turn(scene, yaw)), block, atol=1e-9)
+    # The mirror image (the shed on the other side: the row on the far side of the site) is not a
+    # turn, and stays apart.
+    mirror = scene * np.array([1.0, -1.0, 1.0], np.float32)
+    assert np.abs(_symmetric_fixed_block(mirror) - block).max() > 0.01
 
 
 def test_positional_features_are_pooled_beside_the_learned_ones(tmp_path):
     torch.manual_seed(0)
     model = build_model("spvsoap3d", **TINY, positional=True, fc=False, log=False, pn=False).eval()
-    assert model.descriptor_dim == (16 + 16) ** 2
+    assert model.descriptor_dim == (16 + 64) ** 2
     item = model.preprocess(cloud(0))
     with torch.no_grad():
         pooled = model._pooled(model.collate([item]))[0].numpy()
-    phi = item[1][:, 4:].numpy().astype(np.float64)
-    assert phi.shape[1] == 16
-    # The lower-right block is the fixed features' own mean outer product: a radial profile of
-    # heights, as Scan Context's ring key measures it, whatever the network has learned.
-    np.testing.assert_allclose(pooled[16:, 16:], phi.T @ phi / len(phi), rtol=1e-4, atol=1e-7)
+    rep = item[1][:, :3].numpy().astype(np.float64) * model.xyz_scale
+    # The lower-right block is the fixed features' own mean outer product, the cloud pooled with
+    # its half-turned copy, whatever the network has learned.
+    np.testing.assert_allclose(pooled[16:, 16:], _symmetric_fixed_block(rep), rtol=1e-4, atol=1e-6)
     path = tmp_path / "positional.pt"
     save_checkpoint(path, model, epoch=1)
     again = load_model(path)
-    assert again.positional_width == 16 and again.config["pos_heights"] == [-1.5, 3.5]
+    assert again.positional_width == 64 and again.config["pos_heights"] == [-1.5, 3.5]
     np.testing.assert_allclose(again.describe(cloud(1)), model.describe(cloud(1)), atol=1e-6)
     with pytest.raises((PRModelError, ValueError), match="pos_heights"):
         build_model("spvsoap3d", **TINY, positional=True, pos_heights=(2.0, 1.0))

@@ -55,7 +55,7 @@ def unseen_sequence(small_sim, tmp_path_factory):
 def test_default_model_recognises_unseen_places(unseen_sequence):
     seq = unseen_sequence
     trained = pr_model.load_pretrained()
-    assert trained.config.get("positional"), "the default model pools the fixed range/height features"
+    assert trained.config.get("positional"), "the default model pools the fixed row-frame features"
     torch.manual_seed(0)
     untrained = pr_model.build_model("spvsoap3d", **trained.config).eval()
     plain_config = {k: v for k, v in trained.config.items() if k not in ("positional", "pos_max_range", "pos_heights")}

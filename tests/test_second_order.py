@@ -16,12 +16,13 @@ from pr_model.models.second_order import (
 
 
 def test_average_pooling_is_the_mean_outer_product_per_cloud():
-    f = torch.tensor([[1.0, 2.0], [3.0, 0.0], [0.0, 1.0]], dtype=torch.float64)
-    batch = torch.tensor([0, 0, 1])
-    got = SecondOrderAveragePooling()(f, batch, 2)
+    # Points of the two clouds interleaved, and a third cloud with no point (zeros).
+    f = torch.tensor([[1.0, 2.0], [0.0, 1.0], [3.0, 0.0]], dtype=torch.float64)
+    batch = torch.tensor([0, 1, 0])
+    got = SecondOrderAveragePooling()(f, batch, 3)
     a = (np.outer([1, 2], [1, 2]) + np.outer([3, 0], [3, 0])) / 2
     b = np.outer([0, 1], [0, 1])
-    np.testing.assert_allclose(got.numpy(), np.stack([a, b]))
+    np.testing.assert_allclose(got.numpy(), np.stack([a, b, np.zeros((2, 2))]))
 
 
 def test_pooling_of_a_cloud_does_not_depend_on_the_batch():
@@ -79,6 +80,23 @@ def test_head_l2_normalises_with_and_without_fc():
         out = Head(16, d)(mat)
         assert out.shape == (2, 256)
         torch.testing.assert_close(out.norm(dim=1), torch.ones(2))
+
+
+def test_head_fc_on_the_upper_triangle_is_any_linear_map_of_the_full_matrix():
+    rng = torch.Generator().manual_seed(3)
+    a = torch.randn(2, 5, 5, generator=rng, dtype=torch.float64)
+    mat = a + a.transpose(1, 2)
+    full = torch.randn(3, 25, generator=rng, dtype=torch.float64)  # a Linear over all c^2 entries
+    head = Head(5, 3).double()
+    rows, cols = torch.triu_indices(5, 5)
+    with torch.no_grad():  # the same map on the triangle: (i, j) and (j, i) summed, over the sqrt(2)
+        w = full.reshape(3, 5, 5)
+        head.fc.weight.copy_((w[:, rows, cols] + w[:, cols, rows]) * torch.where(rows == cols, 0.5, 2 ** -0.5))
+        head.fc.bias.zero_()
+    want = torch.nn.functional.normalize(mat.reshape(2, 25) @ full.T, dim=1)
+    torch.testing.assert_close(head(mat), want)
+    # Without FC the descriptor is the whole matrix, as the paper's ablation rows.
+    torch.testing.assert_close(Head(5, None)(mat), torch.nn.functional.normalize(mat.reshape(2, 25), dim=1))
 
 
 def test_matrix_functions_have_exact_finite_gradients_even_at_repeated_eigenvalues():

@@ -12,7 +12,10 @@ SPVSoAP3D (paper Fig. 2), with the paper's symbols:
   leave several directions empty has several eigenvalues equal to eps.
 - stage 4, :class:`PowerNorm`: F-bar^r = sign(v) |v|^h element-wise, h trainable and kept in
   [0, 1] by a sigmoid parametrisation, initialised at 0.75 (the reference's clamp was a no-op).
-- stage 5, :class:`Head`: flatten c^2 -> Linear(c^2, d) -> L2 = D.
+- stage 5, :class:`Head`: FC to d -> L2 = D. The FC reads the upper triangle of the symmetric
+  F-bar, off-diagonal entries times sqrt(2): the same linear maps as the paper's Linear(c^2, d)
+  over all entries, with c(c+1)/2 inputs instead of c^2. Without FC the descriptor is all c^2
+  entries, as in the paper's ablation rows.
 
 LOGG3D-Net's aggregation is here too: :class:`SecondOrderMaxPooling` (element-wise max of
 f f^T) and :class:`MatrixPower` (U S^p U^T, p = 0.5, in float64).
@@ -36,11 +39,12 @@ class SecondOrderAveragePooling(nn.Module):
     """Stage 2: (M, c) features with (M,) cloud indices -> (B, c, c) mean outer products."""
 
     def forward(self, feats: torch.Tensor, batch: torch.Tensor, num_clouds: int) -> torch.Tensor:
-        c = feats.shape[1]
-        outer = _outer(feats)
-        total = outer.new_zeros(num_clouds, c * c).index_add_(0, batch, outer)
-        count = torch.bincount(batch, minlength=num_clouds).clamp(min=1).to(outer.dtype)
-        return (total / count[:, None]).reshape(num_clouds, c, c)
+        # One (c, M_b) @ (M_b, c) product per cloud: memory O(M c), not the O(M c^2) of stacking
+        # every point's outer product (1.7 GB for a batch of 16 clouds at c = 80).
+        order = torch.argsort(batch, stable=True)
+        counts = torch.bincount(batch, minlength=num_clouds)
+        clouds = torch.split(feats[order], counts.tolist())
+        return torch.stack([f.T @ f / max(len(f), 1) for f in clouds])
 
 
 class SecondOrderMaxPooling(nn.Module):
@@ -134,14 +138,19 @@ class PowerNorm(nn.Module):
 
 
 class Head(nn.Module):
-    """Stage 5: flatten (B, c, c) -> Linear(c^2, d) (optional) -> L2 normalise = descriptor D."""
+    """Stage 5: symmetric (B, c, c) -> Linear on its upper triangle (optional) -> L2 normalise =
+    descriptor D; without the Linear, all c^2 entries."""
 
     def __init__(self, c: int, d: int | None) -> None:
         super().__init__()
-        self.fc = nn.Linear(c * c, d) if d is not None else None
+        self.fc = nn.Linear(c * (c + 1) // 2, d) if d is not None else None
+        rows, cols = torch.triu_indices(c, c)
+        self.register_buffer("rows", rows, persistent=False)
+        self.register_buffer("cols", cols, persistent=False)
+        # sqrt(2) off the diagonal keeps the vector's norm that of the matrix (Frobenius).
+        self.register_buffer("scale", torch.where(rows == cols, 1.0, math.sqrt(2.0)), persistent=False)
 
     def forward(self, mat: torch.Tensor) -> torch.Tensor:
-        v = mat.reshape(len(mat), -1)
-        if self.fc is not None:
-            v = self.fc(v)
-        return F.normalize(v, dim=1)
+        if self.fc is None:
+            return F.normalize(mat.reshape(len(mat), -1), dim=1)
+        return F.normalize(self.fc(mat[:, self.rows, self.cols] * self.scale), dim=1)

@@ -14,15 +14,17 @@ the paper's ablation; with all three off the descriptor is the L2-normalised fla
 LOGG3D-Net (as the paper ran it) = SPVCNN -> second-order max pooling -> matrix power 0.5 ->
 flatten -> L2, no FC.
 
-``positional=True`` (not in the paper) pools 16 fixed features beside the c learned ones:
-Gaussian bumps on each voxel's 2-D range (8, from 0 to ``pos_max_range``) and height (8, over
-``pos_heights``, m in the sensor frame), see :func:`range_height_features`. F-bar is then
-(c + 16) x (c + 16): its fixed block is a radial profile of heights, what Scan Context's ring
-key measures and what tells look-alike rows apart, and its cross block says at which range and
-height each learned feature occurs. The learned features enter multiplied by a trainable
-per-channel gain that starts at 0.1, so that an untrained network is not swamped by its random
-features and training starts from the fixed features' descriptor. Why: README, "The default
-model".
+``positional=True`` (not in the paper) pools 64 fixed features beside the c learned ones: Gaussian
+bumps on each voxel's position in the cloud's own row frame (x along the principal horizontal
+axis, y across it, over +-``pos_max_range``), on its height (over ``pos_heights``, m in the
+sensor frame) and on its 2-D range; see :mod:`pr_model.models.row_frame`. Each cloud is pooled
+together with its copy turned by 180 degrees in that frame, so F-bar is unchanged by any turn of
+the cloud about z. F-bar is then (c + 64) x (c + 64): its fixed block holds the cloud seen from
+above, from the side and along the row, the layout that tells look-alike rows apart, and its
+cross block says where in that frame each learned feature occurs. The learned features enter
+multiplied by a trainable per-channel gain that starts at 0.1, so that an untrained network is
+not swamped by its random features and training starts from the fixed features' descriptor.
+Why: README, "The default model".
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import torch
 from torch import nn
 
 from pr_model.data.sampling import sample_indices
+from pr_model.models import row_frame
 from pr_model.models.base import PlaceRecognitionModel, as_cloud
 from pr_model.models.second_order import (
     Head,
@@ -48,30 +51,13 @@ from pr_model.models.spvcnn import SPVCNN
 from pr_model.sparse import SparseTensor, batch_sparse, sparse_quantize
 
 
-POSITIONAL_BINS = 8
-"""Gaussian bumps per quantity (range, height) of the fixed features: 2 x 8 = 16 channels."""
-
-
-def range_height_features(points: np.ndarray, max_range: float, heights: Sequence[float],
-                          bins: int = POSITIONAL_BINS) -> np.ndarray:
-    """(N, 2 * bins) fixed per-point features: Gaussian bumps on the 2-D range (``bins`` centres
-    from 0 to ``max_range``) and on the height z (``bins`` centres from ``heights[0]`` to
-    ``heights[1]``), each 0.53 x its spacing wide. Unchanged by a turn about z."""
-    r = np.hypot(points[:, 0], points[:, 1])
-    out = []
-    for value, lo, hi in ((r, 0.0, max_range), (points[:, 2], heights[0], heights[1])):
-        centres = np.linspace(lo, hi, bins)
-        sigma = 0.53 * (hi - lo) / (bins - 1)
-        out.append(np.exp(-0.5 * ((value[:, None] - centres) / sigma) ** 2))
-    return np.concatenate(out, axis=1).astype(np.float32)
-
-
 class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
 
     positional_width: int = 0
-    """Width of the fixed range/height features appended after the 4 network inputs (0: none);
-    a model that sets it also sets ``pos_max_range``, ``pos_heights`` and ``feature_gain``."""
+    """Width of the fixed row-frame features appended after the 4 network inputs (0: none); a
+    model that sets it also sets ``pos_max_range``, ``pos_heights``, ``feature_gain`` and
+    ``turn`` (F-bar's index permutation for the cloud turned by 180 degrees)."""
 
     def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, crop_radius: float | None = None,
                  **config: Any) -> None:
@@ -97,7 +83,7 @@ class _VoxelModel(PlaceRecognitionModel):
         intensity = np.clip(rep[:, 3] / scale, 0.0, 1.5) if scale > 0 else np.zeros(len(rep), np.float32)
         feats = np.concatenate([rep[:, :3] / self.xyz_scale, intensity[:, None]], axis=1).astype(np.float32)
         if self.positional_width:
-            feats = np.concatenate([feats, range_height_features(rep, self.pos_max_range, self.pos_heights)], axis=1)
+            feats = np.concatenate([feats, row_frame.row_frame_features(rep, self.pos_max_range, self.pos_heights)], axis=1)
         return torch.from_numpy(coords), torch.from_numpy(feats)
 
     def collate(self, items: Sequence[Any]) -> SparseTensor:
@@ -112,14 +98,16 @@ class _VoxelModel(PlaceRecognitionModel):
 
     def _pooled(self, batch: SparseTensor) -> torch.Tensor:
         """Backbone features F of each cloud (and the fixed features, if any), pooled by
-        ``self.pool`` into (B, c + positional_width, c + positional_width)."""
-        if self.positional_width:
-            n = self.backbone.in_channels
-            feats, index = self.backbone(batch.replace(batch.feats[:, :n]))
-            feats = torch.cat([feats * self.feature_gain, batch.feats[:, n:]], dim=1)
-        else:
+        ``self.pool`` into (B, c + positional_width, c + positional_width). With fixed features,
+        each cloud is pooled with its copy turned by 180 degrees in its row frame."""
+        if not self.positional_width:
             feats, index = self.backbone(batch)
-        return self.pool(feats, index, int(index.max()) + 1)
+            return self.pool(feats, index, int(index.max()) + 1)
+        n = self.backbone.in_channels
+        feats, index = self.backbone(batch.replace(batch.feats[:, :n]))
+        feats = torch.cat([feats * self.feature_gain, batch.feats[:, n:]], dim=1)
+        pooled = self.pool(feats, index, int(index.max()) + 1)
+        return 0.5 * (pooled + pooled[:, self.turn][:, :, self.turn])
 
 
 class SPVSoAP3D(_VoxelModel):
@@ -155,8 +143,10 @@ class SPVSoAP3D(_VoxelModel):
             d=d, fc=fc, log=log, pn=pn, pn_init=pn_init, log_eps=log_eps, dropout=dropout, **extra,
         )
         if positional:
-            self.positional_width = 2 * POSITIONAL_BINS
+            self.positional_width = row_frame.WIDTH
             self.pos_max_range, self.pos_heights = float(pos_max_range), tuple(pos_heights)
+            turn = np.concatenate([np.arange(c), c + row_frame.turn_permutation()])
+            self.register_buffer("turn", torch.from_numpy(turn), persistent=False)
             # The learned features enter with a trainable per-channel gain that starts small, so
             # training starts from the fixed features' descriptor (see the module docstring).
             self.feature_gain = nn.Parameter(torch.full((c,), 0.1))

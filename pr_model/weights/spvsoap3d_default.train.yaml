@@ -5,12 +5,11 @@
 # (that is `pr-model train <the three training sequences> --config this file`). Differences from
 # the paper, all for a 2-core CPU budget or measured on the simulated rows (README, "The default
 # model"): cr 0.16 (paper 0.64), 4096 points (paper 10 000), 0.25 m voxels (paper 0.1 m), the
-# fixed range/height features pooled beside the learned ones (positional, not in the paper),
+# fixed row-frame features pooled beside the learned ones (positional, not in the paper),
 # log eps 0.05 (a regularised matrix logarithm), in-batch hard mining (paper LazyTriplet),
-# margin 0.1 (paper 0.5), lr 5e-4 (paper 1e-4), one epoch of 512 tuples (paper 50 full epochs).
-# The run was planned for 6 epochs and stopped during the 3rd: validation recall@1 was 0.890
-# before training, 0.885 after epoch 1 and 0.842 after epoch 2. Epochs are seeded by their number,
-# so this 1-epoch config repeats epoch 1 of that run.
+# margin 0.1 (paper 0.5), one epoch of 512 tuples (paper 50 full epochs) at the paper's lr 1e-4.
+# Validation recall@1 was 0.908 before training and 0.903 after the epoch; on the test sequences
+# the network scores a little below its untrained start (README), so longer training is not used.
 model: spvsoap3d
 model_config:
   cr: 0.16
@@ -21,7 +20,7 @@ model_config:
 mode: batch_hard
 batch_size: 16
 epochs: 1
-lr: 0.0005
+lr: 0.0001
 margin: 0.1
 max_tuples_per_epoch: 512
 val_stride: 4
