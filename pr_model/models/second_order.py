@@ -3,8 +3,8 @@
 SPVSoAP3D (paper Fig. 2), with the paper's symbols:
 
 - stage 2, :class:`SecondOrderAveragePooling`: F-bar = (1/M) sum_i f_i f_i^T, per cloud (not
-  centred). Pooled with a scatter over each cloud's own points, so a descriptor never depends
-  on the other clouds in the batch (the reference code averaged over the zero-padded batch).
+  centred), one F^T F per cloud over its own points, so a descriptor never depends on the
+  other clouds in the batch (the reference code averaged over the zero-padded batch).
 - stage 3, :class:`LogEuclidean`: F-bar^e = U log(S) U^T from ``eigh`` of F-bar + eps I, with the
   eigenvalues clamped at eps, for a stable forward (the reference used an SVD without epsilon).
   The backward is the Daleckii-Krein formula (:class:`_SymmetricFunction`), exact and finite at
@@ -144,11 +144,12 @@ class Head(nn.Module):
     def __init__(self, c: int, d: int | None) -> None:
         super().__init__()
         self.fc = nn.Linear(c * (c + 1) // 2, d) if d is not None else None
-        rows, cols = torch.triu_indices(c, c)
-        self.register_buffer("rows", rows, persistent=False)
-        self.register_buffer("cols", cols, persistent=False)
-        # sqrt(2) off the diagonal keeps the vector's norm that of the matrix (Frobenius).
-        self.register_buffer("scale", torch.where(rows == cols, 1.0, math.sqrt(2.0)), persistent=False)
+        if self.fc is not None:
+            # The triangle's indices, and sqrt(2) off the diagonal: the vector's norm is the matrix's.
+            rows, cols = torch.triu_indices(c, c)
+            self.register_buffer("rows", rows, persistent=False)
+            self.register_buffer("cols", cols, persistent=False)
+            self.register_buffer("scale", torch.where(rows == cols, 1.0, math.sqrt(2.0)), persistent=False)
 
     def forward(self, mat: torch.Tensor) -> torch.Tensor:
         if self.fc is None:
