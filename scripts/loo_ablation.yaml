@@ -28,7 +28,7 @@ models:
     model_config: {cr: 0.16, num_points: 4096, crop_radius: 30.0}
   "SPVSoAP3D +FC+LOG+PN, fixed row-frame features (not in the paper)":
     <<: *spv
-    model_config: {cr: 0.16, num_points: 4096, crop_radius: 30.0, positional: true, log_eps: 0.05}
+    model_config: {cr: 0.16, num_points: 4096, crop_radius: 30.0, positional: true, log_eps: 0.1}
   "LOGG3D-Net":
     <<: *spv
     model: logg3d

@@ -106,23 +106,24 @@ def _turn(points: np.ndarray, yaw: float) -> np.ndarray:
     return (points[:, :3] @ np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])).astype(np.float32)
 
 
-def _symmetric_fixed_block(points: np.ndarray) -> np.ndarray:
-    """The fixed block of F-bar as the model pools it: the cloud with its half-turned copy."""
-    from pr_model.models.row_frame import row_frame_features, turn_permutation
+def _symmetric_fixed_block(points: np.ndarray, in_row_frame: bool = False) -> np.ndarray:
+    """The fixed block of F-bar as the model pools it: the cloud in its row frame with its
+    half-turned copy."""
+    from pr_model.models.row_frame import row_frame_features, to_row_frame
 
-    phi = row_frame_features(points, 40.0, (-1.5, 3.5)).astype(np.float64)
-    perm = turn_permutation()
-    both = np.concatenate([phi, phi[:, perm]])
+    rf = np.asarray(points, np.float32) if in_row_frame else to_row_frame(points)
+    both = np.concatenate([row_frame_features(rf * np.array([sign, sign, 1.0], np.float32), 40.0, (-1.5, 3.5))
+                           for sign in (1.0, -1.0)]).astype(np.float64)
     return both.T @ both / len(both)
 
 
 def test_row_frame_features_follow_the_row_and_pool_the_same_for_any_turn_about_z():
-    from pr_model.models.row_frame import AXIS_BINS, WIDTH, row_frame_features
+    from pr_model.models.row_frame import AXIS_BINS, WIDTH, row_frame_features, to_row_frame
 
     # Two rows of trunks, 6 m either side of the sensor, 60 m long: the row frame's x runs along them.
     x = np.arange(-30.0, 30.0, 0.5)
     rows = np.concatenate([np.stack([x, np.full_like(x, side), np.zeros_like(x)], 1) for side in (-6.0, 6.0)])
-    f = row_frame_features(_turn(rows, 0.7), 40.0, (-1.5, 3.5))
+    f = row_frame_features(to_row_frame(_turn(rows, 0.7)), 40.0, (-1.5, 3.5))
     assert f.shape == (len(rows), WIDTH)
     # No float32 subnormals (the far tails of the bumps): pooling those is tens of times slower.
     assert np.all((f == 0) | (np.abs(f) >= np.finfo(np.float32).tiny))
@@ -136,11 +137,25 @@ def test_row_frame_features_follow_the_row_and_pool_the_same_for_any_turn_about_
     scene = np.concatenate([rows, shed]).astype(np.float32)
     block = _symmetric_fixed_block(scene)
     for yaw in (0.3, np.pi / 2, np.pi, 4.0):
-        np.testing.assert_allclose(_symmetric_fixed_block(_turn(scene, yaw)), block, atol=1e-9)
+        np.testing.assert_allclose(_symmetric_fixed_block(_turn(scene, yaw)), block, atol=1e-7)
     # The mirror image (the shed on the other side: the row on the far side of the site) is not a
     # turn, and stays apart.
     mirror = scene * np.array([1.0, -1.0, 1.0], np.float32)
     assert np.abs(_symmetric_fixed_block(mirror) - block).max() > 0.01
+
+
+def test_positional_descriptor_is_the_same_for_any_turn_about_z_learned_features_included():
+    # In the row frame with its half-turned copy, the backbone sees the same clouds at any
+    # heading: a revisit the other way needs no learned rotation invariance.
+    torch.manual_seed(0)
+    model = build_model("spvsoap3d", **TINY, positional=True).eval()
+    plain = build_model("spvsoap3d", **TINY).eval()
+    scene = cloud(3)
+    for net, invariant in ((model, True), (plain, False)):
+        ref = net.describe(scene)
+        gaps = [np.abs(net.describe(np.concatenate([_turn(scene, yaw), scene[:, 3:]], 1)) - ref).max()
+                for yaw in (np.pi, 0.3, 2.0)]
+        assert (max(gaps) < 1e-3) == invariant, gaps
 
 
 def test_positional_features_are_pooled_beside_the_learned_ones(tmp_path):
@@ -150,10 +165,13 @@ def test_positional_features_are_pooled_beside_the_learned_ones(tmp_path):
     item = model.preprocess(cloud(0))
     with torch.no_grad():
         pooled = model._pooled(model.collate([item]))[0].numpy()
-    rep = item[1][:, :3].numpy().astype(np.float64) * model.xyz_scale
+    # One item is two clouds, the cloud in its row frame and that turned by 180 degrees.
+    first, turned = (np.sort(part[1][:, :2].numpy(), axis=0) for part in item)
+    np.testing.assert_array_equal(first, np.sort(-turned, axis=0))
+    rep = item[0][1][:, :3].numpy().astype(np.float64) * model.xyz_scale
     # The lower-right block is the fixed features' own mean outer product, the cloud pooled with
     # its half-turned copy, whatever the network has learned.
-    np.testing.assert_allclose(pooled[16:, 16:], _symmetric_fixed_block(rep), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(pooled[16:, 16:], _symmetric_fixed_block(rep, in_row_frame=True), rtol=1e-4, atol=1e-6)
     path = tmp_path / "positional.pt"
     save_checkpoint(path, model, epoch=1)
     again = load_model(path)

@@ -1,10 +1,12 @@
-"""Fixed per-point features in the cloud's own row frame, pooled by SPVSoAP3D beside its learned
-features (``positional=True``; not in the paper).
+"""The row frame of a cloud, and the fixed per-point features SPVSoAP3D pools in it beside its
+learned ones (``positional=True``; not in the paper).
 
 The row frame: x along the principal horizontal axis of the cloud (the eigenvector of the
 largest eigenvalue of the mean of (x, y)(x, y)^T about the sensor), y across it, z as given. In
 a row the principal axis runs along the row, so a revisit driven the other way finds the same
-axis, turned by 180 degrees. Each point gets Gaussian bumps (each 0.53 x its spacing wide) on:
+axis, turned by 180 degrees. The model turns each cloud into this frame (:func:`to_row_frame`)
+before its backbone sees it, and gives each point Gaussian bumps (each 0.53 x its spacing wide)
+on:
 
 - x and y, ``AXIS_BINS`` centres each from -max_range to +max_range;
 - the height z, ``HEIGHT_BINS`` centres over ``heights``;
@@ -13,10 +15,10 @@ axis, turned by 180 degrees. Each point gets Gaussian bumps (each 0.53 x its spa
 Their mean outer product holds three projections of the cloud in that frame: from above
 (x by y), from the side (x by z) and along the row (y by z), with a radial profile of heights.
 An eigenvector's sign is arbitrary, and a revisit the other way turns the frame by 180 degrees;
-both send (x, y) to (-x, -y), which reverses the x and y bumps (:func:`turn_permutation`). The
-model pools each cloud with its own half-turned copy (:meth:`SPVSoAP3D._pooled`), so F-bar does
-not change when the cloud turns about z, by any angle. A mirror image (y to -y alone) is not such a
-turn, so rows on either side of the site stay apart. Where the two horizontal eigenvalues are
+both send (x, y) to (-x, -y). The model therefore describes each cloud together with its own
+half-turned copy, backbone included (:class:`pr_model.models.spvsoap3d.SPVSoAP3D`), so F-bar does
+not change when the cloud turns about z, by any angle. A mirror image (y to -y alone) is not such
+a turn, so rows on either side of the site stay apart. Where the two horizontal eigenvalues are
 close (turns in the headland, an open field) the axis is ill-defined, and descriptors of the same
 place can differ.
 """
@@ -52,23 +54,25 @@ def _bumps(value: np.ndarray, lo: float, hi: float, bins: int) -> np.ndarray:
     return out
 
 
+def to_row_frame(points: np.ndarray) -> np.ndarray:
+    """``points`` (N, >=3, float32) turned about z into their row frame: x along
+    :func:`row_axis`, y across it; other columns kept."""
+    out = np.array(points, np.float32)
+    ax = row_axis(out)
+    xy = out[:, :2].astype(np.float64)
+    out[:, 0] = xy @ ax
+    out[:, 1] = xy @ np.array([-ax[1], ax[0]])
+    return out
+
+
 def row_frame_features(points: np.ndarray, max_range: float, heights: Sequence[float]) -> np.ndarray:
-    """(N, WIDTH) float32 features of ``points`` (N, >=3, sensor frame): bumps on x and y in the
-    row frame, on z over ``heights`` (low, high) and on the 2-D range, in that order."""
+    """(N, WIDTH) float32 features of ``points`` (N, >=3, already in the row frame: see
+    :func:`to_row_frame`): bumps on x and y, on z over ``heights`` (low, high) and on the 2-D
+    range, in that order."""
     pts = np.asarray(points, np.float64)
-    ax = row_axis(pts)
-    x = pts[:, :2] @ ax
-    y = pts[:, :2] @ np.array([-ax[1], ax[0]])
     return np.concatenate([
-        _bumps(x, -max_range, max_range, AXIS_BINS),
-        _bumps(y, -max_range, max_range, AXIS_BINS),
+        _bumps(pts[:, 0], -max_range, max_range, AXIS_BINS),
+        _bumps(pts[:, 1], -max_range, max_range, AXIS_BINS),
         _bumps(pts[:, 2], heights[0], heights[1], HEIGHT_BINS),
-        _bumps(np.hypot(x, y), 0.0, max_range, RANGE_BINS),
+        _bumps(np.hypot(pts[:, 0], pts[:, 1]), 0.0, max_range, RANGE_BINS),
     ], axis=1).astype(np.float32)
-
-
-def turn_permutation() -> np.ndarray:
-    """(WIDTH,) indices: the features of a point turned by 180 degrees about z are
-    ``row_frame_features(p)[:, turn_permutation()]`` (x and y bumps reversed, others kept)."""
-    rev = np.arange(AXIS_BINS)[::-1]
-    return np.concatenate([rev, AXIS_BINS + rev, np.arange(2 * AXIS_BINS, WIDTH)])

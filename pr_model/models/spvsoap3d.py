@@ -14,16 +14,19 @@ the paper's ablation; with all three off the descriptor is the L2-normalised fla
 LOGG3D-Net (as the paper ran it) = SPVCNN -> second-order max pooling -> matrix power 0.5 ->
 flatten -> L2, no FC.
 
-``positional=True`` (not in the paper) pools 64 fixed features beside the c learned ones: Gaussian
-bumps on each voxel's position in the cloud's own row frame (x along the principal horizontal
-axis, y across it, over +-``pos_max_range``), on its height (over ``pos_heights``, m in the
-sensor frame) and on its 2-D range; see :mod:`pr_model.models.row_frame`. Each cloud is pooled
-together with its copy turned by 180 degrees in that frame, so F-bar is unchanged by any turn of
-the cloud about z. F-bar is then (c + 64) x (c + 64): its fixed block holds the cloud seen from
-above, from the side and along the row, the layout that tells look-alike rows apart, and its
-cross block says where in that frame each learned feature occurs. The learned features enter
-multiplied by a trainable per-channel gain that starts at 0.1, so that an untrained network is
-not swamped by its random features and training starts from the fixed features' descriptor.
+``positional=True`` (not in the paper) describes each cloud in its own row frame (x along its
+principal horizontal axis, y across it; :mod:`pr_model.models.row_frame`) and pools 64 fixed
+features beside the c learned ones: Gaussian bumps on each voxel's x and y in that frame (over
++-``pos_max_range``), on its height (over ``pos_heights``, m in the sensor frame) and on its 2-D
+range. The frame's sign is arbitrary and a revisit the other way turns it by 180 degrees, so
+each cloud goes through the backbone twice, as it is and turned by 180 degrees, and both copies
+are pooled into one F-bar: F-bar is then unchanged by any turn of the cloud about z, learned
+block included, and the network need not learn that invariance from data. F-bar is
+(c + 64) x (c + 64): its fixed block holds the cloud seen from above, from the side and along the
+row, the layout that tells look-alike rows apart, and its cross block says where in that frame
+each learned feature occurs. The learned features enter multiplied by a trainable per-channel
+gain that starts at 0.1, so that an untrained network is not swamped by its random features and
+training starts from the fixed features' descriptor. The backbone's cost doubles.
 Why: README, "The default model".
 """
 
@@ -56,8 +59,8 @@ class _VoxelModel(PlaceRecognitionModel):
 
     positional_width: int = 0
     """Width of the fixed row-frame features appended after the 4 network inputs (0: none); a
-    model that sets it also sets ``pos_max_range``, ``pos_heights``, ``feature_gain`` and
-    ``turn`` (F-bar's index permutation for the cloud turned by 180 degrees)."""
+    model that sets it also sets ``pos_max_range``, ``pos_heights`` and ``feature_gain``, and
+    describes each cloud in its row frame together with its half-turned copy."""
 
     def __init__(self, *, num_points: int, voxel_size: float, xyz_scale: float, crop_radius: float | None = None,
                  **config: Any) -> None:
@@ -76,6 +79,13 @@ class _VoxelModel(PlaceRecognitionModel):
                 raise ValueError(f"no point within crop_radius {self.crop_radius} m of the cloud's origin: "
                                  "no descriptor can be computed")
         pts = pts[sample_indices(len(pts), self.num_points, rng if train else None)]
+        if not self.positional_width:
+            return self._voxels(pts)
+        # The cloud in its row frame, and that turned by 180 degrees: one item, two clouds.
+        rf = row_frame.to_row_frame(pts)
+        return self._voxels(rf), self._voxels(rf * np.array([-1.0, -1.0, 1.0, 1.0], np.float32))
+
+    def _voxels(self, pts: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         coords, _, first = sparse_quantize(pts[:, :3], self.voxel_size)
         coords = coords - coords.min(axis=0)
         rep = pts[first]
@@ -87,6 +97,8 @@ class _VoxelModel(PlaceRecognitionModel):
         return torch.from_numpy(coords), torch.from_numpy(feats)
 
     def collate(self, items: Sequence[Any]) -> SparseTensor:
+        if self.positional_width:  # each item is a pair of clouds: batch them as 2B clouds
+            items = [cloud for pair in items for cloud in pair]
         return batch_sparse(list(items))
 
     def to_device(self, batch: SparseTensor, device: torch.device) -> SparseTensor:
@@ -99,15 +111,14 @@ class _VoxelModel(PlaceRecognitionModel):
     def _pooled(self, batch: SparseTensor) -> torch.Tensor:
         """Backbone features F of each cloud (and the fixed features, if any), pooled by
         ``self.pool`` into (B, c + positional_width, c + positional_width). With fixed features,
-        each cloud is pooled with its copy turned by 180 degrees in its row frame."""
+        the batch holds each cloud and its half-turned copy (clouds 2i and 2i + 1), pooled as one."""
         if not self.positional_width:
             feats, index = self.backbone(batch)
             return self.pool(feats, index, int(index.max()) + 1)
         n = self.backbone.in_channels
         feats, index = self.backbone(batch.replace(batch.feats[:, :n]))
         feats = torch.cat([feats * self.feature_gain, batch.feats[:, n:]], dim=1)
-        pooled = self.pool(feats, index, int(index.max()) + 1)
-        return 0.5 * (pooled + pooled[:, self.turn][:, :, self.turn])
+        return self.pool(feats, index // 2, (int(index.max()) + 2) // 2)
 
 
 class SPVSoAP3D(_VoxelModel):
@@ -145,8 +156,6 @@ class SPVSoAP3D(_VoxelModel):
         if positional:
             self.positional_width = row_frame.WIDTH
             self.pos_max_range, self.pos_heights = float(pos_max_range), tuple(pos_heights)
-            turn = np.concatenate([np.arange(c), c + row_frame.turn_permutation()])
-            self.register_buffer("turn", torch.from_numpy(turn), persistent=False)
             # The learned features enter with a trainable per-channel gain that starts small, so
             # training starts from the fixed features' descriptor (see the module docstring).
             self.feature_gain = nn.Parameter(torch.full((c,), 0.1))

@@ -4,19 +4,20 @@
 #   python scripts/default_model.py train --root out/default_model --install
 # (that is `pr-model train <the three training sequences> --config this file`). Differences from
 # the paper, all for a 2-core CPU budget or measured on the simulated rows (README, "The default
-# model"): cr 0.16 (paper 0.64), 4096 points (paper 10 000), 0.25 m voxels (paper 0.1 m), the
+# model"): cr 0.16 (paper 0.64), 4096 points (paper 10 000), each cloud in its row frame with the
 # fixed row-frame features pooled beside the learned ones (positional, not in the paper),
-# log eps 0.05 (a regularised matrix logarithm), in-batch hard mining (paper LazyTriplet),
+# log eps 0.1 (a regularised matrix logarithm), in-batch hard mining (paper LazyTriplet),
 # margin 0.1 (paper 0.5), one epoch of 512 tuples (paper 50 full epochs) at the paper's lr 1e-4.
-# Validation recall@1 was 0.908 before training and 0.903 after the epoch; on the test sequences
-# the network scores a little below its untrained start (README), so longer training is not used.
+# Voxels are the paper's 0.1 m. Validation recall@1 was 0.935 before training and 0.930 after the
+# epoch; on the test sequences the network scores a little below its untrained start (README),
+# so longer training is not used.
 model: spvsoap3d
 model_config:
   cr: 0.16
   num_points: 4096
-  voxel_size: 0.25
+  voxel_size: 0.1
   positional: true
-  log_eps: 0.05
+  log_eps: 0.1
 mode: batch_hard
 batch_size: 16
 epochs: 1

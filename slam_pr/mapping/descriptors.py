@@ -10,7 +10,8 @@ set (for measuring what training buys). The model describes the sub-map's descri
 Threads: one torch thread by default. ``slam-pr`` sets ``OMP_WAIT_POLICY=PASSIVE`` so that
 small_gicp's and torch's OpenMP threads do not spin against KISS-ICP; then every parallel region
 pays a wake-up, and the sparse convolution has about a thousand small ones per cloud. The default
-SPVSoAP3D takes 72 ms per VLP-32 scan on one thread and 450 ms on two (measured 2026-12-13).
+SPVSoAP3D of 2026-12-13 took 72 ms per VLP-32 scan on one thread and 450 ms on two; the current
+one takes 97 ms on one thread (2026-12-17, OpenMP's default wait policy).
 """
 
 from __future__ import annotations
