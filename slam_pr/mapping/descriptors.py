@@ -28,7 +28,7 @@ MIN_POINTS = 50  # a cloud with fewer points gets no descriptor (it cannot be a 
 
 
 class DescriptorParams(StrictModel):
-    model: str = Field("scancontext", description="pr_model model name (spvsoap3d, logg3d, scancontext, ...)")
+    model: str = Field("spvsoap3d", description="pr_model model name (spvsoap3d, logg3d, scancontext, ...)")
     weights: Path | None = Field(None, description="checkpoint; None = the shipped default (spvsoap3d) or none")
     untrained: bool = Field(False, description="allow a learned model without weights (ablation only)")
     device: str = Field("cpu", description="torch device")
