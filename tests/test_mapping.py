@@ -155,6 +155,31 @@ def test_the_segment_constraint_keeps_false_candidates_from_verification(sweeps,
     assert false_candidates(True) < false_candidates(False)
 
 
+def test_stage_timings_count_each_second_once(sweeps, small_sim) -> None:
+    """The scan that finishes a sub-map describes, queries and verifies it inside the sub-map
+    stage. Each second counts in one stage only, so the stages add up to no more than the run."""
+    import time
+
+    from slam_pr.mapping.descriptors import Describer, DescriptorParams
+
+    class SlowDescriber(Describer):
+        def describe(self, cloud):
+            time.sleep(0.05)
+            return super().describe(cloud)
+
+    stamps, truth, clouds, first = sweeps
+    half = len(stamps) // 2
+    lc = LoopClosure(MapConfig(), FileSegments(small_sim.world.segments, first),
+                     describer=SlowDescriber(DescriptorParams(model="scancontext")))
+    t0 = time.perf_counter()
+    for stamp, pose, cloud in zip(stamps[:half], truth[:half], clouds[:half]):
+        lc.add_pose(pose, cloud, int(stamp))
+    result = lc.finish()
+    wall = time.perf_counter() - t0
+    assert len(lc.submaps) >= 5 and result.timings["descriptors"] >= 0.05 * (len(lc.submaps) - 1)
+    assert sum(result.timings.values()) <= wall
+
+
 def test_segments_derived_from_the_trajectory_also_close_loops(sweeps, small_sim) -> None:
     lc, odometry = run(sweeps, small_sim, MapConfig(), with_segments=False)
     result = lc.finish()

@@ -72,11 +72,20 @@ class MapResult:
 
 @dataclass
 class _Timer:
+    """Seconds per stage, each counted once: ``add(stage, since, nested=...)`` leaves out the
+    seconds that stages timed inside it took (a scan that finishes a sub-map runs the graph,
+    descriptor, candidate and verification stages inside the ``submaps`` stage)."""
+
     seconds: dict[str, float] = field(default_factory=lambda: defaultdict(float))
 
-    def add(self, stage: str, since: float) -> float:
+    def total(self) -> float:
+        return sum(self.seconds.values())
+
+    def add(self, stage: str, since: float, nested_since: float | None = None) -> float:
+        """``nested_since``: ``total()`` when the stage began; what the others gained since is theirs."""
         now = time.perf_counter()
-        self.seconds[stage] += now - since
+        nested = 0.0 if nested_since is None else self.total() - nested_since
+        self.seconds[stage] += now - since - nested
         return now
 
 
@@ -195,13 +204,13 @@ class LoopClosure:
         return self.clock.step(stamp_ns)
 
     def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int, gap_s: float) -> None:
-        t = time.perf_counter()
+        t, others = time.perf_counter(), self.timer.total()
         index = len(self.stamps_ns)
         self.stamps_ns.append(int(stamp_ns))
         self.scan_poses.append(pose.copy())
-        self.builder.add(index, pose, points, gap_s)
+        self.builder.add(index, pose, points, gap_s)  # a finished sub-map is described, queried, verified here
         self.scan_submap.append(len(self.builder.submaps) - 1)
-        self.timer.add("submaps", t)
+        self.timer.add("submaps", t, others)
 
     # -- per sub-map -----------------------------------------------------------------------
     @property
