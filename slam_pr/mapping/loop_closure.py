@@ -72,7 +72,7 @@ class MapResult:
 
 @dataclass
 class _Timer:
-    """Seconds per stage, each counted once: ``add(stage, since, nested=...)`` leaves out the
+    """Seconds per stage, each counted once: ``add(stage, since, nested_since)`` leaves out the
     seconds that stages timed inside it took (a scan that finishes a sub-map runs the graph,
     descriptor, candidate and verification stages inside the ``submaps`` stage)."""
 
