@@ -19,8 +19,10 @@ Systems, each in its own child process (its time and peak memory, ``VmHWM`` sinc
 are its own; ``wait4``'s ``ru_maxrss`` only for a child that died; one that crashes or runs past
 ``--timeout`` is reported as failed and the others still run):
 
-- ``kiss-icp``: slam-pr's :class:`Odometry` (KISS-ICP with slam-pr's settings) alone over the
-  bag. The reference for the time budget (slam-pr <= 1.5x).
+- ``kiss-icp``: plain KISS-ICP alone over the bag: slam-pr's :class:`Odometry` with KISS-ICP's
+  own motion model (``velocity_window=1``, ``redeskew_deg=0``: exactly ``KissICP.register_frame``)
+  and slam-pr's range and voxel settings. The reference for the time budget (slam-pr <= 1.5x).
+  slam-pr's own odometry (averaged motion, re-deskewing) is in its ``odometry.tum``.
 - ``slam-pr``: ``map_bag`` with the default ``MapConfig()`` and the sequence's ``segments.json``.
 - ``slam-pr-derived``: the same without a segments file (segments derived from the trajectory).
 - ``slam-pr-global``: segments file, segment constraint off (``candidates.same_segment=False``).
@@ -203,7 +205,7 @@ def run_kiss_icp(bag: str, out: Path) -> dict:
     from slam_pr.mapping.odometry import Odometry
 
     t0 = time.perf_counter()
-    odom = Odometry(MapConfig().odometry)
+    odom = Odometry(MapConfig().odometry.model_copy(update={"velocity_window": 1, "redeskew_deg": 0.0}))
     stamps, poses = [], []
     with open_bag(bag) as reader:
         for scan in reader:
@@ -602,7 +604,8 @@ def details(results: dict) -> list[str]:
             mine = m.get("_trajectory")
             if sp is not None and mine is not None and len(sp[1]) == len(mine[1]):
                 diff = float(np.abs(sp[1][:, :3, 3] - mine[1][:, :3, 3]).max())
-                out.append(f"- check: kiss-icp trajectory vs slam-pr's odometry.tum: max position difference {diff:.2e} m")
+                out.append(f"- plain KISS-ICP vs slam-pr's odometry.tum (its own motion model): largest position "
+                           f"difference {diff:.3f} m")
     return out
 
 
@@ -648,7 +651,7 @@ def main(argv=None) -> int:
           f"Machine: {report['machine']['cpus_usable']} usable CPUs (cpu_count {report['machine']['cpu_count']}), "
           f"{report['machine']['platform']}, load at start {report['machine']['load_average_at_start']}", "",
           f"KISS-SLAM: local maps every {args.splitting_distance} m, KISS-ICP settings = slam-pr's OdometryParams "
-          f"defaults; false loop = {report['settings']['false_loop']} vs ground truth.", ""]
+          f"range, voxel and threshold defaults (with KISS-ICP's own motion model); false loop = {report['settings']['false_loop']} vs ground truth.", ""]
     for name in args.sequences:
         try:
             seq = prepare_sequence(name, args.max_scans, work)

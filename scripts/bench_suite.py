@@ -26,7 +26,7 @@ tiny (1 row of 10 m, 2 laps, 120 scans: no revisit, so no loops; for the test) b
 Systems (all on the same bag; each one a child process of ``scripts/bench_map.py``, whose
 runners this reuses, so its time and peak memory are its own):
 
-- ``kiss-icp``: odometry only (slam-pr's KISS-ICP ``Odometry``): the time reference.
+- ``kiss-icp``: odometry only, plain KISS-ICP (``bench_map.run_kiss_icp``): the time reference.
 - ``slam-pr-spvsoap3d``: ``map_bag`` (as ``slam-pr map``) with ``descriptor.model: spvsoap3d``
   and its default weights (``pr_model.checkpoint.PRETRAINED``). Reported as
   ``skipped: default weights missing`` while that file is not installed.

@@ -59,3 +59,21 @@ def small_bag(tmp_path_factory):
 
     out = tmp_path_factory.mktemp("small_bag")
     return simulate(small_config(max_scans=30), out)
+
+
+@pytest.fixture(scope="session")
+def orchard_sweeps(small_sim):
+    """The first 200 raw sweeps of the small orchard (the first row and the headland turn at its
+    end): [(stamp, points (N, 3), per-point times (N,))], and the true poses in the first scan's
+    frame."""
+    import numpy as np
+
+    from slam_pr.geometry import invert
+
+    out = []
+    for scan, _ in zip(small_sim.sweeps(), range(200)):
+        r = scan.records.reshape(-1)
+        r = r[np.isfinite(r["x"])]
+        out.append((scan.stamp_ns, np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)))
+    truth = invert(small_sim.poses[0]) @ small_sim.poses[: len(out)]
+    return out, truth

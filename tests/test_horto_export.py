@@ -58,8 +58,15 @@ def test_the_export_holds_the_trajectory_labels_and_constrained_tuples(exported)
     assert len(seq) == len(stamps) == sim.num_scans
     assert np.array_equal(seq.poses, poses) and np.array_equal(seq.positions, poses[:, :3, 3])
     assert np.array_equal(seq.timestamps, stamps)
-    segments = Segments.load(map_dir / "segments.json")  # the map frame
-    assert np.array_equal(seq.labels, segments.label(poses[:, :2, 3]))
+    # The export labels each position in the segments file's frame (here the world's, through the
+    # first ground-truth pose); the map's segments.json holds those polygons projected into the
+    # map frame, about 1 cm off where the first pose is tilted. So the two agree except, at
+    # most, at a scan next to a boundary crossing.
+    map_labels = Segments.load(map_dir / "segments.json").label(poses[:, :2, 3])
+    differ = np.flatnonzero(seq.labels != map_labels)
+    assert len(differ) <= 0.01 * len(seq)
+    for i in differ:
+        assert seq.labels[i] in map_labels[max(i - 1, 0):i + 2], i
     truth = read_sequence(sim.out_dir / "horto")  # the simulator's labels of the true poses
     assert np.mean(seq.labels == truth.labels) > 0.9 and len(np.unique(seq.labels)) == 3
 
@@ -240,5 +247,8 @@ def test_the_export_command_derives_segments_from_the_trajectory_without_a_file(
     truth = segments.label(seq.positions[:, :2])
     row = next(s.id for s in segments if s.kind == "row")
     (in_row,) = np.unique(seq.labels[truth == row])  # the row drives are one derived row
-    turn = np.bincount(seq.labels[(truth != row) & (seq.labels >= 0)]).argmax()
-    assert in_row >= 0 and turn != in_row  # and the far turn is another segment
+    # The far headland, where the robot turns (the other one it only starts and ends in, driving
+    # straight on, so the derived row reaches into it): most of it is another derived segment.
+    far = np.bincount(truth[(truth != row) & (truth >= 0)]).argmax()
+    turn = np.bincount(seq.labels[(truth == far) & (seq.labels >= 0)]).argmax()
+    assert in_row >= 0 and turn != in_row

@@ -141,3 +141,54 @@ def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
     # Each is charged to the sub-map whose odometry factor spans it: the one holding the scan before.
     assert next(s for s in done if 44 in s.scans).jump_m >= builder.jumps[0].translation_m
     assert sum(s.jump_m for s in done) == pytest.approx(sum(j.translation_m for j in builder.jumps))
+
+
+def _poses(params: OdometryParams, sweeps, register_frame: bool = False) -> np.ndarray:
+    odo = Odometry(params)
+    if register_frame:  # KISS-ICP's own registration step in place of slam-pr's
+        odo._register = lambda points, norm: odo._kiss.register_frame(points, norm)[0]
+    return np.array([odo.register(points, times)[0] for _, points, times in sweeps])
+
+
+# One thread: KISS-ICP's parallel reductions are not bit-for-bit repeatable across thread counts.
+KISS_MOTION = OdometryParams(velocity_window=1, redeskew_deg=0.0, num_threads=1)
+
+
+def test_kiss_icps_motion_model_is_kiss_icp_exactly(orchard_sweeps) -> None:
+    """``velocity_window=1, redeskew_deg=0`` is KISS-ICP's ``register_frame``, pose for pose: the
+    bench's plain KISS-ICP baseline and slam-pr's odometry differ only in the motion model."""
+    sweeps = orchard_sweeps[0][:60]
+    assert np.allclose(_poses(KISS_MOTION, sweeps), _poses(KISS_MOTION, sweeps, register_frame=True), atol=1e-9)
+
+
+def _step_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    """RMS scan-to-scan error: translation (m) and heading (deg)."""
+    est, ref = invert(poses[:-1]) @ poses[1:], invert(truth[:-1]) @ truth[1:]
+    d = invert(ref) @ est
+    return (float(np.sqrt(np.mean(np.sum(d[:, :3, 3] ** 2, axis=1)))),
+            float(np.degrees(np.sqrt(np.mean(np.arctan2(d[:, 1, 0], d[:, 0, 0]) ** 2)))))
+
+
+def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
+    """Over two laps of the small orchard (840 scans, six headland turns) slam-pr's motion model
+    (module docstring) cuts KISS-ICP's scan-to-scan oscillation. Measured with seeds 0, 1, 2:
+    heading 0.18 -> 0.12-0.13 deg (26-37 % less), translation 0.031-0.036 -> 0.026-0.031 m
+    (13-20 % less). A simulation of its own: the session's shares its noise generator."""
+    from conftest import small_config
+    from slam_pr.sim.sequence import Simulation
+
+    sim = Simulation(small_config())
+    truth = invert(sim.poses[0]) @ sim.poses
+    ours, kiss = Odometry(OdometryParams(num_threads=1)), Odometry(KISS_MOTION)
+    poses_ours, poses_kiss = [], []
+    for scan in sim.sweeps():  # streamed: 840 sweeps would not fit in memory twice
+        r = scan.records.reshape(-1)
+        r = r[np.isfinite(r["x"])]
+        points, times = np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)
+        poses_ours.append(ours.register(points, times)[0])
+        poses_kiss.append(kiss.register(points, times)[0])
+    (t_ours, r_ours) = _step_errors(np.array(poses_ours), truth)
+    (t_kiss, r_kiss) = _step_errors(np.array(poses_kiss), truth)
+    assert r_ours < 0.85 * r_kiss and t_ours < 0.95 * t_kiss, (r_ours, r_kiss, t_ours, t_kiss)
+    assert ours.redeskewed >= 6  # at least once in every turn
+    assert np.linalg.norm(np.array(poses_ours)[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.2

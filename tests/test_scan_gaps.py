@@ -71,21 +71,11 @@ def test_loop_closure_counts_a_rate_change_and_keeps_its_submaps_whole() -> None
     assert sum(s.gap_before_s > 0.0 for s in lc.submaps) == 4
 
 
-@pytest.fixture(scope="module")
-def sweeps(small_sim):
-    """The first 200 sweeps of the small orchard: (stamp, points, times), and true poses."""
-    out = []
-    for scan, _ in zip(small_sim.sweeps(), range(200)):
-        r = scan.records.reshape(-1)
-        r = r[np.isfinite(r["x"])]
-        out.append((scan.stamp_ns, np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)))
-    truth = invert(small_sim.poses[0]) @ small_sim.poses[: len(out)]
-    return out, truth
-
-
 def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
     scans, truth = sweeps
-    odo, clock, err = Odometry(OdometryParams(bridge_gaps=bridge)), ScanClock(), []
+    # not bridged: plain KISS-ICP, with its own motion model too
+    params = OdometryParams() if bridge else OdometryParams(bridge_gaps=False, velocity_window=1, redeskew_deg=0.0)
+    odo, clock, err = Odometry(params), ScanClock(), []
     for i, (stamp, points, times) in enumerate(scans):
         if i not in lost:
             pose, _ = odo.register(points, times, None, clock.step(stamp).periods)
@@ -93,23 +83,23 @@ def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
     return max(err)
 
 
-def test_odometry_bridges_a_one_second_gap_where_plain_kiss_icp_loses_a_metre(sweeps) -> None:
+def test_odometry_bridges_a_one_second_gap_where_plain_kiss_icp_loses_a_metre(orchard_sweeps) -> None:
     """1.3 m driven in the gap: KISS-ICP's one-period guess lags by a trunk spacing and ICP
     settles on the wrong trunk; the bridged guess keeps the odometry as good as without a gap."""
     lost = set(range(60, 70))
-    clean = _odometry_error(sweeps, set(), True)
-    bridged, plain = _odometry_error(sweeps, lost, True), _odometry_error(sweeps, lost, False)
+    clean = _odometry_error(orchard_sweeps, set(), True)
+    bridged, plain = _odometry_error(orchard_sweeps, lost, True), _odometry_error(orchard_sweeps, lost, False)
     assert bridged < max(0.2, 1.5 * clean), (bridged, clean)
     assert plain > 0.5 > bridged, (plain, bridged)
 
 
-def test_scattered_single_drops_are_bridged_as_well(sweeps) -> None:
+def test_scattered_single_drops_are_bridged_as_well(orchard_sweeps) -> None:
     """A third of the scans lost, most one at a time (a recorder under load): bridged, the
     odometry stays as good as with every scan; plain KISS-ICP lags after each drop."""
     rng = np.random.default_rng(0)
-    lost = {int(i) for i in np.flatnonzero(rng.uniform(size=len(sweeps[0])) < 0.3) if i > 10}
-    clean = _odometry_error(sweeps, set(), True)
-    bridged, plain = _odometry_error(sweeps, lost, True), _odometry_error(sweeps, lost, False)
+    lost = {int(i) for i in np.flatnonzero(rng.uniform(size=len(orchard_sweeps[0])) < 0.3) if i > 10}
+    clean = _odometry_error(orchard_sweeps, set(), True)
+    bridged, plain = _odometry_error(orchard_sweeps, lost, True), _odometry_error(orchard_sweeps, lost, False)
     assert bridged < max(0.2, 1.5 * clean), (bridged, clean)
     assert plain > 1.5 * bridged, (plain, bridged)
 
@@ -168,11 +158,11 @@ def test_recording_gaps_drop_whole_sweeps_with_their_stamps_and_poses() -> None:
     assert np.allclose(scan.pose, sim.poses[j])
 
 
-def test_loop_closure_counts_bridges_and_splits_at_each_gap(sweeps) -> None:
+def test_loop_closure_counts_bridges_and_splits_at_each_gap(orchard_sweeps) -> None:
     from slam_pr.mapping.config import MapConfig
     from slam_pr.mapping.loop_closure import LoopClosure
 
-    scans, _ = sweeps
+    scans, _ = orchard_sweeps
     lost = set(range(30, 35)) | set(range(60, 70))
     lc = LoopClosure(MapConfig())
     kept = [i for i in range(100) if i not in lost]

@@ -7,6 +7,24 @@ sweep (normalised time 1), so its pose is the sensor pose at the sweep's last po
 pose reported here is moved to the stamp with the constant-velocity motion of that scan, so
 ``odometry.tum`` holds the pose at ``header.stamp`` whatever the driver's convention.
 
+Motion model. KISS-ICP predicts each scan's pose, and deskews its sweep, with the motion of the
+last scan alone. That motion carries the last registration's error, which the next deskew and
+guess feed back: measured on the simulated sequences, the poses oscillate scan to scan by a few
+centimetres along the row and about 0.15-0.25 degrees in heading, and where a bulb turn reverses
+its yaw rate (30 deg/s to -30 deg/s within half a second) the heading rings by up to 2.4 degrees for a
+second. Here the motion is the average over the last ``velocity_window`` (5) registered scans,
+and a sweep whose registered motion turns more than ``redeskew_deg`` (1 degree) away from that
+average (a turn starting, ending or reversing) is deskewed again with its registered motion and
+registered again from its result, and the average restarts. Not in the first
+``velocity_window`` scans after a gap, though: there the registered motion also carries the
+bridge's own error, and re-deskewing with it set the odometry swinging by 6-10 degrees a scan
+after a 2 s gap (the bench's orchard with gaps). On the bench sequences of
+2026-12-18 (VLP-32 orchard and greenhouse, full size; small VLP-32 polytunnel, OS-64 greenhouse
+and OS-16 orchard) this lowers the odometry's ATE by 16-26 % (orchard 0.034 -> 0.026 m,
+greenhouse 0.036 -> 0.027 m) and its scan-to-scan heading error by 20-43 %. 2-5 % of the scans
+are registered twice; the time is the same within the noise. ``velocity_window=1`` and
+``redeskew_deg=0`` give KISS-ICP's ``register_frame`` exactly (tested).
+
 Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
 gap, and in a row of trunks a metre apart ICP then settles on the wrong trunk. With
@@ -32,7 +50,7 @@ import small_gicp
 from pydantic import Field
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert, turn_z
+from slam_pr.geometry import invert, rotation_angle_deg, turn_z
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
 # After a gap of at least GAP_HYPOTHESES_FROM periods, ICP also starts from the bridged guess
@@ -57,6 +75,12 @@ class OdometryParams(StrictModel):
     max_iterations: int = Field(500, ge=1, le=5000, description="ICP iterations per scan")
     num_threads: int = Field(0, ge=0, le=256, description="KISS-ICP threads; 0 = all cores")
     bridge_gaps: bool = Field(True, description="after missing scans, predict with the motion over the whole gap")
+    velocity_window: int = Field(5, ge=1, le=20, description="scans over which the motion for prediction and deskewing is averaged")
+    redeskew_deg: float = Field(
+        1.0, ge=0.0, le=90.0,
+        description="deg; a sweep whose registered motion turns this far from the predicted one is deskewed with "
+                    "the registered motion and registered again (0 = never)",
+    )
 
 
 class Odometry:
@@ -81,6 +105,9 @@ class Odometry:
         self._kiss = KissICP(cfg)
         self.unregistered = 0  # scans with too few points, given the predicted pose
         self.bridged = 0  # scans registered from a guess bridging a gap
+        self.redeskewed = 0  # scans deskewed again with their registered motion
+        self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
+        self._since_gap = 0  # scans registered since the last gap or unregistered scan (or the start)
 
     def register(
         self, points: np.ndarray, times: np.ndarray | None, intensity: np.ndarray | None = None, periods: float = 1.0
@@ -110,12 +137,14 @@ class Odometry:
         gap = periods > 1.0 and self.params.bridge_gaps
         if len(points) < MIN_POINTS:
             self.unregistered += 1
+            self._recent, self._since_gap = [], 0
             kiss.last_pose = kiss.last_pose @ (_se3_power(kiss.last_delta, periods) if gap else kiss.last_delta)
             return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
         if gap:
             frame = self._register_across_gap(points, norm, periods)
+            self._recent, self._since_gap = [kiss.last_pose], 0
         else:
-            frame, _ = kiss.register_frame(points, norm)
+            frame = self._register(points, norm)
         shift = stamp_shift(kiss.last_delta, stamp_s)
         pose = kiss.last_pose @ shift
         if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
@@ -124,6 +153,44 @@ class Odometry:
         if len(frame) != len(values):  # not expected; never pair intensities with the wrong points
             values = np.zeros(len(frame))
         return pose, np.column_stack([frame, values])
+
+    def _register(self, points: np.ndarray, norm: np.ndarray) -> np.ndarray:
+        """KISS-ICP's ``register_frame``, and once more when the sweep's motion was mispredicted
+        (see the module docstring); returns the deskewed frame."""
+        kiss = self._kiss
+        guess = kiss.last_pose @ kiss.last_delta
+        frame = kiss.preprocessor.preprocess(points, norm, kiss.last_delta)
+        source, downsampled = kiss.voxelize(frame)
+        sigma = kiss.adaptive_threshold.get_threshold()
+
+        def align(source: np.ndarray, start: np.ndarray) -> np.ndarray:
+            return kiss.registration.align_points_to_map(
+                points=source, voxel_map=kiss.local_map, initial_guess=start, max_correspondance_distance=3 * sigma,
+                kernel=sigma,
+            )
+
+        pose = align(source, guess)
+        w = self.params.velocity_window
+        # Not in the first w scans after a gap: the motion there carries the bridge's own error.
+        if self._since_gap >= w and len(norm) and self.params.redeskew_deg > 0.0:
+            delta = invert(kiss.last_pose) @ pose
+            if rotation_angle_deg(kiss.last_delta[:3, :3].T @ delta[:3, :3]) > self.params.redeskew_deg:
+                frame = kiss.preprocessor.preprocess(points, norm, delta)
+                source, downsampled = kiss.voxelize(frame)
+                pose = align(source, pose)
+                self.redeskewed += 1
+                self._recent = [kiss.last_pose]  # the motion changed: average it afresh
+        kiss.adaptive_threshold.update_model_deviation(invert(guess) @ pose)
+        kiss.local_map.update(downsampled, pose)
+        self._recent.append(pose)
+        del self._recent[:-(w + 1)]
+        if len(self._recent) == w + 1:
+            kiss.last_delta = _se3_power(invert(self._recent[0]) @ pose, 1.0 / w)
+        else:
+            kiss.last_delta = invert(kiss.last_pose) @ pose
+        kiss.last_pose = pose
+        self._since_gap += 1
+        return frame
 
     def _register_across_gap(self, points: np.ndarray, norm: np.ndarray, periods: float) -> np.ndarray:
         """KISS-ICP's ``register_frame`` with the guess and the motion model of a gap (see the
