@@ -10,15 +10,16 @@ pose reported here is moved to the stamp with the constant-velocity motion of th
 Motion model. KISS-ICP predicts each scan's pose, and deskews its sweep, with the motion of the
 last scan alone. That motion carries the last registration's error, which the next deskew and
 guess feed back: measured on the simulated sequences, the poses oscillate scan to scan by a few
-centimetres along the row and about 0.15-0.25 degrees in heading, and where a bulb turn reverses
-its yaw rate (30 deg/s to -30 deg/s within half a second) the heading rings by up to 2.4 degrees for a
-second. Here the motion is the average over the last ``velocity_window`` (5) registered scans,
+centimetres along the row and about 0.15-0.25 degrees in heading, and where a bulb turn
+reverses its yaw rate (30 deg/s to -30 deg/s within half a second) the heading rings by up to
+2.4 degrees for a second. Here the motion is the average over the last ``velocity_window`` (5) registered scans,
 and a sweep whose registered motion turns more than ``redeskew_deg`` (1 degree) away from that
 average (a turn starting, ending or reversing) is deskewed again with its registered motion and
 registered again from its result, and the average restarts. Not in the first
 ``velocity_window`` scans after a gap, though: there the registered motion also carries the
 bridge's own error, and re-deskewing with it set the odometry swinging by 6-10 degrees a scan
-after a 2 s gap (the bench's orchard with gaps). On the bench sequences of
+after a 2 s gap (the bench's orchard with gaps). With the average, the bridged odometry of that
+sequence holds: ATE 0.027 m, against 1.08 m with the last scan's motion. On the bench sequences of
 2026-12-18 (VLP-32 orchard and greenhouse, full size; small VLP-32 polytunnel, OS-64 greenhouse
 and OS-16 orchard) this lowers the odometry's ATE by 16-26 % (orchard 0.034 -> 0.026 m,
 greenhouse 0.036 -> 0.027 m) and its scan-to-scan heading error by 20-43 %. 2-5 % of the scans
