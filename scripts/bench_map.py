@@ -202,10 +202,10 @@ def run_kiss_icp(bag: str, out: Path) -> dict:
     from slam_pr.io.bag import open_bag
     from slam_pr.io.tum import write_tum
     from slam_pr.mapping.config import MapConfig
-    from slam_pr.mapping.odometry import Odometry
+    from slam_pr.mapping.odometry import KISS_ICP_MOTION, Odometry
 
     t0 = time.perf_counter()
-    odom = Odometry(MapConfig().odometry.model_copy(update={"velocity_window": 1, "redeskew_deg": 0.0}))
+    odom = Odometry(MapConfig().odometry.model_copy(update=KISS_ICP_MOTION))
     stamps, poses = [], []
     with open_bag(bag) as reader:
         for scan in reader:
@@ -651,7 +651,8 @@ def main(argv=None) -> int:
           f"Machine: {report['machine']['cpus_usable']} usable CPUs (cpu_count {report['machine']['cpu_count']}), "
           f"{report['machine']['platform']}, load at start {report['machine']['load_average_at_start']}", "",
           f"KISS-SLAM: local maps every {args.splitting_distance} m, KISS-ICP settings = slam-pr's OdometryParams "
-          f"range, voxel and threshold defaults (with KISS-ICP's own motion model); false loop = {report['settings']['false_loop']} vs ground truth.", ""]
+          f"range, voxel and threshold defaults (with KISS-ICP's own motion model); "
+          f"false loop = {report['settings']['false_loop']} vs ground truth.", ""]
     for name in args.sequences:
         try:
             seq = prepare_sequence(name, args.max_scans, work)

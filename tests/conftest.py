@@ -61,6 +61,16 @@ def small_bag(tmp_path_factory):
     return simulate(small_config(max_scans=30), out)
 
 
+def raw_sweep(scan):
+    """A simulated sweep as a driver delivers it: (points (N, 3) float64, per-point times (N,)),
+    no-returns dropped."""
+    import numpy as np
+
+    r = scan.records.reshape(-1)
+    r = r[np.isfinite(r["x"])]
+    return np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)
+
+
 @pytest.fixture(scope="session")
 def orchard_sweeps(small_sim):
     """The first 200 raw sweeps of the small orchard (the first row and the headland turn at its
@@ -70,10 +80,6 @@ def orchard_sweeps(small_sim):
 
     from slam_pr.geometry import invert
 
-    out = []
-    for scan, _ in zip(small_sim.sweeps(), range(200)):
-        r = scan.records.reshape(-1)
-        r = r[np.isfinite(r["x"])]
-        out.append((scan.stamp_ns, np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)))
+    out = [(scan.stamp_ns, *raw_sweep(scan)) for scan, _ in zip(small_sim.sweeps(), range(200))]
     truth = invert(small_sim.poses[0]) @ small_sim.poses[: len(out)]
     return out, truth

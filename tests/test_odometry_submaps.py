@@ -8,7 +8,7 @@ import pytest
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 from slam_pr.io.bag import open_bag
 from slam_pr.io.tum import read_tum
-from slam_pr.mapping.odometry import Odometry, OdometryParams
+from slam_pr.mapping.odometry import KISS_ICP_MOTION, Odometry, OdometryParams
 from slam_pr.mapping.submaps import SubmapBuilder, SubmapParams
 
 
@@ -151,7 +151,7 @@ def _poses(params: OdometryParams, sweeps, register_frame: bool = False) -> np.n
 
 
 # One thread: KISS-ICP's parallel reductions are not bit-for-bit repeatable across thread counts.
-KISS_MOTION = OdometryParams(velocity_window=1, redeskew_deg=0.0, num_threads=1)
+KISS_MOTION = OdometryParams(**KISS_ICP_MOTION, num_threads=1)
 
 
 def test_kiss_icps_motion_model_is_kiss_icp_exactly(orchard_sweeps) -> None:
@@ -174,7 +174,7 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     (module docstring) cuts KISS-ICP's scan-to-scan oscillation. Measured with seeds 0, 1, 2:
     heading 0.18 -> 0.12-0.13 deg (26-37 % less), translation 0.031-0.036 -> 0.026-0.031 m
     (13-20 % less). A simulation of its own: the session's shares its noise generator."""
-    from conftest import small_config
+    from conftest import raw_sweep, small_config
     from slam_pr.sim.sequence import Simulation
 
     sim = Simulation(small_config())
@@ -182,9 +182,7 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     ours, kiss = Odometry(OdometryParams(num_threads=1)), Odometry(KISS_MOTION)
     poses_ours, poses_kiss = [], []
     for scan in sim.sweeps():  # streamed: 840 sweeps would not fit in memory twice
-        r = scan.records.reshape(-1)
-        r = r[np.isfinite(r["x"])]
-        points, times = np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)
+        points, times = raw_sweep(scan)
         poses_ours.append(ours.register(points, times)[0])
         poses_kiss.append(kiss.register(points, times)[0])
     (t_ours, r_ours) = _step_errors(np.array(poses_ours), truth)

@@ -10,21 +10,21 @@ pose reported here is moved to the stamp with the constant-velocity motion of th
 Motion model. KISS-ICP predicts each scan's pose, and deskews its sweep, with the motion of the
 last scan alone. That motion carries the last registration's error, which the next deskew and
 guess feed back: measured on the simulated sequences, the poses oscillate scan to scan by a few
-centimetres along the row and about 0.15-0.25 degrees in heading, and where a bulb turn
-reverses its yaw rate (30 deg/s to -30 deg/s within half a second) the heading rings by up to
-2.4 degrees for a second. Here the motion is the average over the last ``velocity_window`` (5) registered scans,
-and a sweep whose registered motion turns more than ``redeskew_deg`` (1 degree) away from that
-average (a turn starting, ending or reversing) is deskewed again with its registered motion and
-registered again from its result, and the average restarts. Not in the first
+centimetres along the row and about 0.15-0.25 degrees in heading, and where a bulb turn reverses
+its yaw rate (30 deg/s to -30 deg/s within half a second) the heading rings by up to 2.4 degrees
+for a second. Here the motion is the average over the last ``velocity_window`` (5) registered
+scans, and a sweep whose registered motion turns more than ``redeskew_deg`` (1 degree) away from
+that average (a turn starting, ending or reversing) is deskewed again with its registered motion
+and registered again from its result, and the average restarts. Not in the first
 ``velocity_window`` scans after a gap, though: there the registered motion also carries the
 bridge's own error, and re-deskewing with it set the odometry swinging by 6-10 degrees a scan
 after a 2 s gap (the bench's orchard with gaps). With the average, the bridged odometry of that
-sequence holds: ATE 0.027 m, against 1.08 m with the last scan's motion. On the bench sequences of
-2026-12-18 (VLP-32 orchard and greenhouse, full size; small VLP-32 polytunnel, OS-64 greenhouse
-and OS-16 orchard) this lowers the odometry's ATE by 16-26 % (orchard 0.034 -> 0.026 m,
-greenhouse 0.036 -> 0.027 m) and its scan-to-scan heading error by 20-43 %. 2-5 % of the scans
-are registered twice; the time is the same within the noise. ``velocity_window=1`` and
-``redeskew_deg=0`` give KISS-ICP's ``register_frame`` exactly (tested).
+sequence holds: ATE 0.027 m, against 1.08 m with the last scan's motion. On the bench sequences
+of 2026-12-18 (VLP-32 orchard and greenhouse, full size; small VLP-32 polytunnel, OS-64
+greenhouse and OS-16 orchard) this lowers the odometry's ATE by 16-26 % (orchard 0.034 -> 0.026
+m, greenhouse 0.036 -> 0.027 m) and its scan-to-scan heading error by 20-43 %. 2-5 % of the
+scans are registered twice; the time is the same within the noise. ``KISS_ICP_MOTION``
+(``velocity_window=1``, ``redeskew_deg=0``) gives KISS-ICP's ``register_frame`` exactly (tested).
 
 Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
@@ -63,6 +63,11 @@ MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (p
 GAP_YAW_HYPOTHESES_DEG = (0.0, 10.0, -10.0, 20.0, -20.0, 30.0, -30.0)
 GAP_HYPOTHESIS_MARGIN = 0.02
 GAP_HYPOTHESES_FROM = 4.0
+
+
+# KISS-ICP's own motion model (the last scan's motion, no re-deskewing): ``register_frame``, pose
+# for pose. ``OdometryParams(**KISS_ICP_MOTION)`` is plain KISS-ICP with slam-pr's other settings.
+KISS_ICP_MOTION = {"velocity_window": 1, "redeskew_deg": 0.0}
 
 
 class OdometryParams(StrictModel):
@@ -163,14 +168,7 @@ class Odometry:
         frame = kiss.preprocessor.preprocess(points, norm, kiss.last_delta)
         source, downsampled = kiss.voxelize(frame)
         sigma = kiss.adaptive_threshold.get_threshold()
-
-        def align(source: np.ndarray, start: np.ndarray) -> np.ndarray:
-            return kiss.registration.align_points_to_map(
-                points=source, voxel_map=kiss.local_map, initial_guess=start, max_correspondance_distance=3 * sigma,
-                kernel=sigma,
-            )
-
-        pose = align(source, guess)
+        pose = self._align(source, guess, sigma)
         w = self.params.velocity_window
         # Not in the first w scans after a gap: the motion there carries the bridge's own error.
         if self._since_gap >= w and len(norm) and self.params.redeskew_deg > 0.0:
@@ -178,20 +176,28 @@ class Odometry:
             if rotation_angle_deg(kiss.last_delta[:3, :3].T @ delta[:3, :3]) > self.params.redeskew_deg:
                 frame = kiss.preprocessor.preprocess(points, norm, delta)
                 source, downsampled = kiss.voxelize(frame)
-                pose = align(source, pose)
+                pose = self._align(source, pose, sigma)
                 self.redeskewed += 1
                 self._recent = [kiss.last_pose]  # the motion changed: average it afresh
         kiss.adaptive_threshold.update_model_deviation(invert(guess) @ pose)
         kiss.local_map.update(downsampled, pose)
         self._recent.append(pose)
         del self._recent[:-(w + 1)]
-        if len(self._recent) == w + 1:
+        if w > 1 and len(self._recent) == w + 1:
             kiss.last_delta = _se3_power(invert(self._recent[0]) @ pose, 1.0 / w)
         else:
             kiss.last_delta = invert(kiss.last_pose) @ pose
         kiss.last_pose = pose
         self._since_gap += 1
         return frame
+
+    def _align(self, source: np.ndarray, start: np.ndarray, sigma: float) -> np.ndarray:
+        """KISS-ICP's ICP of ``source`` to its local map from ``start``, with its adaptive threshold."""
+        kiss = self._kiss
+        return kiss.registration.align_points_to_map(
+            points=source, voxel_map=kiss.local_map, initial_guess=start, max_correspondance_distance=3 * sigma,
+            kernel=sigma,
+        )
 
     def _register_across_gap(self, points: np.ndarray, norm: np.ndarray, periods: float) -> np.ndarray:
         """KISS-ICP's ``register_frame`` with the guess and the motion model of a gap (see the
@@ -206,10 +212,7 @@ class Odometry:
         best, pose = -1.0, guess
         for yaw in yaws:
             turned = guess @ turn_z(np.radians(yaw))
-            found = kiss.registration.align_points_to_map(
-                points=source, voxel_map=kiss.local_map, initial_guess=turned, max_correspondance_distance=3 * sigma,
-                kernel=sigma,
-            )
+            found = self._align(source, turned, sigma)
             if tree is None:
                 pose = found
                 break
