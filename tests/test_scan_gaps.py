@@ -104,7 +104,9 @@ def test_scattered_single_drops_are_bridged_as_well(orchard_sweeps) -> None:
     assert plain > 1.5 * bridged, (plain, bridged)
 
 
-def test_a_gap_starts_a_new_submap_without_marking_a_jump() -> None:
+def test_a_gap_starts_a_settling_submap_without_marking_a_jump() -> None:
+    """The scans right after a gap make a short sub-map of their own, kept out of loops (the
+    odometry settles over them); the next sub-map starts at a settled scan and takes loops."""
     done: list = []
     builder = SubmapBuilder(SubmapParams(distance=3.0), done.append)
     x = 0.0
@@ -118,6 +120,10 @@ def test_a_gap_starts_a_new_submap_without_marking_a_jump() -> None:
     after = done[starts.index(15)]
     assert after.gap_before_s == 1.0 and all(s.gap_before_s == 0.0 for s in done if s is not after)
     assert all(s.reliable for s in done) and builder.jumps == []
+    assert after.scans == list(range(15, 15 + SubmapParams().gap_settle_scans))
+    assert after.settling and not after.loop_ready
+    assert [s.loop_ready for s in done if s is not after] == [True] * (len(done) - 1)
+    assert after.scans[-1] + 1 in starts
 
 
 def test_the_graph_puts_a_bridge_error_into_the_gap_not_into_the_rows() -> None:
@@ -165,6 +171,9 @@ def test_loop_closure_counts_bridges_and_splits_at_each_gap(orchard_sweeps) -> N
     scans, _ = orchard_sweeps
     lost = set(range(30, 35)) | set(range(60, 70))
     lc = LoopClosure(MapConfig())
+    described = []
+    describe = lc.describer.describe
+    lc.describer.describe = lambda cloud: described.append(len(described)) or describe(cloud)
     kept = [i for i in range(100) if i not in lost]
     for i in kept:
         stamp, points, times = scans[i]
@@ -176,6 +185,8 @@ def test_loop_closure_counts_bridges_and_splits_at_each_gap(orchard_sweeps) -> N
     starts = {s.scans[0]: s for s in lc.submaps}
     assert after <= set(starts)
     assert [round(starts[k].gap_before_s, 2) for k in sorted(after)] == [0.5, 1.0]
+    assert result.counts["settling_submaps"] == 2
+    assert len(described) == len(lc.submaps) - 2  # the two settling sub-maps take no loop
 
 
 def test_the_cli_reports_the_gaps_of_a_bag_and_maps_it_as_well(tmp_path) -> None:

@@ -225,8 +225,9 @@ class LoopClosure:
         self.segments.add(sub.keypose)
         self._attach_fixes()
         t = self.timer.add("graph", t)
-        descriptor = self.describer.describe(sub.descriptor_cloud) if sub.reliable else None
+        descriptor = self.describer.describe(sub.descriptor_cloud) if sub.loop_ready else None
         self.counts["unreliable_submaps"] += not sub.reliable
+        self.counts["settling_submaps"] += sub.settling
         t = self.timer.add("descriptors", t)
         self.index.add(descriptor, sub.path_start)
         self._pending.append(sub.index)
