@@ -126,6 +126,19 @@ def test_a_gap_starts_a_settling_submap_without_marking_a_jump() -> None:
     assert after.scans[-1] + 1 in starts
 
 
+def test_a_scan_dropped_here_and_there_needs_no_settling() -> None:
+    """Single dropped scans (0.1 s gaps) still end a sub-map, but the odometry bridges them as
+    well as no gap: every sub-map stays ready for loops."""
+    done: list = []
+    builder = SubmapBuilder(SubmapParams(distance=3.0), done.append)
+    for i in range(60):
+        gap = 0.1 if i % 7 == 3 else 0.0
+        builder.add(i, _pose(0.1 * i), np.column_stack([np.random.default_rng(i).uniform(-10, 10, (300, 3)), np.zeros(300)]), gap)
+    builder.flush()
+    assert sum(s.gap_before_s > 0.0 for s in done) == 9
+    assert all(s.loop_ready for s in done)
+
+
 def test_the_graph_puts_a_bridge_error_into_the_gap_not_into_the_rows() -> None:
     """Ten keyposes 3 m apart; the odometry across a gap before keypose 5 is 1 m short, and a
     loop from 0 to 9 says where 9 truly is. Told of the gap, the graph moves the keyposes after
