@@ -54,7 +54,8 @@ def test_a_change_of_scan_rate_is_a_new_period_not_a_run_of_gaps() -> None:
 
 def test_loop_closure_counts_a_rate_change_and_keeps_its_submaps_whole() -> None:
     """Mapped at 10 Hz then 5 Hz: one rate change, no gap, and only the four steps before the
-    change was recognised end a sub-map (as 25 would, until the median turned, without it)."""
+    change was recognised count as short gaps (as 25 would, until the median turned, without
+    it); short gaps stay inside their sub-maps."""
     from slam_pr.mapping.config import MapConfig
     from slam_pr.mapping.loop_closure import LoopClosure
 
@@ -68,7 +69,8 @@ def test_loop_closure_counts_a_rate_change_and_keeps_its_submaps_whole() -> None
         lc.add_pose(_pose(x), rng.uniform(-20.0, 20.0, (2000, 3)), stamp)
     result = lc.finish()
     assert result.counts["scan_rate_changes"] == 1 and result.counts["gaps"] == 0
-    assert sum(s.gap_before_s > 0.0 for s in lc.submaps) == 4
+    assert sum(s.gap_before_s + s.gaps_inside_s for s in lc.submaps) == pytest.approx(0.4, abs=0.01)
+    assert all(s.gap_before_s == 0.0 for s in lc.submaps[:-1]) and not any(s.settling for s in lc.submaps)
 
 
 def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
@@ -126,16 +128,17 @@ def test_a_gap_starts_a_settling_submap_without_marking_a_jump() -> None:
     assert after.scans[-1] + 1 in starts
 
 
-def test_a_scan_dropped_here_and_there_needs_no_settling() -> None:
-    """Single dropped scans (0.1 s gaps) still end a sub-map, but the odometry bridges them as
-    well as no gap: every sub-map stays ready for loops."""
+def test_a_scan_dropped_here_and_there_stays_inside_its_submap() -> None:
+    """Single dropped scans (0.1 s gaps) are bridged as well as no gap: the sub-maps keep their
+    3 m and stay ready for loops, and each keeps the seconds bridged inside it."""
     done: list = []
     builder = SubmapBuilder(SubmapParams(distance=3.0), done.append)
     for i in range(60):
         gap = 0.1 if i % 7 == 3 else 0.0
         builder.add(i, _pose(0.1 * i), np.column_stack([np.random.default_rng(i).uniform(-10, 10, (300, 3)), np.zeros(300)]), gap)
     builder.flush()
-    assert sum(s.gap_before_s > 0.0 for s in done) == 9
+    assert [len(s.scans) for s in done] == [30, 30]
+    assert [round(s.gaps_inside_s, 2) for s in done] == [0.4, 0.5] and all(s.gap_before_s == 0.0 for s in done)
     assert all(s.loop_ready for s in done)
 
 

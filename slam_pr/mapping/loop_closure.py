@@ -220,8 +220,8 @@ class LoopClosure:
     def _on_submap(self, sub: Submap) -> None:
         t = time.perf_counter()
         before = self.submaps[sub.index - 1] if sub.index else None  # its odometry reaches this keypose
-        self.graph.add_keypose(sub.keypose, sub.gap_before_s, before.jump_m if before else 0.0,
-                               before.jump_deg if before else 0.0)
+        gap_s = sub.gap_before_s + (before.gaps_inside_s if before else 0.0)  # all the gaps its odometry bridged
+        self.graph.add_keypose(sub.keypose, gap_s, before.jump_m if before else 0.0, before.jump_deg if before else 0.0)
         self.segments.add(sub.keypose)
         self._attach_fixes()
         t = self.timer.add("graph", t)

@@ -29,15 +29,17 @@ kept (``jumps``: scan, metres, degrees) for the run's report, and added to ``jum
 next one has it, so the pose graph loosens that factor and verification allows a loop across it
 the correction it needs (the odometry may be that much off).
 
-Gaps: a scan that follows missing ones (``gap_s`` > 0, see ``scan_clock.py``) starts a new
-sub-map, which records the gap, so that no cloud spans a bridged gap and the pose graph can
-loosen the odometry across it; the jump test skips that scan (constant velocity over one period
-does not predict it). After a gap of ``settle_gap_s`` or more that sub-map ends after
+Gaps: a scan that follows missing ones (``gap_s`` > 0, see ``scan_clock.py``) is skipped by the
+jump test (constant velocity over one period does not predict it). After a gap of
+``split_gap_s`` or more it starts a new sub-map, which records the gap, so that no cloud spans
+a long bridge and the pose graph can loosen the odometry across it. That sub-map ends after
 ``gap_settle_scans`` scans and takes part in no loop (``settling``): the odometry settles over
 the first scans after a long bridge (on the simulated orchard with 2 s gaps, a bridged scan 4.6
 degrees off, back within 1 degree five scans later), and a loop on a keypose that is still off
 would put its error into the loop. The next sub-map starts at a settled scan. A scan or two
-dropped here and there (a recorder under load) is bridged as well as no gap, and needs none.
+dropped here and there (a recorder under load) is bridged as well as no gap: such short gaps
+stay inside the sub-map (``gaps_inside_s``), and loosen the odometry to the next keypose by
+their length.
 
 Only finished sub-maps hold clouds, so memory grows with the number of sub-maps (tens of kB
 each at 0.2 m voxels), not with the number of scans.
@@ -67,8 +69,8 @@ class SubmapParams(StrictModel):
     sparse_scan_points: int = Field(30_000, ge=0, description="auto: scans with fewer points are merged")
     max_jump: float = Field(0.3, gt=0.0, description="m a scan's pose may depart from constant velocity before its sub-map is unreliable")
     max_jump_deg: float = Field(5.0, gt=0.0, description="deg, the same for rotation")
-    settle_gap_s: float = Field(0.5, gt=0.0, description="s; after a gap this long or longer the odometry settles (gap_settle_scans)")
-    gap_settle_scans: int = Field(5, ge=1, le=1000, description="after a long gap, this many scans make a sub-map that takes part in no loop")
+    split_gap_s: float = Field(0.5, gt=0.0, description="s; a gap this long or longer ends the sub-map, and the odometry settles after it")
+    gap_settle_scans: int = Field(5, ge=1, le=1000, description="after such a gap, this many scans make a sub-map that takes part in no loop")
 
 
 class Jump(NamedTuple):
@@ -91,6 +93,7 @@ class Submap:
     reliable: bool = True  # False when the odometry jumped inside it
     descriptor_cloud: np.ndarray | None = None  # (P, 4) float32 x y z intensity, keypose frame
     gap_before_s: float = 0.0  # s of scans missing just before the keypose
+    gaps_inside_s: float = 0.0  # s of scans missing between its scans (short gaps, bridged inside)
     settling: bool = False  # starts at a long gap: holds the scans the odometry settles over, takes no loop
     jump_m: float = 0.0  # odometry jumps between this keypose and the next (summed)
     jump_deg: float = 0.0
@@ -144,17 +147,20 @@ class SubmapBuilder:
         if self._last_position is not None:
             self.path += float(np.linalg.norm(pose[:3, 3] - self._last_position))
         self._last_position = pose[:3, 3].copy()
-        if sub is not None and (gap_s > 0.0 or self.path - sub.path_start >= self.params.distance
+        split = gap_s >= self.params.split_gap_s
+        if sub is not None and (split or self.path - sub.path_start >= self.params.distance
                                 or len(sub.scans) >= self.params.max_scans
                                 or (sub.settling and len(sub.scans) >= self.params.gap_settle_scans)):
             self._finish(sub)
             sub = None
         if sub is None:
             sub = Submap(index=len(self.submaps), keypose=pose.copy(), path_start=self.path, gap_before_s=gap_s,
-                         settling=gap_s >= self.params.settle_gap_s)
+                         settling=split)
             self.submaps.append(sub)
             if self._merge is None:
                 self._merge = len(points) < self.params.sparse_scan_points
+        else:
+            sub.gaps_inside_s += gap_s
         rel = invert(sub.keypose) @ pose
         sub.reliable &= jump is None
         sub.scans.append(index)
