@@ -29,9 +29,8 @@ def test_the_config_holds_the_papers_rows_with_one_training_budget(load_script):
                       "SPVSoAP3D +FC+LOG": (True, True, False), "SPVSoAP3D +FC+LOG+PN": (True, True, True)}
     assert learned[POSITIONAL_ROW].model_settings.get("positional") is True
     default = TrainConfig.from_yaml(script.ROOT / "pr_model" / "weights" / "spvsoap3d_default.train.yaml")
-    row = learned[DEFAULT_ROW].model_settings
-    assert {k: row.get(k) for k in ("positional", "log_eps", "fc")} == {
-        k: default.model_settings.get(k) for k in ("positional", "log_eps", "fc")}
+    row, keys = learned[DEFAULT_ROW].model_settings, ("positional", "log_eps", "fc")
+    assert {k: row.get(k) for k in keys} == {k: default.model_settings.get(k) for k in keys}
     for m in learned.values():
         assert isinstance(m, TrainConfig) and m.build_model().trainable
 

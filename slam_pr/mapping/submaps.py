@@ -104,7 +104,8 @@ class Submap:
 
     @property
     def loop_ready(self) -> bool:
-        """Whether its cloud fits its keypose well enough to take part in loops."""
+        """Whether it takes part in loops: no odometry jump inside it (its cloud fits its
+        keypose), and not the settling sub-map after a long gap (its keypose may still be off)."""
         return self.reliable and not self.settling
 
 
