@@ -90,17 +90,17 @@ def simulate(
     row_spacing: Optional[float] = typer.Option(None, "--row-spacing", help="m; default per world."),
     plant_spacing: Optional[float] = typer.Option(None, "--plant-spacing", help="m; default per world."),
     max_scans: Optional[int] = typer.Option(None, "--max-scans", min=1, help="Stop after this many scans."),
-    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML SimConfig; flags given override it."),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML SimConfig, or a sequence's simulation.yaml; flags given override it."),
     horto: bool = typer.Option(False, "--horto", help="Also write the sequence in HORTO-3DLM layout (out/horto)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Simulate a horticultural LiDAR sequence and write it as a bag with ground truth."""
     from slam_pr.config_io import load_model
     from slam_pr.progress import progress_bar
-    from slam_pr.sim.config import SimConfig
+    from slam_pr.sim.config import SimConfig, load_sim_config
     from slam_pr.sim.sequence import simulate as run
 
-    data = (load_model(SimConfig, config) if config else SimConfig()).model_dump()
+    data = (load_sim_config(config) if config else SimConfig()).model_dump()
     # Flags override the config file only where given; without a file every flag counts.
     overrides = {
         ("world", "kind"): ("world", world.value),

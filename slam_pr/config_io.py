@@ -19,23 +19,26 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def read_yaml_mapping(path: str | Path) -> dict:
+    """A YAML config file's top-level mapping (empty file: {}), or a ConfigError naming the file."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except OSError as e:
+        raise ConfigError(f"{path}: cannot read config ({e.strerror})") from e
+    except yaml.YAMLError as e:
+        raise ConfigError(f"{path}: not valid YAML ({e})") from e
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config must be a mapping of sections")
+    return data
+
+
 def load_model(model: type[M], source: str | Path | dict, *, name: str | None = None) -> M:
     """Validate ``source`` (a YAML file path or a dict) as ``model``. Unknown keys are errors.
 
     ``name`` says where a dict came from, for the error message."""
     name = name or (str(source) if not isinstance(source, dict) else "settings")
-    if isinstance(source, dict):
-        data = source
-    else:
-        path = Path(source)
-        try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
-        except OSError as e:
-            raise ConfigError(f"{path}: cannot read config ({e.strerror})") from e
-        except yaml.YAMLError as e:
-            raise ConfigError(f"{path}: not valid YAML ({e})") from e
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: a config must be a mapping of sections")
+    data = source if isinstance(source, dict) else read_yaml_mapping(source)
     try:
         return model.model_validate(data)
     except ValidationError as e:

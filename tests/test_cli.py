@@ -43,6 +43,17 @@ def test_config_file_and_flags(tmp_path):
     assert saved["world"]["kind"] == "polytunnel" and saved["sensor"]["name"] == "os16" and saved["max_scans"] == 3
 
 
+def test_a_sequences_simulation_yaml_reproduces_it(tmp_path):
+    first = tmp_path / "first"
+    res = run_cli("simulate", "--world", "greenhouse", "--rows", "2", "--row-length", "8", "--seed", "5",
+                  "--max-scans", "4", "--out", str(first), "-q")
+    assert res.returncode == 0, res.stderr
+    again = run_cli("simulate", "--config", str(first / "simulation.yaml"), "--out", str(tmp_path / "again"), "-q")
+    assert again.returncode == 0, again.stderr
+    assert (tmp_path / "again" / "ground_truth.tum").read_text() == (first / "ground_truth.tum").read_text()
+    assert (tmp_path / "again" / "greenhouse_vlp32.bag").read_bytes() == (first / "greenhouse_vlp32.bag").read_bytes()
+
+
 def test_unknown_config_key_is_an_error(tmp_path):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("world:\n  kind: orchard\n  row_lenght: 20\n")

@@ -6,11 +6,13 @@ saved with a sequence holds the resolved values, so it reproduces the sequence e
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
 
 from slam_pr.config_io import StrictModel as _Strict
+from slam_pr.config_io import load_model, read_yaml_mapping
 
 WorldKind = Literal["orchard", "polytunnel", "greenhouse"]
 SensorName = Literal["vlp32", "os16", "os64"]
@@ -99,3 +101,12 @@ class SimConfig(_Strict):
         if mode == "auto":
             mode = "none" if world.kind == "greenhouse" else "rtk"
         return self.model_copy(update={"world": world, "gnss": self.gnss.model_copy(update={"mode": mode})})
+
+
+def load_sim_config(path: str | Path) -> SimConfig:
+    """A SimConfig from YAML: its sections, or a sequence's ``simulation.yaml`` (its ``config:``
+    section; the ``derived:`` facts beside it are outputs, not settings)."""
+    data = read_yaml_mapping(path)
+    if set(data) == {"config", "derived"}:
+        data = data["config"]
+    return load_model(SimConfig, data, name=str(path))
