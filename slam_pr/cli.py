@@ -185,6 +185,9 @@ def map_(
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
     if counts["scan_rate_changes"]:
         notes["scan rate changes"] = counts["scan_rate_changes"]
+    if counts["unregistered_scans"]:
+        notes["scans not registered"] = (f"{counts['unregistered_scans']} of {counts['scans']} (too few points "
+                                         "within range; their poses are predicted from the motion)")
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))

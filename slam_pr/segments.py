@@ -121,7 +121,14 @@ class Segments:
         """Segments from the parsed ``segments.json`` of ``path`` (named in errors)."""
         try:
             segments = []
+            if not isinstance(data["segments"], list):
+                raise ValueError("'segments' must be a list of segments")
             for i, s in enumerate(data["segments"]):
+                if not isinstance(s, dict):
+                    raise ValueError(f"segment {i} must be a mapping with 'id' and 'polygon'")
+                missing = [k for k in ("id", "polygon") if k not in s]
+                if missing:
+                    raise ValueError(f"segment {i} has no {' or '.join(map(repr, missing))}")
                 polygon = np.asarray(s["polygon"], dtype=np.float64)
                 if polygon.ndim != 2 or polygon.shape[1] != 2 or len(polygon) < 3:
                     raise ValueError(f"segment {i} polygon must be at least 3 [x, y] vertices")
@@ -154,5 +161,7 @@ def read_json(path: str | Path):
         return json.loads(path.read_text(encoding="utf-8"))
     except OSError as e:
         raise InputError(f"cannot read segments file ({e.strerror})", file=path) from e
+    except UnicodeDecodeError as e:
+        raise InputError("not a UTF-8 text file, so not a JSON segments file", file=path) from e
     except json.JSONDecodeError as e:
         raise InputError(f"not valid JSON ({e})", file=path) from e

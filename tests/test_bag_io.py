@@ -178,6 +178,7 @@ def test_missing_and_unreadable_paths(tmp_path):
     (tmp_path / "empty.bag").write_bytes(b"")
     (tmp_path / "notes.txt").write_text("hello")
     (tmp_path / "somedir").mkdir()
+    os.mkfifo(tmp_path / "pipe.bag")  # opening it for reading would wait for a writer forever
     cases = {
         "missing.bag": "no such file or directory",
         "noise.bag": "cannot open bag: .*not a ROS 1 bag",
@@ -186,6 +187,7 @@ def test_missing_and_unreadable_paths(tmp_path):
         "empty.bag": "cannot open bag",
         "notes.txt": "not a bag: expected a .bag file",
         "somedir": "not a ROS 2 bag directory",
+        "pipe.bag": "not a regular file or a directory",
     }
     for name, match in cases.items():
         with pytest.raises(InputError, match=match) as info:
@@ -193,6 +195,9 @@ def test_missing_and_unreadable_paths(tmp_path):
         assert info.value.file == str(tmp_path / name)
     with pytest.raises(InputError, match="no bag path"):
         open_bag([])
+    with pytest.raises(InputError, match="given twice") as info:  # it would count every message twice
+        bag_info([tmp_path / "noise.bag", tmp_path / "." / "noise.bag"])
+    assert info.value.file == str(tmp_path / "noise.bag")
 
 
 def test_mixing_ros1_and_ros2_is_refused(tmp_path):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,6 +21,7 @@ from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure
 from slam_pr.mapping.segment_source import FileSegments
 from slam_pr.sim.sequence import START_NS
+from conftest import small_config
 
 STRIDE = 2  # every other sweep: 5 Hz is plenty for sub-maps and halves the simulation
 
@@ -253,13 +255,19 @@ def test_an_interrupted_map_leaves_no_output_under_its_final_names(small_bag, tm
     [
         (["--topic", "/nope"], "/nope"),
         (["--config", "missing.yaml"], "missing.yaml"),
+        (["--config", "binary.yaml"], "binary.yaml: not a UTF-8 text file"),
+        (["--segments", "binary.json"], "binary.json: not a UTF-8 text file"),
         (["--descriptor", "no_such_model"], "no_such_model"),
+        (["--config", "near.yaml"], "no scan has the 100 points within range"),
     ],
 )
 def test_bad_map_input_is_one_clear_error_line(small_bag, tmp_path, args, message) -> None:
     import subprocess
     import sys
 
+    (tmp_path / "binary.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    (tmp_path / "binary.json").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    (tmp_path / "near.yaml").write_text("odometry:\n  min_range: 1.0\n  max_range: 1.01\n")  # no point in range
     out = tmp_path / "map"
     res = subprocess.run(
         [sys.executable, "-m", "slam_pr.cli", "map", str(small_bag.bag), "--out", str(out), "-q", *args],
@@ -268,6 +276,71 @@ def test_bad_map_input_is_one_clear_error_line(small_bag, tmp_path, args, messag
     assert res.returncode == 1, res.stderr
     assert message in res.stderr and "Traceback" not in res.stderr
     assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_new_run_replaces_the_outputs_whole_and_drops_the_old_evaluation(small_bag, tmp_path, monkeypatch) -> None:
+    """Writing fails (a full disk) on the last file: the folder keeps the earlier run, whole.
+    A run that succeeds removes the earlier run's evaluation, which describes the old trajectory."""
+    import slam_pr.mapping.outputs as outputs
+    from slam_pr.mapping.map_bag import map_bag
+
+    out = tmp_path / "map"
+    out.mkdir()
+    earlier = {"trajectory.tum": "an earlier run\n", "run.json": "{}\n", "evaluation.json": "{}\n", "notes.txt": "mine\n"}
+    for name, text in earlier.items():
+        (out / name).write_text(text)
+    write_text = outputs.atomic_write_text
+
+    def disk_full_at_run_json(path, text):
+        if Path(path).name == "run.json":
+            raise OSError(28, "No space left on device", str(path))
+        write_text(path, text)
+
+    monkeypatch.setattr(outputs, "atomic_write_text", disk_full_at_run_json)
+    with pytest.raises(OSError):
+        map_bag(small_bag.bag, out)
+    assert {p.name: p.read_text() for p in out.iterdir()} == earlier  # nothing new, nothing staged left
+    monkeypatch.setattr(outputs, "atomic_write_text", write_text)
+    map_bag(small_bag.bag, out)
+    names = {p.name for p in out.iterdir()}
+    assert "evaluation.json" not in names and (out / "notes.txt").read_text() == "mine\n"
+    assert (out / "trajectory.tum").read_text() != "an earlier run\n" and not any(n.startswith(".") for n in names)
+
+
+def test_map_refuses_an_output_folder_inside_a_ros2_bag(tmp_path) -> None:
+    from slam_pr.errors import ConfigError
+    from slam_pr.mapping.map_bag import map_bag
+    from slam_pr.sim.sequence import simulate
+
+    bag = simulate(small_config(max_scans=3, format="ros2"), tmp_path / "sim").bag
+    for out in (bag, bag / "map"):
+        with pytest.raises(ConfigError, match="inside the bag folder"):
+            map_bag(bag, out)
+    with pytest.raises(ConfigError, match="metadata.yaml: exists and is not a folder"):
+        map_bag(bag, bag / "metadata.yaml")
+    assert sorted(p.name for p in bag.iterdir()) == sorted(["metadata.yaml", *(p.name for p in bag.glob("*.db3"))])
+
+
+def test_gnss_factors_asked_for_without_a_usable_fix_is_an_error(small_bag, tmp_path, monkeypatch) -> None:
+    import slam_pr.io.gnss as gnss
+    from slam_pr.errors import InputError
+    from slam_pr.mapping.map_bag import map_bag
+
+    monkeypatch.setattr(gnss, "navsatfix_covariance_enu", lambda cov, kind: None)  # every covariance unknown
+    config = MapConfig.model_validate({"graph": {"gnss": True}})
+    with pytest.raises(InputError, match="topic /gnss.*graph.gnss is on but none of its"):
+        map_bag(small_bag.bag, tmp_path / "map", config)
+    assert not (tmp_path / "map").exists()
+
+
+def test_a_non_finite_descriptor_is_an_error_naming_the_model() -> None:
+    from slam_pr.errors import ConfigError
+    from slam_pr.mapping.descriptors import DescriptorParams, Describer
+
+    describer = Describer(DescriptorParams(model="scancontext"))
+    describer.model.describe = lambda cloud: np.full(8, np.nan, np.float32)
+    with pytest.raises(ConfigError, match="scancontext.*non-finite descriptor for a cloud of 200 points"):
+        describer.describe(np.random.default_rng(0).normal(size=(200, 4)))
 
 
 def test_gnss_factors_remove_drift_without_any_loop(sweeps, small_sim) -> None:

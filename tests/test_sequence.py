@@ -91,3 +91,31 @@ def test_row_boxes_of_a_turned_site_label_like_the_polygons():
     rng = np.random.default_rng(0)
     path = rng.uniform([-10, -5], [25, 10], (2000, 2)) @ rot.T
     np.testing.assert_array_equal(turned.to_row_boxes(path).label(path), turned.label(path))
+
+
+def test_simulating_into_a_folder_never_mixes_two_sequences(tmp_path):
+    """Another format, or no --horto this time, would leave the earlier bag or horto/ beside the
+    new sequence's ground truth: refused, naming them. The same run again replaces everything."""
+    from slam_pr.errors import ConfigError
+
+    first = simulate(small_config(max_scans=2, format="ros2"), tmp_path, horto=True)
+    with pytest.raises(ConfigError, match="orchard_vlp32/, horto/ this run would leave"):
+        simulate(small_config(max_scans=2), tmp_path)
+    assert read_tum(tmp_path / "ground_truth.tum")[0].shape == (2,) and first.bag.is_dir()
+    again = simulate(small_config(max_scans=3, format="ros2"), tmp_path, horto=True)
+    assert read_tum(tmp_path / "ground_truth.tum")[0].shape == (3,) and again.bag == first.bag
+
+
+@pytest.mark.parametrize("content, message", [
+    ('{"segments": "x"}', "'segments' must be a list"),
+    ('{"segments": [{"foo": 1}]}', "segment 0 has no 'id' or 'polygon'"),
+    ('{"segments": [{"id": 0, "polygon": [[0, 0], [1, 0]]}]}', "segment 0 polygon must be at least 3"),
+    ('{"segments": [7]}', "segment 0 must be a mapping"),
+])
+def test_a_malformed_segments_file_says_what_is_wrong_and_where(tmp_path, content, message):
+    from slam_pr.errors import InputError
+
+    path = tmp_path / "segments.json"
+    path.write_text(content)
+    with pytest.raises(InputError, match=f"segments.json: malformed segments file: {message}"):
+        Segments.load(path)

@@ -385,6 +385,11 @@ def _as_paths(paths: PathsLike) -> tuple[Path, ...]:
     out = tuple(Path(p) for p in paths)
     if not out:
         raise InputError("no bag path given")
+    seen: set[Path] = set()
+    for p in out:
+        if p.resolve() in seen:
+            raise InputError("given twice (split bags are each given once)", file=p)
+        seen.add(p.resolve())
     return out
 
 
@@ -394,6 +399,8 @@ def _resolve(paths: tuple[Path, ...]) -> tuple[str, list[Path]]:
     for path in paths:
         if not path.exists():
             raise InputError("no such file or directory", file=path)
+        if not (path.is_dir() or path.is_file()):
+            raise InputError("not a regular file or a directory", file=path)
         if path.is_dir():
             storage = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
             if not (path / "metadata.yaml").exists():
@@ -445,7 +452,7 @@ def _open_source(path: Path, storage: str, skip_bad: bool, log: SkipLog) -> list
         worst = next((s for s in scanned if s.damage), scanned[0])
         topic, index = _first_loss(worst)
         raise InputError(
-            f"bag is damaged: {worst.summary}; read it with skip_bad to recover the "
+            f"bag is damaged: {worst.summary}; read it with --skip-bad (API: skip_bad=True) to recover the "
             f"{worst.message_count} intact messages", file=worst.path, topic=topic, index=index,
         ) from opened
     log.damaged.extend(f"{s.path}: {s.summary}" for s in scanned)

@@ -71,16 +71,23 @@ class Describer:
         if len(cloud) < MIN_POINTS:
             return None
         if not self.params.threads:
-            return self.model.describe(cloud)
+            return self._checked(self.model.describe(cloud), len(cloud))
         import torch
 
         # Only for this call: the thread count is process-wide, and the caller's is not ours to keep.
         before = torch.get_num_threads()
         torch.set_num_threads(self.params.threads)
         try:
-            return self.model.describe(cloud)
+            return self._checked(self.model.describe(cloud), len(cloud))
         finally:
             torch.set_num_threads(before)
+
+    def _checked(self, descriptor: np.ndarray, points: int) -> np.ndarray:
+        if not np.isfinite(descriptor).all():
+            source = self.params.weights or ("the shipped default weights" if self.model.trainable else "hand-crafted")
+            raise ConfigError(f"descriptor: {self.params.model} ({source}) gave a non-finite descriptor for a "
+                              f"cloud of {points} points; are the weights intact?")
+        return descriptor
 
     def distance(self, query: np.ndarray, database: np.ndarray) -> np.ndarray:
         """(M,) distances of one query descriptor to (M, d) database descriptors."""

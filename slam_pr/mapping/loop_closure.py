@@ -302,6 +302,11 @@ class LoopClosure:
             estimates = np.concatenate([estimates, np.array(extra)])
         return spread_corrections(np.array(self.scan_poses), np.array(self.scan_submap), keypose_odom, estimates)
 
+    @property
+    def unregistered_scans(self) -> int:
+        """Scans with too few points to register, whose poses were predicted (0 with add_pose)."""
+        return 0 if self._odometry is None else self._odometry.unregistered
+
     def finish(self) -> MapResult:
         """Close the last sub-map, run the final queries and the batch optimisation."""
         if not self._finished:
@@ -322,7 +327,7 @@ class LoopClosure:
             "submaps": len(self.submaps),
             "verified": len(self.loops),
             "accepted": self.num_accepted,
-            "unregistered_scans": 0 if self._odometry is None else self._odometry.unregistered,
+            "unregistered_scans": self.unregistered_scans,
             "gaps": self.clock.gaps,
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
             "scan_rate_changes": self.clock.rate_changes,

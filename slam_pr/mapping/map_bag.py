@@ -15,10 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from slam_pr.errors import ConfigError
+from slam_pr.errors import ConfigError, InputError
 from slam_pr.io.bag import PathsLike, open_bag
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
+from slam_pr.mapping.odometry import MIN_POINTS
 from slam_pr.mapping.outputs import peak_memory_mb, write_outputs
 from slam_pr.mapping.segment_source import FileSegments, load_segments_file
 from slam_pr.segments import Segments
@@ -52,6 +53,7 @@ def map_bag(
     config = config or MapConfig()
     start = time.perf_counter()
     with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
+        _check_out_dir(out_dir, reader.paths)
         scan_topic = reader.pointcloud_topic
         segments = None
         if segments_file is not None:
@@ -73,6 +75,9 @@ def map_bag(
         lc.add_gnss(*fix)
     if not lc.stamps_ns:
         raise ConfigError(f"{reader.name}: topic {scan_topic} holds no scans to map")
+    if lc.unregistered_scans == len(lc.stamps_ns):
+        raise InputError(f"no scan has the {MIN_POINTS} points within range that registering one takes "
+                         f"(odometry.min_range / max_range); nothing to map", file=reader.name, topic=scan_topic)
     result = lc.finish()
     t = time.perf_counter()
     run = {
@@ -98,15 +103,28 @@ def _gnss_fixes(reader, topic: str) -> list[tuple[int, np.ndarray, np.ndarray]]:
     if topic not in reader.topics:
         raise ConfigError(f"{reader.name}: graph.gnss is on but the bag has no {topic} topic")
     rec = read_navsatfix(reader, topic)
-    if len(rec) == 0:
-        return []
     enu = geodetic_to_enu(rec.lat, rec.lon, rec.alt, GeodeticDatum(rec.lat[0], rec.lon[0], rec.alt[0]))
     fixes = []
     for k in range(len(rec)):
         cov = navsatfix_covariance_enu(rec.covariance[k], int(rec.covariance_type[k]))
         if cov is not None:
             fixes.append((int(rec.stamps_ns[k]), enu[k], cov))
+    if not fixes:
+        raise InputError(f"graph.gnss is on but none of its {reader.counts.get(topic, 0)} messages is a fix with "
+                         "a known covariance", file=reader.name, topic=topic)
     return fixes[::-1]
+
+
+def _check_out_dir(out_dir: str | Path, bags: tuple[Path, ...]) -> None:
+    """Refuse an output folder that is a file, or that is (or lies inside) a ROS 2 bag folder."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder")
+    target = out.resolve()
+    for bag in bags:
+        bag = bag.resolve()
+        if bag.is_dir() and (bag == target or bag in target.parents):
+            raise ConfigError(f"{out}: lies inside the bag folder {bag}; choose another output folder")
 
 
 def _first_ground_truth(reader, frame: str, path) -> np.ndarray:

@@ -1,6 +1,8 @@
-"""What ``slam-pr map`` writes. Every file is written atomically (complete under its final name,
-or not there), and all of them only after mapping has finished, so an interrupted run leaves
-the output folder as it was.
+"""What ``slam-pr map`` writes. All files are written only after mapping has finished, first
+into a staging folder inside the output folder and then moved in, so an interrupted run, or one
+that fails while writing (a full disk), leaves the output folder as it was. Files of an earlier
+run's evaluation (``evaluation.json``, ``report.md`` and its figures), which describe the earlier
+trajectory, are removed once the new files are in.
 
 - ``odometry.tum``, ``trajectory.tum``: one pose per scan at ``header.stamp`` (KISS-ICP alone,
   and after loop closure).
@@ -15,7 +17,10 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import resource
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -82,11 +87,31 @@ def global_map(lc: LoopClosure, keyposes: np.ndarray, voxel: float) -> np.ndarra
     return np.asarray(merged, dtype=np.float32).reshape(-1, 3)
 
 
+# Written by ``slam-pr evaluate`` (or by an earlier ``slam-pr map``) into a map folder: they
+# describe the trajectory of the run that was there, so a new run removes them.
+STALE = ("evaluation.json", "report.md", "top_view.png", "translation_error.png")
+
+
 def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
     """Write every output of a finished run into ``out_dir``; returns the paths written.
     ``run.json`` is written last, with the peak memory including building the global map."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".slam-pr-map.tmp-", dir=out))
+    try:
+        staged = _write(staging, lc, result, run)
+        for name, path in staged.items():
+            os.chmod(path, 0o644)
+            os.replace(path, out / name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    for name in STALE:
+        if name not in staged:
+            (out / name).unlink(missing_ok=True)
+    return {name: out / name for name in staged}
+
+
+def _write(out: Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
     paths = {name: out / name for name in (
         "odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "config.yaml", "run.json")}
     write_tum(paths["odometry.tum"], result.stamps_ns, result.odometry)

@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from pr_model.atomic import atomic_write_text
+from slam_pr.errors import ConfigError
 from slam_pr.geometry import invert
 from slam_pr.io.bag_writer import BagWriter
 from slam_pr.io.gnss import GeodeticDatum, enu_to_geodetic
@@ -135,14 +136,29 @@ def _twist(trajectory: Trajectory, t: float, dt: float = 0.01) -> np.ndarray:
     return np.concatenate([rel[:3, 3], omega]) / (2 * dt)
 
 
+def _refuse_mixing(out_dir: Path, bag: Path, horto: bool) -> None:
+    """Refuse a folder holding an earlier simulated sequence whose bag or ``horto/`` this run
+    would leave beside its own (another world, sensor or format; no ``--horto`` this time)."""
+    if not (out_dir / "simulation.yaml").is_file():
+        return
+    left = [p for p in sorted(out_dir.iterdir()) if p != bag and (p.suffix == ".bag" or (p / "metadata.yaml").is_file())]
+    if not horto and (out_dir / "horto").exists():
+        left.append(out_dir / "horto")
+    if left:
+        names = ", ".join(p.name + ("/" if p.is_dir() else "") for p in left)
+        raise ConfigError(f"{out_dir}: holds an earlier simulated sequence whose {names} this run would leave beside "
+                          "its own; remove them or choose another folder")
+
+
 def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, progress: Progress | None = None) -> SimResult:
     """Simulate ``config`` and write the sequence into ``out_dir`` (see the module docstring)."""
     out_dir = Path(out_dir)
+    path = bag_path(out_dir, config.resolved())
+    _refuse_mixing(out_dir, path, horto)
     out_dir.mkdir(parents=True, exist_ok=True)
     sim = Simulation(config)
     cfg = sim.config
     frame = FRAME_LIDAR[sim.spec.layout]
-    path = bag_path(out_dir, cfg)
     fixes = sim.fixes
     lat = lon = alt = None
     if fixes is not None:
