@@ -63,6 +63,23 @@ def test_unknown_config_key_is_an_error(tmp_path):
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
 
 
+def test_a_nan_or_infinite_setting_is_an_error(tmp_path):
+    for value in (".nan", ".inf"):
+        cfg = tmp_path / "bad.yaml"
+        cfg.write_text(f"trajectory:\n  row_speed: {value}\n")
+        res = run_cli("simulate", "--config", str(cfg), "--out", str(tmp_path / "o"))
+        assert res.returncode == 1 and "Traceback" not in res.stderr
+        assert "trajectory.row_speed: Input should be a finite number" in res.stderr
+
+
+def test_a_setting_given_twice_is_an_error_not_last_wins(tmp_path):
+    cfg = tmp_path / "twice.yaml"
+    cfg.write_text("trajectory:\n  laps: 1\n  laps: 3\n")
+    res = run_cli("simulate", "--config", str(cfg), "--out", str(tmp_path / "o"))
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert "not valid YAML, line 3" in res.stderr and "'laps' is given twice" in res.stderr
+
+
 def test_corrupt_bag_gives_one_clear_line(tmp_path):
     bag = tmp_path / "broken.bag"
     bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 8)
