@@ -104,6 +104,8 @@ def test_simulating_into_a_folder_never_mixes_two_sequences(tmp_path):
     assert read_tum(tmp_path / "ground_truth.tum")[0].shape == (2,) and first.bag.is_dir()
     again = simulate(small_config(max_scans=3, format="ros2"), tmp_path, horto=True)
     assert read_tum(tmp_path / "ground_truth.tum")[0].shape == (3,) and again.bag == first.bag
+    with pytest.raises(ConfigError, match="ground_truth.tum: exists and is not a folder"):
+        simulate(small_config(max_scans=2), tmp_path / "ground_truth.tum")
 
 
 @pytest.mark.parametrize("content, message", [

@@ -137,8 +137,11 @@ def _twist(trajectory: Trajectory, t: float, dt: float = 0.01) -> np.ndarray:
 
 
 def _refuse_mixing(out_dir: Path, bag: Path, horto: bool) -> None:
-    """Refuse a folder holding an earlier simulated sequence whose bag or ``horto/`` this run
-    would leave beside its own (another world, sensor or format; no ``--horto`` this time)."""
+    """Refuse a file as the output folder, or a folder holding an earlier simulated sequence whose
+    bag or ``horto/`` this run would leave beside its own (another world, sensor or format; no
+    ``--horto`` this time)."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"{out_dir}: exists and is not a folder")
     if not (out_dir / "simulation.yaml").is_file():
         return
     left = [p for p in sorted(out_dir.iterdir()) if p != bag and (p.suffix == ".bag" or (p / "metadata.yaml").is_file())]
