@@ -6,6 +6,7 @@ Shared by ``pr_model`` and ``slam_pr`` (which depends on ``pr_model``), so both 
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import shutil
 import tempfile
@@ -22,6 +23,8 @@ def atomic_path(final: str | Path, *, directory: bool = False) -> Iterator[Path]
     temporary is removed and ``final`` is left as it was.
     """
     final = Path(final)
+    if not directory and final.is_dir():
+        raise IsADirectoryError(errno.EISDIR, "is a directory, not a file name", str(final))
     final.parent.mkdir(parents=True, exist_ok=True)
     prefix = f".{final.name}.tmp-"
     if directory:

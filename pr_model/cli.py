@@ -62,14 +62,13 @@ def train(
     """Train a model; validation on held-out segments of the training sequences."""
     from pr_model.train.config import TrainConfig, apply_assignments, read_yaml
 
-    if config is not None:
-        base = read_yaml(config) or {}
-    elif resume and (out / "train_config.yaml").is_file():
-        base = read_yaml(out / "train_config.yaml") or {}
-    else:
+    if config is None and resume and (out / "train_config.yaml").is_file():
+        config = out / "train_config.yaml"
+    base = read_yaml(config) if config is not None else None
+    if base is None:
         base = {}
-    if not isinstance(base, dict):
-        raise _error(f"{config}: expected a mapping of settings")
+    elif not isinstance(base, dict):
+        raise _error(f"{config}: expected a mapping of settings, got {type(base).__name__}")
     if model is not None:
         base["model"] = model
     base = apply_assignments(base, list(assignments))
@@ -87,15 +86,16 @@ def train(
 
 
 def _load(checkpoint: Optional[Path], model: Optional[str], device: str):
+    from pr_model.device import resolve_device
     from pr_model.models import build_model, model_class
-    from pr_model.train.trainer import resolve_device
 
     if (checkpoint is None) == (model is None):
         raise _error("give exactly one of --checkpoint CKPT or --model NAME")
+    target = resolve_device(device)  # checked even for a hand-crafted model, which runs on the CPU
     if checkpoint is not None:
         from pr_model.checkpoint import load_model
 
-        return load_model(checkpoint, resolve_device(device))
+        return load_model(checkpoint, target)
     if model_class(model).trainable:
         raise _error(f"model {model!r} is learned: evaluate a trained --checkpoint (only hand-crafted models run untrained)")
     return build_model(model)
@@ -120,10 +120,13 @@ def evaluate(
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:1, ..."),
 ) -> None:
     """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
-    from pr_model.eval.protocol import describe_sequence, evaluate_sequence, plot_range_sweep, range_sweep, write_json
+    from pr_model.eval.protocol import (
+        check_protocol, describe_sequence, evaluate_sequence, plot_range_sweep, range_sweep, write_json,
+    )
     from pr_model.horto import read_sequence
     from pr_model.train.data import sequence_names
 
+    check_protocol(r_th, window)
     net = _load(checkpoint, model, device)
     label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
@@ -134,10 +137,12 @@ def evaluate(
         res = evaluate_sequence(net, seq, r_th, window, descriptors=desc)
         if sweep:
             res["sweep"] = range_sweep(net, seq, window=window, descriptors=desc)
-            png = plot_range_sweep({label: res["sweep"]}, out / f"range_sweep_{name}.png", title=name)
-            res["sweep_png"] = str(png)
+            res["sweep_png"] = str(out / f"range_sweep_{name}.png")
         report["sequences"][name] = res
         _echo(f"{name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  ({res['queries']} queries)")
+    if sweep:  # the figures, like the report, only once every sequence is done
+        for name, res in report["sequences"].items():
+            plot_range_sweep({label: res["sweep"]}, res["sweep_png"], title=name)
     write_json(out / "evaluation.json", report)
     _echo(f"wrote {out / 'evaluation.json'}")
 

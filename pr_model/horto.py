@@ -32,6 +32,7 @@ Every ``.pkl`` is read with :mod:`pr_model.safe_pickle`, never with ``pickle.loa
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -160,11 +161,12 @@ def read_scan(path: str | Path) -> np.ndarray:
         raise DatasetError(f"{path}: cannot read scan ({e.strerror})") from e
 
 
-def _read_rows(path: Path, width: int, *, min_width: int | None = None) -> np.ndarray:
+def _read_rows(path: Path, width: int, *, min_width: int | None = None, finite: bool = True) -> np.ndarray:
     """(rows, width) float64 from a whitespace table; blank and ``#`` lines are skipped.
 
     Lines with fewer than ``min_width`` numbers are errors; shorter lines are zero-padded and
     longer ones cut to ``width`` only when ``min_width`` is given (the dataset's gps convention).
+    With ``finite`` a NaN or infinity is an error naming its line.
     """
     rows: list[list[float]] = []
     try:
@@ -184,6 +186,8 @@ def _read_rows(path: Path, width: int, *, min_width: int | None = None) -> np.nd
             values = [float(t) for t in tokens[:width]]
         except ValueError:
             raise DatasetError(f"{path}: line {number}: not a number in {line.strip()!r}") from None
+        if finite and not all(math.isfinite(v) for v in values):
+            raise DatasetError(f"{path}: line {number}: not a finite number in {line.strip()!r}")
         rows.append(values + [0.0] * (width - len(values)))
     return np.asarray(rows, dtype=np.float64).reshape(-1, width)
 
@@ -313,7 +317,9 @@ def read_sequence(path: str | Path) -> HortoSequence:
     stamp_file = next((root / a for a in _TIMESTAMP_ALIASES if (root / a).is_file()), None)
     if stamp_file is not None:
         timestamps = check(_read_stamps(stamp_file), stamp_file.name)
-    gps = check(_read_rows(root / GPS, 3, min_width=2), GPS) if (root / GPS).is_file() else None
+    gps = None
+    if (root / GPS).is_file():  # NaN allowed: a NavSatFix without altitude has a NaN one
+        gps = check(_read_rows(root / GPS, 3, min_width=2, finite=False), GPS)
     labels = None
     if (root / LABELS).is_file():
         labels = check(_index_array(safe_load(root / LABELS), str(root / LABELS), "labels", None), LABELS)

@@ -258,6 +258,7 @@ def test_an_interrupted_map_leaves_no_output_under_its_final_names(small_bag, tm
         (["--config", "binary.yaml"], "binary.yaml: not a UTF-8 text file"),
         (["--segments", "binary.json"], "binary.json: not a UTF-8 text file"),
         (["--descriptor", "no_such_model"], "no_such_model"),
+        (["--config", "device.yaml"], "descriptor: device 'gpu0'"),
         (["--config", "near.yaml"], "no scan has the 100 points within range"),
     ],
 )
@@ -267,6 +268,7 @@ def test_bad_map_input_is_one_clear_error_line(small_bag, tmp_path, args, messag
 
     (tmp_path / "binary.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     (tmp_path / "binary.json").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    (tmp_path / "device.yaml").write_text("descriptor:\n  device: gpu0\n")
     (tmp_path / "near.yaml").write_text("odometry:\n  min_range: 1.0\n  max_range: 1.01\n")  # no point in range
     out = tmp_path / "map"
     res = subprocess.run(

@@ -73,7 +73,7 @@ def test_foreign_or_unsafe_checkpoint_is_refused(tmp_path):
             return (print, ("unpickled!",))
 
     torch.save({"format": 1, "model": "spvsoap3d", "state_dict": {}, "x": Payload()}, bad)
-    with pytest.raises(DatasetError, match="not a loadable checkpoint"):
+    with pytest.raises(DatasetError, match="refused: it holds print"):
         load_checkpoint(bad)
     other = tmp_path / "other.pt"
     torch.save({"weights": torch.zeros(2)}, other)

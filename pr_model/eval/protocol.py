@@ -25,6 +25,7 @@ import numpy as np
 
 from pr_model.atomic import atomic_path, atomic_write_text
 from pr_model.data.tuples import loop_ground_truth
+from pr_model.errors import DatasetError, PRModelError
 from pr_model.eval.metrics import earlier_topk, earlier_topk_euclidean, one_percent_k, recall_at, true_revisit
 from pr_model.horto import HortoSequence, read_sequence
 
@@ -49,6 +50,14 @@ def uses_euclidean(model) -> bool:
     return cls.distance is PlaceRecognitionModel.distance and cls.rank is PlaceRecognitionModel.rank
 
 
+def check_protocol(r_th: float, window: int) -> None:
+    """A ValueError unless ``r_th`` is a finite distance > 0 m and ``window`` a count of scans >= 0."""
+    if not (math.isfinite(r_th) and r_th > 0):
+        raise ValueError(f"r_th must be a finite distance > 0 m, got {r_th}")
+    if window < 0:
+        raise ValueError(f"window must be >= 0 scans, got {window}")
+
+
 # --- descriptors ------------------------------------------------------------------------------
 
 
@@ -56,6 +65,8 @@ def describe_sequence(model, seq: HortoSequence | str | Path, batch_size: int = 
                       progress: bool | ProgressFn | None = None, *, indices: Sequence[int] | None = None) -> np.ndarray:
     """(N, d) float32 descriptors of every scan (or of ``indices``, in that order), in eval mode.
 
+    A scan without a finite point is a :class:`DatasetError`, a descriptor that is not finite
+    (NaN weights, say) a :class:`PRModelError`; both name the scan's file.
     ``progress``: True for a rich progress bar, or a callable(done, total)."""
     seq = _as_sequence(seq)
     idx = np.arange(len(seq)) if indices is None else np.asarray(indices, np.int64)
@@ -64,11 +75,26 @@ def describe_sequence(model, seq: HortoSequence | str | Path, batch_size: int = 
     with bar:
         for start in range(0, len(idx), batch_size):
             chunk = idx[start : start + batch_size]
-            out.append(model.describe_batch([seq.read_scan(int(i)) for i in chunk], batch_size=len(chunk)))
+            desc = model.describe_batch([_cloud(seq, int(i)) for i in chunk], batch_size=len(chunk))
+            bad = ~np.isfinite(desc).all(axis=1)
+            if bad.any():
+                raise PRModelError(f"{seq.scan_paths[chunk[np.argmax(bad)]]}: {model.name} gives a descriptor that "
+                                   "is not finite (NaN or infinite weights?)")
+            out.append(desc)
             bar.advance(len(chunk))
     if not out:
         return np.zeros((0, model.descriptor_dim), np.float32)
     return np.concatenate(out).astype(np.float32, copy=False)
+
+
+def _cloud(seq: HortoSequence, index: int) -> np.ndarray:
+    """Scan ``index`` as a cloud; a scan without a finite point is an error naming its file."""
+    from pr_model.models.base import as_cloud
+
+    try:
+        return as_cloud(seq.read_scan(index))
+    except ValueError as e:
+        raise DatasetError(f"{seq.scan_paths[index]}: {e}") from None
 
 
 class _Bar:
@@ -147,6 +173,7 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
     Returns a dict with ``recall@1``, ``recall@1%``, ``recall@<k>``, ``queries`` (count),
     ``scans``, ``r_th``, ``window``.
     """
+    check_protocol(r_th, window)
     seq = _as_sequence(seq)
     n = len(seq)
     labels, positions = sequence_labels(seq), seq.positions
@@ -220,6 +247,8 @@ def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] |
     if r_ths is None:
         r_ths = np.unique(np.round(np.linspace(1.0, max(1.0, length), steps), 2))
     r_ths = [float(r) for r in r_ths]
+    for r in r_ths:
+        check_protocol(r, window)
     desc = describe_sequence(model, seq, batch_size, progress) if descriptors is None else np.asarray(descriptors)
     k = max(10, one_percent_k(n, window))
     q_max = loop_ground_truth(positions, labels, max(r_ths), window).anchors
@@ -319,26 +348,32 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
 
     ``models`` maps a row name to a :class:`~pr_model.train.config.TrainConfig`, a
     :class:`~pr_model.train.config.CheckpointEntry` or a checkpoint path. Writes, in ``out_dir``:
-    ``folds/<sequence>/<model>/`` (the training run and ``evaluation.json``), and
+    ``folds/<sequence>/<model>/`` (the training run and ``evaluation.json``, after each fold), and
     ``results.csv``, ``results.md``, ``results.json`` (Table III, rows = models, R@1 / R@1% per
-    held-out sequence and their MEAN), all atomically and after every fold. A fold whose
-    ``evaluation.json`` exists for the same settings is not recomputed; an interrupted training
-    run is resumed from its ``last.pt``.
+    held-out sequence and their MEAN) once every fold is done, so that a failed run leaves no
+    table that looks complete; all atomically. Model and sequence names must be usable as folder
+    names. A fold whose ``evaluation.json`` exists for the same settings is not recomputed; an
+    interrupted training run is resumed from its ``last.pt``.
     """
     from pr_model.checkpoint import load_model
-    from pr_model.errors import PRModelError
     from pr_model.models import model_class
-    from pr_model.train.config import CheckpointEntry, TrainConfig
+    from pr_model.train.config import CheckpointEntry, TrainConfig, check_folder_name
     from pr_model.train.data import sequence_names
-    from pr_model.train.trainer import resolve_device, train
+    from pr_model.train.trainer import train
 
+    check_protocol(r_th, window)
+    if not models:
+        raise PRModelError("no models to cross-validate")
     out_dir = Path(out_dir)
     paths = [Path(s) for s in sequences]
     names = sequence_names(paths)
+    for name in names:
+        check_folder_name(name, "sequence name", nested=True)  # a/horto where two are called horto
     if len(paths) < 2 and any(isinstance(m, TrainConfig) and model_class(m.model).trainable for m in models.values()):
         raise PRModelError("leave-one-out training needs at least two sequences")
     entries: dict[str, Any] = {}
     for name, m in models.items():
+        check_folder_name(name, "model name")
         entries[name] = CheckpointEntry(checkpoint=Path(m)) if isinstance(m, (str, Path)) else m
     results: dict[str, dict[str, Any]] = {name: {} for name in entries}
 
@@ -350,12 +385,6 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
 
             verb = "reusing" if event["event"] == "cached" else "running"
             Console(stderr=True).print(f"fold {event['sequence']} / {event['model']}: {verb}", highlight=False)
-
-    def write_tables() -> None:
-        csv_text, md_text = results_table(results, names)
-        atomic_write_text(out_dir / "results.csv", csv_text)
-        atomic_write_text(out_dir / "results.md", md_text)
-        write_json(out_dir / "results.json", {"sequences": names, "r_th": r_th, "window": window, "results": results})
 
     for held, held_name in zip(paths, names):
         train_on = [p for p in paths if p != held]
@@ -373,7 +402,7 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
                 raise PRModelError(f"{fold}: holds a result of other settings; use another output folder")
             notify(event="fold", model=name, sequence=held_name)
             if isinstance(entry, CheckpointEntry):
-                model = load_model(entry.checkpoint, resolve_device("auto"))
+                model = load_model(entry.checkpoint, "auto")
                 trained = None
             elif not model_class(entry.model).trainable:
                 model = entry.build_model()
@@ -381,19 +410,21 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
             else:
                 run = fold / "train"
                 trained = train(entry, train_on, run, resume=(run / "last.pt").is_file(), progress=progress)
-                model = load_model(trained.checkpoint, resolve_device(entry.device))
+                model = load_model(trained.checkpoint, entry.device)
             evaluation = evaluate_sequence(model, held, r_th, window, batch_size=batch_size,
                                            progress=True if progress is True else None)
             if trained is not None:
                 evaluation["checkpoint"] = str(trained.checkpoint)
             write_json(cached, {"settings": settings, "evaluation": evaluation})
             results[name][held_name] = _json_safe(evaluation)
-            write_tables()
-    write_tables()
+    csv_text, md_text = results_table(results, names)
+    atomic_write_text(out_dir / "results.csv", csv_text)
+    atomic_write_text(out_dir / "results.md", md_text)
+    write_json(out_dir / "results.json", {"sequences": names, "r_th": r_th, "window": window, "results": results})
     return {"sequences": names, "results": results, "csv": out_dir / "results.csv", "markdown": out_dir / "results.md"}
 
 
 __all__ = [
-    "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep", "range_sweep", "results_table",
-    "segment_length", "uses_euclidean", "write_json",
+    "check_protocol", "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep", "range_sweep",
+    "results_table", "segment_length", "uses_euclidean", "write_json",
 ]

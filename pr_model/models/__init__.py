@@ -8,7 +8,11 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import reprlib
+import typing
 from typing import Any
+
+from pydantic import TypeAdapter, ValidationError
 
 from pr_model.errors import PRModelError
 
@@ -36,12 +40,23 @@ def model_parameters(name: str) -> dict[str, Any]:
 
 
 def build_model(name: str, **config: Any):
-    """A new (untrained) model ``name`` with ``config`` overriding its defaults."""
+    """A new (untrained) model ``name`` with ``config`` overriding its defaults.
+
+    Each setting is validated (pydantic's lax mode) against the type its model declares, so a
+    wrong value is one error naming the setting, not a failure inside the model."""
     allowed = model_parameters(name)
     unknown = sorted(set(config) - set(allowed))
     if unknown:
         raise PRModelError(f"model {name!r} has no setting {', '.join(unknown)}; it takes: {', '.join(allowed)}")
-    return model_class(name)(**config)
+    hints = typing.get_type_hints(model_class(name).__init__)
+    checked = {}
+    for key, value in config.items():
+        try:
+            checked[key] = TypeAdapter(hints.get(key, Any)).validate_python(value)
+        except ValidationError as e:
+            reason = e.errors()[0]["msg"]
+            raise PRModelError(f"model {name!r}: setting {key} = {reprlib.repr(value)}: {reason}") from None
+    return model_class(name)(**checked)
 
 
 __all__ = ["REGISTRY", "build_model", "model_class", "model_parameters"]

@@ -90,11 +90,14 @@ class _SymmetricFunction(torch.autograd.Function):
 
 def _symmetric_function(mat: torch.Tensor, fn, dfn, eps: float, dtype: torch.dtype) -> torch.Tensor:
     """U fn(max(S, eps)) U^T of ``mat`` + eps I for symmetric (B, c, c) ``mat``, computed in
-    ``dtype``; ``dfn`` is the derivative of ``fn``."""
+    ``dtype``; ``dfn`` is the derivative of ``fn``. A matrix that is not finite gives NaN (eigh
+    would fail on it), so that a caller can tell which cloud went wrong."""
     work = mat.to(dtype)
     work = 0.5 * (work + work.transpose(-1, -2))
     eye = torch.eye(work.shape[-1], dtype=dtype, device=work.device)
-    return _SymmetricFunction.apply(work + eps * eye, fn, dfn, eps).to(mat.dtype)
+    finite = torch.isfinite(work).all(dim=-1).all(dim=-1)[..., None, None]
+    out = _SymmetricFunction.apply(torch.where(finite, work, eye) + eps * eye, fn, dfn, eps)
+    return torch.where(finite, out, torch.nan).to(mat.dtype)
 
 
 class LogEuclidean(nn.Module):

@@ -13,8 +13,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from pr_model import strict_yaml
 from pr_model.data.tuples import TupleParams
 from pr_model.errors import PRModelError
 
@@ -26,7 +27,8 @@ class TrainConfigError(PRModelError, ValueError):
 class TrainConfig(BaseModel):
     """How to train one model. Distances in metres, indices in scans of a sequence."""
 
-    model_config = ConfigDict(extra="forbid", protected_namespaces=(), populate_by_name=True, frozen=True)
+    model_config = ConfigDict(extra="forbid", protected_namespaces=(), populate_by_name=True, frozen=True,
+                              allow_inf_nan=False)
 
     model: str = Field("spvsoap3d", description="registered model name (pr_model.models.REGISTRY)")
     model_settings: dict[str, Any] = Field(
@@ -64,6 +66,17 @@ class TrainConfig(BaseModel):
     device: str = Field("auto", description="'auto' (cuda if available), 'cpu', 'cuda', 'cuda:1', ...")
     workers: int = Field(0, ge=0, description="DataLoader worker processes")
     checkpoint_every: int = Field(1, ge=1, description="write last.pt every n epochs (and after the last)")
+
+    @field_validator("device")
+    @classmethod
+    def _check_device(cls, value: str) -> str:
+        from pr_model.device import resolve_device
+
+        try:
+            resolve_device(value)
+        except PRModelError as e:
+            raise ValueError(str(e)) from None
+        return value
 
     @model_validator(mode="after")
     def _check_model(self) -> TrainConfig:
@@ -126,7 +139,7 @@ class TrainConfig(BaseModel):
 class CheckpointEntry(BaseModel):
     """A cross-validation entry evaluated as it is (no training): a saved checkpoint."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
     checkpoint: Path
 
 
@@ -143,8 +156,8 @@ class CrossValidationConfig(BaseModel):
         window: 100
     """
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-    models: dict[str, TrainConfig | CheckpointEntry]
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+    models: dict[str, TrainConfig | CheckpointEntry] = Field(min_length=1)
     r_th: float = Field(10.0, gt=0, description="m; recall threshold")
     window: int = Field(100, ge=0, description="scans; the database of query q is scans < q - window")
 
@@ -155,6 +168,7 @@ class CrossValidationConfig(BaseModel):
         if isinstance(data, dict) and isinstance(data.get("models"), dict):
             models = {}
             for name, entry in data["models"].items():
+                check_folder_name(str(name), "model name")
                 try:
                     if isinstance(entry, dict) and "checkpoint" in entry:
                         models[name] = CheckpointEntry.model_validate(entry)
@@ -195,10 +209,21 @@ def read_yaml(path: str | Path) -> Any:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise TrainConfigError(f"{path}: cannot read ({e.strerror})") from None
+    except UnicodeDecodeError:
+        raise TrainConfigError(f"{path}: not a UTF-8 text file") from None
     try:
-        return yaml.safe_load(text)
+        return strict_yaml.load(text)
     except yaml.YAMLError as e:
         raise TrainConfigError(f"{path}: not valid YAML ({_first_line(str(e))})") from None
+
+
+def check_folder_name(name: str, what: str, *, nested: bool = False) -> None:
+    """A :class:`TrainConfigError` unless ``name`` can name a folder inside an output folder (not
+    empty, ``.`` or ``..``, no path separator; ``nested``: such names joined by ``/``)."""
+    parts = name.split("/") if nested else [name]
+    if "\\" in name or any(p in ("", ".", "..") or "/" in p for p in parts):
+        raise TrainConfigError(f"{what} {name!r} cannot name a folder (it is empty, '.' or '..', or holds a path "
+                               "separator)")
 
 
 def apply_assignments(data: dict[str, Any], assignments: list[str]) -> dict[str, Any]:
@@ -246,4 +271,5 @@ def _one_line(error: ValidationError) -> str:
     return _first_line("; ".join(parts))
 
 
-__all__ = ["CheckpointEntry", "CrossValidationConfig", "TrainConfig", "TrainConfigError", "apply_assignments"]
+__all__ = ["CheckpointEntry", "CrossValidationConfig", "TrainConfig", "TrainConfigError", "apply_assignments",
+           "check_folder_name"]

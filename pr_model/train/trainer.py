@@ -41,7 +41,8 @@ from typing import Any
 import torch
 
 from pr_model.atomic import atomic_write_text
-from pr_model.checkpoint import load_checkpoint, save_checkpoint
+from pr_model.checkpoint import load_checkpoint, load_weights, save_checkpoint
+from pr_model.device import resolve_device
 from pr_model.errors import PRModelError
 from pr_model.train.config import TrainConfig
 
@@ -66,19 +67,6 @@ class TrainResult:
     def checkpoint(self) -> Path:
         """The checkpoint to use: best by validation recall@1, else the last."""
         return self.best_checkpoint if self.best_checkpoint is not None else self.last_checkpoint
-
-
-def resolve_device(setting: str = "auto", local_rank: int | None = None) -> torch.device:
-    """``auto``: CUDA when available, else CPU; under torchrun CUDA means the rank's own GPU."""
-    if setting == "auto":
-        setting = "cuda" if torch.cuda.is_available() else "cpu"
-    device = torch.device(setting)
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            raise PRModelError(f"device {setting!r} requested but CUDA is not available")
-        if device.index is None:
-            device = torch.device("cuda", local_rank or 0)
-    return device
 
 
 @dataclass
@@ -267,7 +255,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
         history: dict[str, Any] = {"epochs": []}
         best = -math.inf
         if ckpt is not None:
-            model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()})
+            load_weights(model, ckpt, last_path)
             if "optimizer" in ckpt:
                 optimizer.load_state_dict(ckpt["optimizer"])
             start = int(ckpt.get("epoch") or 0)
@@ -330,12 +318,12 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                         else:
                             mask = negative_mask(batch, config.neg_radius).to(device)
                             loss = batch_hard_triplet(desc[:b], desc[b : 2 * b], mask, config.margin)
-                    except torch.linalg.LinAlgError:  # eigh of a non-finite F-bar
+                    except torch.linalg.LinAlgError:  # eigh did not converge (a non-finite F-bar gives NaN)
                         loss = torch.tensor(math.nan)
                     if not torch.isfinite(loss):
-                        raise PRModelError(f"the loss is {float(loss)} at epoch {epoch + 1}, step {step}: training "
-                                           f"diverged; lower lr (now {config.lr}); {last_path.name} holds the last "
-                                           "finished epoch, if any")
+                        raise PRModelError(f"the loss is {float(loss.detach())} at epoch {epoch + 1}, step {step}: "
+                                           f"training diverged; lower lr (now {config.lr}); {last_path.name} holds "
+                                           "the last finished epoch, if any")
                     optimizer.zero_grad(set_to_none=True)
                     loss.backward()
                     optimizer.step()
@@ -387,4 +375,4 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
             dist.destroy_process_group()
 
 
-__all__ = ["RESUMABLE", "TrainResult", "resolve_device", "train", "validate"]
+__all__ = ["RESUMABLE", "TrainResult", "train", "validate"]

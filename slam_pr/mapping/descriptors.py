@@ -31,7 +31,7 @@ class DescriptorParams(StrictModel):
     model: str = Field("spvsoap3d", description="pr_model model name (spvsoap3d, logg3d, scancontext, ...)")
     weights: Path | None = Field(None, description="checkpoint; None = the shipped default (spvsoap3d) or none")
     untrained: bool = Field(False, description="allow a learned model without weights (ablation only)")
-    device: str = Field("cpu", description="torch device")
+    device: str = Field("cpu", description="torch device: cpu, cuda, cuda:N or auto (cuda if available)")
     threads: int = Field(
         1, ge=0, le=256,
         description="torch threads; 0 = leave torch's setting. One cloud at a time under OMP_WAIT_POLICY=PASSIVE "
@@ -44,19 +44,21 @@ class Describer:
 
     def __init__(self, params: DescriptorParams = DescriptorParams()) -> None:
         from pr_model.checkpoint import PRETRAINED, load_model
+        from pr_model.device import resolve_device
         from pr_model.errors import PRModelError
         from pr_model.models import build_model, model_class
 
         try:
+            device = resolve_device(params.device)
             cls = model_class(params.model)
             if params.weights is not None:
-                model = load_model(params.weights, params.device)
+                model = load_model(params.weights, device)
                 if model.name != params.model:
                     raise ConfigError(f"{params.weights}: holds a {model.name} model, not {params.model}")
             elif not cls.trainable or params.untrained:
-                model = build_model(params.model).to(params.device)
+                model = build_model(params.model).to(device)
             elif params.model == "spvsoap3d" and PRETRAINED.is_file():
-                model = load_model(PRETRAINED, params.device)
+                model = load_model(PRETRAINED, device)
             else:
                 raise ConfigError(
                     f"descriptor.model {params.model} needs descriptor.weights (a checkpoint from pr-model train)"
