@@ -94,7 +94,8 @@ def load_weights(model, ckpt: dict[str, Any], source: str | Path) -> None:
         if names:
             problems.append(f"{len(names)} {what}: {', '.join(names[:3])}{', ...' if len(names) > 3 else ''}")
     if problems:
-        raise DatasetError(f"{source}: weights do not fit model {model.name} ({'; '.join(problems)})")
+        raise DatasetError(f"{source}: weights do not fit model {getattr(model, 'name', type(model).__name__)} "
+                           f"({'; '.join(problems)})")
     model.load_state_dict(state)
 
 

@@ -13,9 +13,11 @@ worlds: other plant shapes, gaps and headland objects) with ``slam-pr simulate -
 deskewed scan per pose, the kind of cloud ``slam-pr map`` describes for dense sensors. The bags
 are deleted (the HORTO folders are what training reads).
 
-``train`` runs the project's own trainer with ``pr_model/weights/spvsoap3d_default.train.yaml``
-(seed inside), validation on held-out segments of the training sequences only. ``--install``
-copies the best checkpoint to the package.
+``train`` runs the project's own trainer in two stages, validating on held-out segments of the
+training sequences only: ``pr_model/weights/spvsoap3d_backbone.train.yaml`` (the paper's model,
+to train the backbone; into ``<out>/backbone``), then ``spvsoap3d_default.train.yaml`` starting
+from that backbone (``init_backbone``; into ``<out>/default``). Seeds are in the configs.
+``--install`` copies stage 2's best checkpoint to the package.
 
 ``compare`` evaluates, with the paper's protocol (``pr_model.eval.protocol``, r_th = 10 m, window
 100 scans), the default model, Scan Context and the same network untrained (same config and seed)
@@ -34,6 +36,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "pr_model" / "weights" / "spvsoap3d_default.train.yaml"
+BACKBONE_CONFIG = ROOT / "pr_model" / "weights" / "spvsoap3d_backbone.train.yaml"
 TRAIN = [("orchard", "vlp32", 11), ("polytunnel", "os64", 12), ("greenhouse", "os64", 13)]
 TEST = [("orchard", "vlp32", 21), ("polytunnel", "os64", 22), ("greenhouse", "os64", 23), ("polytunnel", "vlp32", 24)]
 
@@ -68,13 +71,20 @@ def cmd_data(args: argparse.Namespace) -> None:
                            keep_bags=args.keep_bags)
 
 
-def cmd_train(args: argparse.Namespace) -> None:
+def train_stage(config: Path, extra: dict, data: list[Path], out: Path, resume: bool):
     from pr_model.train.config import TrainConfig, read_yaml
     from pr_model.train.trainer import train
 
-    cfg = TrainConfig.parse(read_yaml(CONFIG), str(CONFIG))
-    result = train(cfg, horto_dirs(args.root, "train"), args.out, resume=args.resume, progress=True)
-    print(f"best validation recall@1 {result.best_recall}; checkpoint {result.checkpoint}")
+    cfg = TrainConfig.parse({**read_yaml(config), **extra}, str(config))
+    result = train(cfg, data, out, resume=resume and (out / "last.pt").is_file(), progress=True)
+    print(f"{out.name}: best validation recall@1 {result.best_recall}; checkpoint {result.checkpoint}")
+    return result
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    data = horto_dirs(args.root, "train")
+    backbone = train_stage(BACKBONE_CONFIG, {}, data, args.out / "backbone", args.resume)
+    result = train_stage(CONFIG, {"init_backbone": str(backbone.checkpoint)}, data, args.out / "default", args.resume)
     if args.install:
         from pr_model.checkpoint import PRETRAINED
 

@@ -379,3 +379,29 @@ def test_a_frozen_backbone_keeps_its_weights_and_statistics_while_the_head_learn
                      feedforward_dim=64, local_dim=64, clusters=8)
         train(tiny_config(model="overlap_transformer", model_config=small, freeze_backbone=True),
               [sequences[0].root], tmp_path / "ot")
+
+
+def test_a_second_stage_starts_from_the_first_stages_backbone(sequences, tmp_path):
+    """Stage 2 (another head: the row-frame features, no FC) takes stage 1's backbone, weights and
+    BatchNorm statistics, as they were; a checkpoint without a backbone is refused by name."""
+    from pr_model.checkpoint import load_model, save_checkpoint
+    from pr_model.models import build_model
+    from pr_model.train.trainer import init_backbone, train
+
+    first = train(tiny_config(max_tuples_per_epoch=16, val_fraction=0.0, lr=1e-2), [sequences[0].root],
+                  tmp_path / "stage1")
+    stage1 = load_model(first.last_checkpoint).backbone.state_dict()
+    second = tiny_config(model_config={**TINY, "positional": True, "fc": False}, freeze_backbone=True,
+                         init_backbone=str(first.last_checkpoint), max_tuples_per_epoch=16, val_fraction=0.0)
+    after = load_model(train(second, [sequences[0].root], tmp_path / "stage2").last_checkpoint).backbone.state_dict()
+    assert any("running_mean" in k for k in stage1)
+    assert all(torch.equal(stage1[k], after[k]) for k in stage1)
+    torch.manual_seed(0)
+    fresh = second.build_model().backbone.state_dict()
+    assert not all(torch.equal(stage1[k], fresh[k]) for k in stage1)  # so the equality above is the init's doing
+
+    small = dict(image_size=64, column_channels=[8, 16, 16, 32, 32, 32, 32], d_model=32, heads=4,
+                 feedforward_dim=64, local_dim=64, clusters=8)
+    save_checkpoint(tmp_path / "ot.pt", build_model("overlap_transformer", **small))
+    with pytest.raises(PRModelError, match="ot.pt: init_backbone: the checkpoint's overlap_transformer model has no"):
+        init_backbone(second.build_model(), tmp_path / "ot.pt")

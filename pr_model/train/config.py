@@ -62,6 +62,9 @@ class TrainConfig(BaseModel):
     freeze_backbone: bool = Field(
         False, description="train only what follows the backbone (pooling gains, log, power norm, FC); the backbone "
         "keeps its initial weights and BatchNorm statistics")
+    init_backbone: Path | None = Field(
+        None, description="checkpoint (of pr-model train) whose backbone weights and BatchNorm statistics this "
+        "model's backbone starts from, the rest starting as built: training in two stages, the backbone first")
     seed: int = Field(0, description="seed of the split, the sampling, the augmentation and the weights")
     device: str = Field("auto", description="'auto' (cuda if available), 'cpu', 'cuda', 'cuda:1', ...")
     workers: int = Field(0, ge=0, description="DataLoader worker processes")

@@ -69,6 +69,17 @@ class TrainResult:
         return self.best_checkpoint if self.best_checkpoint is not None else self.last_checkpoint
 
 
+def init_backbone(model, path: str | Path) -> None:
+    """Load the backbone (weights and BatchNorm statistics) of checkpoint ``path`` into ``model``'s."""
+    if not isinstance(getattr(model, "backbone", None), torch.nn.Module):
+        raise PRModelError(f"init_backbone: model {model.name!r} has no backbone")
+    ckpt = load_checkpoint(path)
+    state = {k.removeprefix("backbone."): v for k, v in ckpt["state_dict"].items() if k.startswith("backbone.")}
+    if not state:
+        raise PRModelError(f"{path}: init_backbone: the checkpoint's {ckpt['model']} model has no backbone")
+    load_weights(model.backbone, {"state_dict": state}, f"{path} (its backbone)")
+
+
 @dataclass
 class _Dist:
     rank: int = 0
@@ -244,7 +255,10 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                                "segment with a negative outside the held-out segments")
 
         torch.manual_seed(config.seed)
-        model = config.build_model().to(device)
+        model = config.build_model()
+        if config.init_backbone is not None and ckpt is None:
+            init_backbone(model, config.init_backbone)
+        model = model.to(device)
         if config.freeze_backbone:
             if not isinstance(getattr(model, "backbone", None), torch.nn.Module):
                 raise PRModelError(f"freeze_backbone: model {config.model!r} has no backbone to freeze")
