@@ -1,19 +1,20 @@
-# The default SPVSoAP3D (pr_model/weights/spvsoap3d_default.pt, its validation history beside it)
-# was trained with this config, seed included:
+# Stage 2 of the default SPVSoAP3D (pr_model/weights/spvsoap3d_default.pt, its validation
+# history beside it), seed included. The backbone starts from stage 1, the paper's model trained
+# alone (spvsoap3d_backbone.train.yaml; its weights and BatchNorm statistics, init_backbone):
 #   python scripts/default_model.py data  --root out/default_model    # the simulated sequences
 #   python scripts/default_model.py train --root out/default_model --install
-# (that is `pr-model train <the three training sequences> --config this file`). The installed
-# checkpoint is best.pt: epoch 1 (validation recall@1 0.934 before training, 0.936 after epoch 1
-# and again after epoch 2; a tie keeps the earlier epoch). Differences from the paper, all for a
-# 2-core CPU budget or measured on the simulated rows (README, "The default model"): cr 0.16
-# (paper 0.64), 4096 points (paper 10 000), each cloud in its row frame with the fixed row-frame
-# features pooled beside the learned ones (positional, not in the paper), log eps 0.1 (a
-# regularised matrix logarithm), no FC (the paper's ablation row LOG + PN: the descriptor is the
-# power-normalised log F-bar, 80 x 80), in-batch hard mining (paper LazyTriplet), margin 0.1
-# (paper 0.5), epochs of 512 tuples (paper 50 full epochs) at lr 5e-4 (paper 1e-4). Voxels are
-# the paper's 0.1 m. On the test sequences the network scores the same as its untrained start
-# (README): at this budget training does not yet add to what the fixed features and the row
-# frame give.
+# (stage 2 is `pr-model train <the three training sequences> --config this file --set
+# init_backbone=<stage 1's best.pt>`). The shipped stage 1 is the default of 2026-12-14 (commit
+# 9c3f3f2), made by that config with that commit's code; it was not re-run for stage 2. The
+# installed checkpoint is best.pt after one epoch: validation recall@1 0.927 before it (the
+# pretrained backbone behind the 0.1 gain), 0.945 after (loss 0.063); from a random backbone the
+# same epoch gave 0.934 -> 0.936. Differences from the paper, all for a 2-core CPU budget or
+# measured on the simulated rows (README, "The default model"): cr 0.16 (paper 0.64), 4096 points
+# (paper 10 000), each cloud in its row frame with the fixed row-frame features pooled beside the
+# learned ones (positional, not in the paper), log eps 0.1 (a regularised matrix logarithm), no FC
+# (the paper's ablation row LOG + PN: the descriptor is the power-normalised log F-bar, 80 x 80),
+# in-batch hard mining (paper LazyTriplet), margin 0.1 (paper 0.5), one epoch of 512 tuples (paper
+# 50 full epochs) at lr 5e-4 (paper 1e-4). Voxels are the paper's 0.1 m.
 model: spvsoap3d
 model_config:
   cr: 0.16
@@ -24,7 +25,7 @@ model_config:
   fc: false
 mode: batch_hard
 batch_size: 16
-epochs: 2
+epochs: 1
 lr: 0.0005
 margin: 0.1
 max_tuples_per_epoch: 512
