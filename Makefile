@@ -16,7 +16,7 @@ demo: setup
 	$(VENV)/bin/slam-pr evaluate $(OUT)/map --reference $(OUT)/ground_truth.tum
 
 test: setup
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n auto --dist loadfile  # one worker per core; a file's tests share a worker
 
 bench: setup
 	$(VENV)/bin/pip install -q -e ".[peers]"  # KISS-SLAM, the side-by-side peer

@@ -304,9 +304,12 @@ def main() -> None:
         if _state["debug"]:
             raise
         from rich.console import Console
+        from rich.markup import escape
 
         message = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
-        Console(stderr=True).print(f"[bold red]error:[/] {message}", highlight=False, markup=True)
+        # One line, however long the path, and a message's own brackets printed as they are.
+        Console(stderr=True).print(f"[bold red]error:[/] {escape(message)}", highlight=False, markup=True,
+                                   soft_wrap=True)
         sys.exit(1)
 
 

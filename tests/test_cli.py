@@ -90,6 +90,19 @@ def test_corrupt_bag_gives_one_clear_line(tmp_path):
     assert debug.returncode != 0 and "Traceback" in debug.stderr
 
 
+def test_an_error_is_one_line_that_holds_its_whole_path(tmp_path):
+    """However long the path, and whatever brackets it holds (rich markup), the error is one
+    line with the path as it is: a user can copy it, and a log grep finds it."""
+    folder = tmp_path / ("a_long_folder_name_for_a_field_day_" * 3) / "run [lap 2]"
+    folder.mkdir(parents=True)
+    bag = folder / "broken.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n" + bytes(range(256)) * 8)
+    res = run_cli("info", str(bag))
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(bag) in lines[0], res.stderr
+
+
 def test_missing_file(tmp_path):
     res = run_cli("info", str(tmp_path / "nope.bag"))
     assert res.returncode == 1 and "nope.bag" in res.stderr and "Traceback" not in res.stderr
