@@ -15,8 +15,11 @@ demo: setup
 	$(VENV)/bin/slam-pr map $(OUT)/orchard_vlp32.bag --segments $(OUT)/segments.json --out $(OUT)/map
 	$(VENV)/bin/slam-pr evaluate $(OUT)/map --reference $(OUT)/ground_truth.tum
 
+# Test workers: one per core, at most 4 (each loads torch and builds its own simulated worlds).
+JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
+
 test: setup
-	$(VENV)/bin/python -m pytest -n auto --dist loadfile  # one worker per core; a file's tests share a worker
+	$(VENV)/bin/python -m pytest -n $(JOBS) --dist loadfile  # a file's tests share a worker
 
 bench: setup
 	$(VENV)/bin/pip install -q -e ".[peers]"  # KISS-SLAM, the side-by-side peer
