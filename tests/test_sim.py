@@ -204,3 +204,35 @@ def test_mixed_pixels_put_leaf_returns_in_the_air_behind_the_leaf(small_sim):
     assert sensor_spec(small_config(sensor=SensorParams(mixed_pixels=0.5))).mixed_pixels == 0.5
     plain, mixed = in_the_air(0.0), in_the_air(0.5)
     assert plain < 0.01 and mixed > 0.04, (plain, mixed)  # measured: 0.0 and 0.07
+
+
+@pytest.mark.parametrize("sensor", ["vlp32", "os16"])
+def test_a_ray_that_hits_otherwise_changes_only_its_own_point(sensor):
+    """Ray casting may differ by a ray between machines (Embree's code paths): one hit that
+    turns into a miss must change that point alone, not shift the noise of every later point
+    and sweep, so that a seed reproduces a sequence on any machine up to such rays."""
+    from slam_pr.sim.sequence import START_NS, Simulation
+
+    config = small_config(sensor=SensorParams(name=sensor), max_scans=3)
+    plain, perturbed = Simulation(config), Simulation(config)
+    cast = perturbed.lidar.caster.cast
+    calls = []
+
+    def drop_one_hit(origins, dirs):
+        rng, material, cos_inc = cast(origins, dirs)
+        if not calls:  # the first cast of the first sweep: one beam that hit now misses
+            rng = rng.copy()
+            rng[np.flatnonzero(np.isfinite(rng))[len(rng) // 3]] = np.inf
+        calls.append(len(origins))
+        return rng, material, cos_inc
+
+    perturbed.lidar.caster.cast = drop_one_hit
+    a0, b0 = (s.lidar.sweep(s.trajectory, 0, START_NS).records.reshape(-1) for s in (plain, perturbed))
+    a1, b1 = (s.lidar.sweep(s.trajectory, 1, START_NS).records.reshape(-1) for s in (plain, perturbed))
+    finite = lambda r: r[np.isfinite(r["x"])]  # noqa: E731
+    assert len(finite(b0)) == len(finite(a0)) - 1
+    same = np.isin(finite(a0)[["x", "y", "z"]], finite(b0)[["x", "y", "z"]])
+    assert same.sum() == len(same) - 1  # every other point, noise and intensity included
+    a0, b0 = finite(a0), finite(b0)
+    np.testing.assert_array_equal(a0[same], b0)
+    assert a1.tobytes() == b1.tobytes()  # and the next sweep is untouched

@@ -147,7 +147,7 @@ class Lidar:
             stamp_rel = sweep_start + self._stamp_in_sweep_ns  # end of sweep
             rec = np.zeros(int(ok.sum()), dtype=velodyne_dtype())
             rec["x"], rec["y"], rec["z"] = xyz[ok, 0], xyz[ok, 1], xyz[ok, 2]
-            rec["intensity"] = np.clip(255 * shade[ok] + self.rng.normal(0, 3, ok.sum()), 0, 255)
+            rec["intensity"] = np.clip(255 * shade[ok] + self.rng.normal(0, 3, ok.shape)[ok], 0, 255)
             rec["ring"] = beam[ok]
             rec["time"] = (col_ns[ok] - spec.period_ns) * 1e-9
             column = column[ok]
@@ -173,8 +173,8 @@ class Lidar:
     def _cast_through_foliage(self, origins: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         rng, material, cos_inc = self.caster.cast(origins, dirs)
         offset = np.zeros_like(rng)
-        for _ in range(2):  # at most two leaves swayed out of a beam's way
-            passed = np.flatnonzero((material == _LEAF) & (self.rng.uniform(size=rng.shape) < FOLIAGE_PASS))
+        for u in self.rng.uniform(size=(2, len(rng))):  # at most two leaves swayed out of a beam's way
+            passed = np.flatnonzero((material == _LEAF) & (u < FOLIAGE_PASS))
             if len(passed) == 0:
                 break
             step = rng[passed] + 0.01
@@ -188,13 +188,14 @@ class Lidar:
 
     def _mix_leaf_edges(self, rng: np.ndarray, material: np.ndarray, origins: np.ndarray, dirs: np.ndarray) -> None:
         """Turn ``spec.mixed_pixels`` of the leaf returns into mixed pixels, in place."""
-        mixed = (material == _LEAF) & np.isfinite(rng) & (self.rng.uniform(size=rng.shape) < self.spec.mixed_pixels)
+        u = self.rng.uniform(size=(2, len(rng)))
+        mixed = (material == _LEAF) & np.isfinite(rng) & (u[0] < self.spec.mixed_pixels)
         idx = np.flatnonzero(mixed)
         start = rng[idx] + 0.01
         behind, _, _ = self.caster.cast(origins[idx] + dirs[idx] * start[:, None], dirs[idx])
         # Nothing behind within reach: the blend is with open sky, up to 5 m past the leaf.
         far = np.where(np.isfinite(behind), start + behind, start + 5.0)
-        rng[idx] += self.rng.uniform(size=len(idx)) * (far - rng[idx])
+        rng[idx] += u[1, idx] * (far - rng[idx])
 
     def stamp_offsets_ns(self, count: int) -> np.ndarray:
         """``header.stamp`` of sweeps 0..count-1, ns after the sequence start."""
