@@ -201,15 +201,11 @@ def main() -> None:
     try:
         app()
     except Exception as e:  # noqa: BLE001 - filtered just below
-        from pr_model.errors import PRModelError
+        from pr_model.errors import PRModelError, print_error
 
         if _state["debug"] or not isinstance(e, (PRModelError, ValueError, OSError)):
             raise
-        from rich.console import Console
-        from rich.markup import escape
-
-        message = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
-        Console(stderr=True).print(f"[bold red]error:[/] {escape(message)}", highlight=False, markup=True, soft_wrap=True)
+        print_error(e)
         sys.exit(1)
 
 

@@ -295,7 +295,7 @@ def _print_summary(title: str, values: dict) -> None:
 
 def main() -> None:
     """Console entry point: run the app, turning known errors into one line and exit status 1."""
-    from pr_model.errors import PRModelError
+    from pr_model.errors import PRModelError, print_error
     from slam_pr.errors import SlamPrError
 
     try:
@@ -303,13 +303,7 @@ def main() -> None:
     except (SlamPrError, PRModelError, OSError) as e:
         if _state["debug"]:
             raise
-        from rich.console import Console
-        from rich.markup import escape
-
-        message = str(e) if not isinstance(e, OSError) or not e.filename else f"{e.filename}: {e.strerror}"
-        # One line, however long the path, and a message's own brackets printed as they are.
-        Console(stderr=True).print(f"[bold red]error:[/] {escape(message)}", highlight=False, markup=True,
-                                   soft_wrap=True)
+        print_error(e)
         sys.exit(1)
 
 

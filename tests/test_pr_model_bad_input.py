@@ -298,7 +298,6 @@ def test_a_training_setting_given_twice_is_an_error_naming_the_file(tmp_path):
         TrainConfig.from_yaml(path)
 
 
-
 def test_merge_keys_still_share_settings_and_a_key_beside_a_merge_overrides_it():
     """The check for keys given twice must not refuse YAML merges (``<<: *anchor``), which
     scripts/loo_ablation.yaml uses to give every row one training budget."""
@@ -309,6 +308,7 @@ def test_merge_keys_still_share_settings_and_a_key_beside_a_merge_overrides_it()
                                                               "row": {"lr": 0.01, "epochs": 2}}
     with pytest.raises(yaml.YAMLError, match="'lr' is given twice"):
         strict_yaml.load("row:\n  <<: {epochs: 2}\n  lr: 0.01\n  lr: 0.1\n")
+
 
 def test_a_nan_training_setting_is_called_not_finite():
     from pr_model.train.config import TrainConfig, TrainConfigError

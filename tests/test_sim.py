@@ -216,23 +216,25 @@ def test_a_ray_that_hits_otherwise_changes_only_its_own_point(sensor):
     config = small_config(sensor=SensorParams(name=sensor), max_scans=3)
     plain, perturbed = Simulation(config), Simulation(config)
     cast = perturbed.lidar.caster.cast
-    calls = []
+    dropped = False
 
     def drop_one_hit(origins, dirs):
+        nonlocal dropped
         rng, material, cos_inc = cast(origins, dirs)
-        if not calls:  # the first cast of the first sweep: one beam that hit now misses
+        if not dropped:  # the first cast of the first sweep: one beam that hit now misses
+            dropped = True
             rng = rng.copy()
             rng[np.flatnonzero(np.isfinite(rng))[len(rng) // 3]] = np.inf
-        calls.append(len(origins))
         return rng, material, cos_inc
 
     perturbed.lidar.caster.cast = drop_one_hit
-    a0, b0 = (s.lidar.sweep(s.trajectory, 0, START_NS).records.reshape(-1) for s in (plain, perturbed))
-    a1, b1 = (s.lidar.sweep(s.trajectory, 1, START_NS).records.reshape(-1) for s in (plain, perturbed))
-    finite = lambda r: r[np.isfinite(r["x"])]  # noqa: E731
-    assert len(finite(b0)) == len(finite(a0)) - 1
-    same = np.isin(finite(a0)[["x", "y", "z"]], finite(b0)[["x", "y", "z"]])
-    assert same.sum() == len(same) - 1  # every other point, noise and intensity included
-    a0, b0 = finite(a0), finite(b0)
-    np.testing.assert_array_equal(a0[same], b0)
+
+    def records(sim, k):
+        return sim.lidar.sweep(sim.trajectory, k, START_NS).records.reshape(-1)
+
+    a0, b0 = (r[np.isfinite(r["x"])] for r in (records(plain, 0), records(perturbed, 0)))
+    a1, b1 = records(plain, 1), records(perturbed, 1)
+    same = np.isin(a0[["x", "y", "z"]], b0[["x", "y", "z"]])
+    assert len(b0) == len(a0) - 1 and same.sum() == len(a0) - 1  # that one point is gone
+    np.testing.assert_array_equal(a0[same], b0)  # every other point as it was, noise and intensity included
     assert a1.tobytes() == b1.tobytes()  # and the next sweep is untouched
