@@ -6,6 +6,7 @@ import numpy as np
 
 from pr_model.data.tuples import TupleParams, build_triplets, loop_ground_truth
 from pr_model.eval.metrics import earlier_topk_euclidean, recall_at
+from pr_model.train.config import TrainConfig
 
 
 def two_pass_row():
@@ -37,6 +38,20 @@ def test_tuples_respect_radius_revisit_segment_and_spacing():
     assert not any(np.any(labels[pp] == 2) for pp in t.positives)
     gaps = np.linalg.norm(np.diff(xy[t.anchors], axis=0), axis=1)
     assert gaps.min() >= p.anchor_spacing
+
+
+def test_neg_radius_zero_makes_the_neighbouring_row_a_negative():
+    # The default model's stage 2 trains with neg_radius 0: the protocol counts a retrieval of the
+    # next row as a miss, so its scans must be negatives too, however near.
+    pos, labels = two_pass_row()
+    xy = pos[:, :2]
+    for radius in (10.0, 0.0):
+        cfg = TrainConfig.parse({"model": "spvsoap3d", "neg_radius": radius, "revisit_gap": 50, "num_negatives": 200})
+        t = build_triplets(pos, labels, cfg.tuple_params())
+        row0 = [(a, nn) for a, nn in zip(t.anchors, t.negatives) if labels[a] == 0]
+        near = [nn[(labels[nn] == 2) & (np.linalg.norm(xy[nn] - xy[a], axis=1) < 4.0)] for a, nn in row0]
+        assert all(np.all(labels[nn] != labels[a]) for a, nn in row0)
+        assert sum(map(len, near)) == 0 if radius else all(len(n) for n in near)
 
 
 def test_loop_ground_truth_queries_are_the_second_pass():

@@ -47,7 +47,9 @@ class TrainConfig(BaseModel):
     margin: float = Field(0.5, gt=0, description="triplet margin m on non-squared L2 distances")
     num_negatives: int = Field(20, ge=1, description="negatives per tuple in lazy mode (and when building tuples)")
     pos_radius: float = Field(2.0, gt=0, description="m; positives within this 2-D distance of the anchor")
-    neg_radius: float = Field(10.0, gt=0, description="m; negatives farther than this AND in another segment")
+    neg_radius: float = Field(
+        10.0, ge=0, description="m; negatives farther than this AND in another segment (0: any scan of another segment)"
+    )
     anchor_spacing: float = Field(0.5, ge=0, description="m; anchors at least this far from the previous anchor")
     revisit_gap: int = Field(100, ge=1, description="scans; a positive is at least this many scans earlier")
     augment_rotation: bool = Field(True, description="rotate each cloud about z by a random multiple of 90 degrees")

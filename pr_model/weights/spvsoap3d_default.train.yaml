@@ -6,10 +6,10 @@
 # (stage 2 is `pr-model train <the three training sequences> --config this file --set
 # init_backbone=<stage 1's best.pt>`). The shipped stage 1 is the default of 2026-12-14 (commit
 # 9c3f3f2), made by that config with that commit's code; it was not re-run for stage 2. The
-# installed checkpoint is best.pt after one epoch: validation recall@1 0.927 before it (the
-# pretrained backbone behind the 0.1 gain), 0.945 after (loss 0.063); from a random backbone the
-# same epoch gave 0.934 -> 0.936. Differences from the paper, all for a 2-core CPU budget or
-# measured on the simulated rows (README, "The default model"): cr 0.16 (paper 0.64), 4096 points
+# installed checkpoint is best.pt after one epoch (validation recall@1 in its history beside it).
+# Differences from the paper, all for a 2-core CPU budget or measured on the simulated rows
+# (README, "The default model"): neg_radius 0 (paper 10 m: a scan of the next row, 1.7 m away,
+# is a negative too, since the protocol counts retrieving it as a miss), cr 0.16 (paper 0.64), 4096 points
 # (paper 10 000), each cloud in its row frame with the fixed row-frame features pooled beside the
 # learned ones (positional, not in the paper), log eps 0.1 (a regularised matrix logarithm), no FC
 # (the paper's ablation row LOG + PN: the descriptor is the power-normalised log F-bar, 80 x 80),
@@ -28,6 +28,7 @@ batch_size: 16
 epochs: 1
 lr: 0.0005
 margin: 0.1
+neg_radius: 0
 max_tuples_per_epoch: 512
 val_stride: 4
 seed: 0
