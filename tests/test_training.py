@@ -199,6 +199,10 @@ def test_one_batch_holds_anchors_positives_then_each_tuples_negatives(sequences)
     assert mask.shape == (b, 2 * b) and mask.any() and not mask[torch.arange(b), b + torch.arange(b)].any()
     d = torch.cdist(pairs["xy"][:b], pairs["xy"][: 2 * b])
     assert ((pairs["labels"][:b, None] != pairs["labels"][None, : 2 * b]) & (d > cfg.neg_radius) == mask).all()
+    # neg_radius 0 (the default model's stage 2): every cloud of another segment, however near.
+    any_other = negative_mask(pairs, 0.0)
+    assert (any_other == (pairs["labels"][:b, None] != pairs["labels"][None, : 2 * b])).all()
+    assert (any_other & (d <= cfg.neg_radius)).any()  # the near ones that neg_radius keeps out
 
     cloud = np.array([[1.0, 0.0, 0.5, 0.3]], np.float32)
     assert np.allclose(rotate_z90(cloud, 1), [[0.0, 1.0, 0.5, 0.3]]) and np.allclose(rotate_z90(cloud, 4), cloud)
