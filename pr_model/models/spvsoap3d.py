@@ -27,7 +27,7 @@ row, the layout that tells look-alike rows apart, and its cross block says where
 each learned feature occurs. The learned features enter multiplied by a trainable per-channel
 gain that starts at 0.1, so that an untrained network is not swamped by its random features and
 training starts from the fixed features' descriptor. The backbone's cost doubles.
-Why: README, "The default model".
+Why: docs/default_model.md ("Why the fixed features, the row frame and 0.1 m voxels").
 """
 
 from __future__ import annotations
