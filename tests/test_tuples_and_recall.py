@@ -49,6 +49,7 @@ def test_neg_radius_zero_makes_the_neighbouring_row_a_negative():
         cfg = TrainConfig.parse({"model": "spvsoap3d", "neg_radius": radius, "revisit_gap": 50, "num_negatives": 200})
         t = build_triplets(pos, labels, cfg.tuple_params())
         row0 = [(a, nn) for a, nn in zip(t.anchors, t.negatives) if labels[a] == 0]
+        assert row0  # else the checks below would hold vacuously
         near = [nn[(labels[nn] == 2) & (np.linalg.norm(xy[nn] - xy[a], axis=1) < 4.0)] for a, nn in row0]
         assert all(np.all(labels[nn] != labels[a]) for a, nn in row0)
         assert sum(map(len, near)) == 0 if radius else all(len(n) for n in near)
