@@ -71,11 +71,11 @@ def test_default_model_recognises_unseen_places(unseen_sequence):
     gt = loop_ground_truth(seq.positions, seq.labels, R_TH, WINDOW)
     chance = np.mean([true_revisit(seq.positions, seq.labels, int(q), np.arange(int(q) - WINDOW), R_TH).mean()
                       for q in gt.anchors])
-    # Measured on 2026-12-21 with world seeds 0-3 (this test is seed 0): trained 0.917-0.958,
-    # untrained 0.896-0.969; on 2026-12-18 the paper's model untrained 0.094-0.146 (about
-    # chance, 0.10), Scan Context 0.917-0.927. In 12 m rows training neither gains nor loses
-    # much; its gain shows on the four full-size test sequences (README: recall@1 0.924 against
-    # 0.898 untrained).
+    # Measured on 2026-12-21 with world seeds 0-3 (this test is seed 0): trained 0.917-0.958
+    # (the weights shipped since that afternoon: 0.958, 0.917, 0.927, 0.958), untrained
+    # 0.896-0.969; on 2026-12-18 the paper's model untrained 0.094-0.146 (about chance, 0.10),
+    # Scan Context 0.917-0.927. In 12 m rows training neither gains nor loses much; its gain
+    # shows on the four full-size test sequences (README: recall@1 0.927 against 0.898 untrained).
     assert recall["trained"] > chance + 0.6, (recall, chance)
     assert recall["trained"] > recall["plain"] + 0.5, recall
     # Training kept what the fixed features give: had the learned features swamped them (as

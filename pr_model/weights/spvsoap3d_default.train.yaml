@@ -4,9 +4,9 @@
 #   python scripts/default_model.py data  --root out/default_model    # the simulated sequences
 #   python scripts/default_model.py train --root out/default_model --install
 # (stage 2 is `pr-model train <the three training sequences> --config this file --set
-# init_backbone=<stage 1's best.pt>`). The shipped stage 1 is the default of 2026-12-14 (commit
-# 9c3f3f2), made by that config with that commit's code; it was not re-run for stage 2. The
-# installed checkpoint is best.pt after one epoch (validation recall@1 in its history beside it).
+# init_backbone=<stage 1's best.pt>`). The shipped weights are one run of that `train` command,
+# both stages, on 2026-12-21 (36 minutes on 2 CPU cores). The installed checkpoint is stage 2's
+# best.pt after one epoch (validation recall@1 of both stages in its history beside it).
 # Differences from the paper, all for a 2-core CPU budget or measured on the simulated rows
 # (README, "The default model"): neg_radius 0 (paper 10 m: a scan of the next row, 1.7 m away,
 # is a negative too, since the protocol counts retrieving it as a miss), cr 0.16 (paper 0.64), 4096 points
