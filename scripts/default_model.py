@@ -17,7 +17,9 @@ are deleted (the HORTO folders are what training reads).
 training sequences only: ``pr_model/weights/spvsoap3d_backbone.train.yaml`` (the paper's model,
 to train the backbone; into ``<out>/backbone``), then ``spvsoap3d_default.train.yaml`` starting
 from that backbone (``init_backbone``; into ``<out>/default``). Seeds are in the configs.
-``--install`` copies stage 2's best checkpoint to the package.
+``--install`` copies stage 2's best checkpoint to the package, and writes its history beside it
+(``spvsoap3d_default.history.json``: stage 2's ``history.json`` with stage 1's validation and loss
+by epoch under ``stage_1``), so that both files come from the run and none is edited by hand.
 
 ``compare`` evaluates, with the paper's protocol (``pr_model.eval.protocol``, r_th = 10 m, window
 100 scans), the default model, Scan Context and the same network untrained (same config and seed)
@@ -28,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -81,6 +82,31 @@ def train_stage(config: Path, extra: dict, data: list[Path], out: Path, resume: 
     return result
 
 
+def installed_history(stage1: dict, stage2: dict) -> dict:
+    """The history shipped beside the weights: stage 2's, with stage 1's run summarised under
+    ``stage_1``."""
+    epochs = stage1.get("epochs", [])
+    return {**stage2, "stage_1": {
+        "config": str(BACKBONE_CONFIG.relative_to(ROOT)),
+        "validation_recall@1_initial": (stage1.get("initial") or {}).get("val", {}).get("recall@1"),
+        "validation_recall@1_by_epoch": [e["val"]["recall@1"] for e in epochs if e.get("val")],
+        "loss_by_epoch": [e["loss"] for e in epochs],
+        "best": stage1.get("best"),
+    }}
+
+
+def install(stage1_dir: Path, stage2_dir: Path, checkpoint: Path, dest: Path) -> Path:
+    """Copy stage 2's ``checkpoint`` to ``dest`` and write the history beside it (both atomically);
+    returns the history's path."""
+    from pr_model.atomic import atomic_write_bytes, atomic_write_json
+
+    stage1, stage2 = (json.loads((d / "history.json").read_text()) for d in (stage1_dir, stage2_dir))
+    history = dest.with_name(dest.stem + ".history.json")
+    atomic_write_json(history, installed_history(stage1, stage2), indent=2)
+    atomic_write_bytes(dest, checkpoint.read_bytes())
+    return history
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     data = horto_dirs(args.root, "train")
     backbone = train_stage(BACKBONE_CONFIG, {}, data, args.out / "backbone", args.resume)
@@ -88,8 +114,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     if args.install:
         from pr_model.checkpoint import PRETRAINED
 
-        shutil.copyfile(result.checkpoint, PRETRAINED)
-        print(f"installed {PRETRAINED}")
+        history = install(args.out / "backbone", args.out / "default", Path(result.checkpoint), PRETRAINED)
+        print(f"installed {PRETRAINED} and {history}")
 
 
 def cmd_compare(args: argparse.Namespace) -> None:

@@ -385,6 +385,31 @@ def test_a_frozen_backbone_keeps_its_weights_and_statistics_while_the_head_learn
               [sequences[0].root], tmp_path / "ot")
 
 
+def test_installing_the_default_weights_ships_both_stages_history(sequences, tmp_path, load_script):
+    """``scripts/default_model.py train --install``: the weights installed are stage 2's best
+    checkpoint byte for byte, and the history beside them is stage 2's with stage 1's validation
+    and loss by epoch, so no provenance file is written by hand."""
+    from pr_model.train.trainer import train
+
+    script = load_script("default_model")
+    first = train(tiny_config(epochs=2, max_tuples_per_epoch=16, lr=1e-2), [sequences[0].root], tmp_path / "backbone")
+    second = train(tiny_config(model_config={**TINY, "positional": True, "fc": False}, max_tuples_per_epoch=16,
+                               init_backbone=str(first.checkpoint)), [sequences[0].root], tmp_path / "default")
+    dest = tmp_path / "weights" / "spvsoap3d_default.pt"
+    dest.parent.mkdir()
+    history = script.install(tmp_path / "backbone", tmp_path / "default", second.checkpoint, dest)
+    assert history == dest.parent / "spvsoap3d_default.history.json"
+    assert dest.read_bytes() == second.checkpoint.read_bytes()
+    shipped = json.loads(history.read_text())
+    assert [e["loss"] for e in shipped["epochs"]] == [e["loss"] for e in second.history["epochs"]]
+    assert shipped["config"]["init_backbone"] == str(first.checkpoint)
+    stage1 = shipped["stage_1"]
+    assert stage1["config"] == "pr_model/weights/spvsoap3d_backbone.train.yaml"
+    assert stage1["loss_by_epoch"] == [e["loss"] for e in first.history["epochs"]] and len(stage1["loss_by_epoch"]) == 2
+    assert stage1["validation_recall@1_by_epoch"] == [e["val"]["recall@1"] for e in first.history["epochs"]]
+    assert stage1["best"]["recall@1"] == first.best_recall
+
+
 def test_a_second_stage_starts_from_the_first_stages_backbone(sequences, tmp_path):
     """Stage 2 (another head: the row-frame features, no FC) takes stage 1's backbone, weights and
     BatchNorm statistics, as they were; a checkpoint without a backbone is refused by name."""
