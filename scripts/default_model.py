@@ -95,15 +95,14 @@ def installed_history(stage1: dict, stage2: dict) -> dict:
     }}
 
 
-def install(stage1_dir: Path, stage2_dir: Path, checkpoint: Path, dest: Path) -> Path:
-    """Copy stage 2's ``checkpoint`` to ``dest`` and write the history beside it (both atomically);
-    returns the history's path."""
+def install(stage1, stage2, dest: Path) -> Path:
+    """Copy stage 2's checkpoint (``TrainResult``s of both stages) to ``dest`` and write the
+    history beside it, both atomically; returns the history's path."""
     from pr_model.atomic import atomic_write_bytes, atomic_write_json
 
-    stage1, stage2 = (json.loads((d / "history.json").read_text()) for d in (stage1_dir, stage2_dir))
     history = dest.with_name(dest.stem + ".history.json")
-    atomic_write_json(history, installed_history(stage1, stage2), indent=2)
-    atomic_write_bytes(dest, checkpoint.read_bytes())
+    atomic_write_json(history, installed_history(stage1.history, stage2.history), indent=2)
+    atomic_write_bytes(dest, stage2.checkpoint.read_bytes())
     return history
 
 
@@ -114,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     if args.install:
         from pr_model.checkpoint import PRETRAINED
 
-        history = install(args.out / "backbone", args.out / "default", Path(result.checkpoint), PRETRAINED)
+        history = install(backbone, result, PRETRAINED)
         print(f"installed {PRETRAINED} and {history}")
 
 

@@ -397,10 +397,12 @@ def test_installing_the_default_weights_ships_both_stages_history(sequences, tmp
                                init_backbone=str(first.checkpoint)), [sequences[0].root], tmp_path / "default")
     dest = tmp_path / "weights" / "spvsoap3d_default.pt"
     dest.parent.mkdir()
-    history = script.install(tmp_path / "backbone", tmp_path / "default", second.checkpoint, dest)
+    history = script.install(first, second, dest)
     assert history == dest.parent / "spvsoap3d_default.history.json"
     assert dest.read_bytes() == second.checkpoint.read_bytes()
     shipped = json.loads(history.read_text())
+    stage2_record = json.loads((tmp_path / "default" / "history.json").read_text())
+    assert {k: v for k, v in shipped.items() if k != "stage_1"} == stage2_record  # the run's own record
     assert [e["loss"] for e in shipped["epochs"]] == [e["loss"] for e in second.history["epochs"]]
     assert shipped["config"]["init_backbone"] == str(first.checkpoint)
     stage1 = shipped["stage_1"]
