@@ -41,7 +41,10 @@ def atomic_path(final: str | Path, *, directory: bool = False) -> Iterator[Path]
             old = final.with_name(f".{final.name}.old-{os.getpid()}")
             os.replace(final, old)
             os.replace(tmp, final)
-            shutil.rmtree(old, ignore_errors=True)
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                old.unlink(missing_ok=True)  # a file where the folder goes
         else:
             if not directory:
                 os.chmod(tmp, 0o644)

@@ -456,13 +456,13 @@ def write_sequence(
             safe_dump(ids.astype(np.int32), tmp / LABELS)
         for name, t in checked_triplets.items():
             safe_dump(
-                {"anchors": t.anchors.tolist(), "positives": _group_lists(t.positives),
+                {"anchors": np.asarray(t.anchors, dtype=np.int64), "positives": _group_lists(t.positives),
                  "negatives": _group_lists(t.negatives)},
                 tmp / TRIPLET_DIR / (name if name.endswith(".pkl") else f"{name}.pkl"),
             )
         for name, e in checked_eval.items():
             safe_dump(
-                {"anchors": e.anchors.tolist(), "positives": _group_lists(e.positives)},
+                {"anchors": np.asarray(e.anchors, dtype=np.int64), "positives": _group_lists(e.positives)},
                 tmp / EVAL_DIR / (name if name.endswith(".pkl") else f"{name}.pkl"),
             )
     return read_sequence(root)

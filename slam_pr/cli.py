@@ -152,6 +152,10 @@ def map_(
         False, "--no-segment-constraint", help="Accept candidates from any segment (to measure the constraint)."
     ),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad messages and salvage damaged bags."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace files under the outputs' names in an --out folder that holds no earlier "
+                                   "run, and a non-empty --export-horto folder."
+    ),
     export_horto: Optional[Path] = typer.Option(
         None, "--export-horto", help="Then export the bag as a HORTO-3DLM sequence here (see slam-pr export)."
     ),
@@ -163,6 +167,7 @@ def map_(
     """Map a bag: KISS-ICP odometry, segment-constrained loop closures, GTSAM pose graph."""
     from slam_pr.config_io import load_model
     from slam_pr.mapping.config import MapConfig
+    from slam_pr.mapping.descriptors import Describer
     from slam_pr.mapping.map_bag import map_bag
     from slam_pr.progress import progress_bar
 
@@ -177,9 +182,11 @@ def map_(
     if export_horto is not None:  # refuse a non-empty export folder before mapping, not after
         from slam_pr.horto_export import check_export_dir
 
-        check_export_dir(export_horto, protect=[out, *bag])
+        check_export_dir(export_horto, overwrite=overwrite, protect=[out, *bag])
+    describer = Describer(cfg.descriptor)  # a bad model or checkpoint fails here, before the bag is read
     with progress_bar("map", enabled=not quiet) as update:
-        run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, progress=update)
+        run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, overwrite=overwrite,
+                      describer=describer, progress=update)
     counts = run.run["counts"]
     notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
@@ -188,6 +195,9 @@ def map_(
     if counts["unregistered_scans"]:
         notes["scans not registered"] = (f"{counts['unregistered_scans']} of {counts['scans']} (too few points "
                                          "within range; their poses are predicted from the motion)")
+    if counts["skipped_messages"] or counts["damaged_files"]:
+        damaged = f"; {counts['damaged_files']} file(s) read only up to damage" if counts["damaged_files"] else ""
+        notes["skipped (--skip-bad)"] = f"{counts['skipped_messages']} bad messages{damaged}: run.json lists them"
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))
@@ -202,7 +212,7 @@ def map_(
     })
     if export_horto is not None:
         _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, skip_bad=skip_bad,
-                quiet=quiet)
+                overwrite=overwrite, quiet=quiet)
 
 
 @app.command()

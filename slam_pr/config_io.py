@@ -16,9 +16,10 @@ M = TypeVar("M", bound=BaseModel)
 
 class StrictModel(BaseModel):
     """Base of every settings section: an unknown key, or a number that is NaN or infinite, is an
-    error, not silently ignored."""
+    error, not silently ignored. Assigning a field (``cfg.odometry.voxel_size = -1``) is checked
+    as loading it is."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
 
 
 def read_yaml_mapping(path: str | Path) -> dict:

@@ -13,7 +13,9 @@ class InputError(SlamPrError):
     """Bad input data: a corrupt bag, a malformed message, an unreadable file.
 
     The message reads ``<file>: topic <topic>, message <index>: <reason>`` with the parts
-    that are known, so a user can find the offending message.
+    that are known, so a user can find the offending message. ``index`` counts the topic's
+    messages across all files read together (split bags); ``file_index``, where it differs, is
+    the message's index within ``file`` and is shown too.
     """
 
     def __init__(
@@ -23,11 +25,13 @@ class InputError(SlamPrError):
         file: str | Path | None = None,
         topic: str | None = None,
         index: int | None = None,
+        file_index: int | None = None,
     ) -> None:
         self.reason = reason
         self.file = None if file is None else str(file)
         self.topic = topic
         self.index = index
+        self.file_index = file_index
         super().__init__(self._format())
 
     def _format(self) -> str:
@@ -35,7 +39,8 @@ class InputError(SlamPrError):
         if self.topic is not None:
             where.append(f"topic {self.topic}")
         if self.index is not None:
-            where.append(f"message {self.index}")
+            within = f" ({self.file_index} in this file)" if self.file_index not in (None, self.index) else ""
+            where.append(f"message {self.index}{within}")
         head = self.file or ""
         if where:
             head = f"{head}: {', '.join(where)}" if head else ", ".join(where)

@@ -203,14 +203,12 @@ def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, 
     """ENU (m, datum = first fix) of the fix nearest in time to each stamp; None without fixes."""
     if topic not in reader.topics:
         return None, None
-    from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
     from slam_pr.io.reference import read_navsatfix
 
     rec = read_navsatfix(reader, topic)
     if len(rec) == 0:
         return None, None
-    datum = GeodeticDatum(float(rec.lat[0]), float(rec.lon[0]), float(rec.alt[0]))
-    enu = geodetic_to_enu(rec.lat, rec.lon, rec.alt, datum)
+    enu, datum = rec.enu()  # up is NaN for a fix without altitude
     if len(rec) == 1:
         return np.repeat(enu, len(stamps_ns), axis=0), datum.to_dict()
     idx = np.searchsorted(rec.stamps_ns, stamps_ns).clip(1, len(rec) - 1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -109,6 +110,24 @@ def test_interrupted_write_leaves_nothing_and_keeps_the_old_bag(tmp_path, fmt):
             bag.write_pointcloud(TOPIC, cloud_records(9), T0, "os_sensor")
             raise KeyboardInterrupt
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
+    with open_bag(path) as reader:
+        assert_scans_match(list(reader), clouds, [T0, T0 + DT])
+
+
+@pytest.mark.parametrize("fmt", ["ros2", "mcap"])
+def test_a_bag_folder_replaces_an_earlier_bag_or_a_file_but_not_a_folder_of_other_files(tmp_path, fmt):
+    path = bag_path(tmp_path, fmt)
+    path.mkdir()
+    (path / "thesis.tex").write_text("months of work\n")
+    with pytest.raises(FileExistsError, match="holds no ROS 2 bag"):
+        BagWriter(path, fmt).__enter__()
+    assert [p.name for p in path.iterdir()] == ["thesis.tex"]
+    (path / "thesis.tex").unlink()
+    path.rmdir()
+    path.write_text("a file where the bag folder goes\n")
+    clouds = write_run(path, fmt, n=2)
+    clouds = write_run(path, fmt, n=2)  # over the earlier bag
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no leftover of the file it replaced
     with open_bag(path) as reader:
         assert_scans_match(list(reader), clouds, [T0, T0 + DT])
 
@@ -291,7 +310,7 @@ def test_bad_point_clouds_in_a_bag(tmp_path, fmt):
         assert sorted(reasons) == [2, 3, 4, 6, 7]
         assert "data has" in reasons[2] and "no x/y/z field" in reasons[3]
         assert "empty cloud" in reasons[4]
-        assert "duplicate" in reasons[6] and "not after the previous" in reasons[7]
+        assert "duplicate" in reasons[6] and "not after message 5's" in reasons[7]
         list(reader)  # reading again does not count the same messages twice
         assert reader.skipped.count == 5
 
@@ -304,6 +323,37 @@ def test_stamp_errors_carry_their_index(tmp_path):
     with open_bag(path) as reader:
         with pytest.raises(InputError, match=r"message 2: header stamp .* \(duplicate\)"):
             list(reader)
+
+
+def test_one_scan_stamped_ahead_of_its_time_is_the_one_skipped(tmp_path):
+    """A driver stamps one sweep an hour ahead. Without --skip-bad the error names both
+    messages; with it, that scan is skipped, not the eight good scans after it."""
+    path = tmp_path / "ahead.bag"
+    stamps = [T0 + k * DT for k in range(12)]
+    stamps[3] += 3600 * 10**9
+    with BagWriter(path, "ros1") as bag:
+        for k, stamp in enumerate(stamps):
+            bag.write_pointcloud(TOPIC, cloud_records(k), stamp, "os_sensor", log_time_ns=T0 + k * DT)
+    with open_bag(path) as reader, pytest.raises(InputError, match=r"message 4: header stamp .* is not after "
+                                                                   r"message 3's"):
+        list(reader)
+    with open_bag(path, skip_bad=True) as reader:
+        assert [s.stamp_ns for s in reader] == stamps[:3] + stamps[4:]
+        assert [i for _, i, _ in reader.skipped.messages] == [3]
+
+
+def test_an_error_in_a_split_bag_gives_the_index_within_its_file_too(tmp_path):
+    first, second = tmp_path / "a.bag", tmp_path / "b.bag"
+    with BagWriter(first, "ros1") as bag:
+        for k in range(3):
+            bag.write_pointcloud(TOPIC, cloud_records(k), T0 + k * DT, "os_sensor")
+    with BagWriter(second, "ros1") as bag:
+        for k in range(3, 6):
+            bag.write_pointcloud(TOPIC, cloud_records(k), T0 + (2 if k == 4 else k) * DT, "os_sensor",
+                                 log_time_ns=T0 + k * DT)
+    with open_bag([first, second]) as reader, pytest.raises(
+            InputError, match=r"b.bag: topic /os/points, message 4 \(1 in this file\): header stamp"):
+        list(reader)
 
 
 def test_undeserializable_message_is_reported_and_skippable(tmp_path):
@@ -352,3 +402,19 @@ def test_storage_failure_mid_stream_counts_the_lost_messages(tmp_path):
         scans = list(reader)
         assert_scans_match(scans, clouds[:first_lost], [T0 + k * DT for k in range(first_lost)])
         assert [m.index for m in reader.skipped.messages] == list(range(first_lost, 12))
+
+
+def test_a_ros2_folder_is_read_as_its_metadata_declares_and_an_upper_case_suffix_is_named(tmp_path):
+    from slam_pr.io.bag import _resolve
+
+    bag = tmp_path / "run"
+    clouds = write_run(bag, "ros2", n=2)
+    write_run(tmp_path / "other", "mcap", n=1)
+    shutil.copy(next((tmp_path / "other").glob("*.mcap")), bag / "stray.mcap")  # left beside the sqlite3 bag
+    assert _resolve((bag,))[0] == "ros2 sqlite3"
+    with open_bag(bag) as reader:
+        assert_scans_match(list(reader), clouds, [T0, T0 + DT])
+    write_run(tmp_path / "a.bag", "ros1", n=2)
+    os.replace(tmp_path / "a.bag", tmp_path / "RUN.BAG")
+    with pytest.raises(InputError, match=r"RUN.BAG: not a bag.*rename it to .bag"):
+        open_bag(tmp_path / "RUN.BAG")

@@ -83,6 +83,10 @@ def test_a_written_sequence_reads_back_exactly(tmp_path: Path) -> None:
     assert [n.tolist() for n in t.negatives] == [[3], [0, 1, 2]]
     e = read_eval(seq, name="ground_truth_loop_range_10m")
     assert e.anchors.tolist() == [5] and e.positives[0].tolist() == [0, 1]
+    # As the reference's loader reads them (our own file, so plain pickle is safe here): every
+    # anchor a numpy integer, ``a.item()`` of each.
+    with open(seq_dir / "triplet" / "ground_truth_ar0.5m_nr10m_pr2m.pkl", "rb") as f:
+        assert [a.item() for a in pickle.load(f)["anchors"]] == [4, 5]
 
 
 def test_the_flat_layout_and_integer_ns_stamps_are_read(tmp_path: Path) -> None:

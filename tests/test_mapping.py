@@ -239,6 +239,7 @@ def test_an_interrupted_map_leaves_no_output_under_its_final_names(small_bag, tm
     out = tmp_path / "map"
     out.mkdir()
     (out / "trajectory.tum").write_text("an earlier run's result\n")
+    (out / "run.json").write_text('{"counts": {}, "timings_s": {}}\n')
 
     def interrupt(done: int, total: int, info: str = "") -> None:
         if done == 10:
@@ -246,8 +247,50 @@ def test_an_interrupted_map_leaves_no_output_under_its_final_names(small_bag, tm
 
     with pytest.raises(KeyboardInterrupt):
         map_bag(small_bag.bag, out, progress=interrupt)
-    assert sorted(p.name for p in out.iterdir()) == ["trajectory.tum"]
+    assert sorted(p.name for p in out.iterdir()) == ["run.json", "trajectory.tum"]
     assert (out / "trajectory.tum").read_text() == "an earlier run's result\n"
+
+
+def test_a_new_run_replaces_the_earlier_runs_outputs_as_one_set(mapped, tmp_path, monkeypatch) -> None:
+    """The folder holds one run's files: a write that fails half-way (a full disk) leaves the
+    earlier run's as they were, and a run that has no segments.json removes the earlier one's."""
+    import os
+
+    import slam_pr.mapping.outputs as outputs
+
+    lc, _, result = mapped
+    out = tmp_path / "map"
+    outputs.write_outputs(out, lc, result, {"run": 1})
+    assert (out / "segments.json").exists()
+    (out / "report.md").write_text("the earlier run's evaluation\n")
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+
+    real_replace = os.replace
+
+    failed = []
+
+    def disk_full_at_map_ply(src, dst):
+        if Path(dst) == out / "map.ply" and not failed:
+            failed.append(src)
+            raise OSError(28, "No space left on device")
+        real_replace(src, dst)
+
+    monkeypatch.setattr(outputs.os, "replace", disk_full_at_map_ply)
+    with pytest.raises(OSError, match="No space left"):
+        outputs.write_outputs(out, lc, result, {"run": 2})
+    monkeypatch.setattr(outputs.os, "replace", real_replace)
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # no staging folder left either
+
+    (out / "map.ply").unlink()
+    (out / "map.ply").mkdir()  # a folder where a file goes: refused before anything moves
+    with pytest.raises(IsADirectoryError, match="map.ply"):
+        outputs.write_outputs(out, lc, result, {"run": 2})
+    (out / "map.ply").rmdir()
+
+    monkeypatch.setattr(lc.segments, "polygons", lambda: None)  # this run has no polygons
+    outputs.write_outputs(out, lc, result, {"run": 3})
+    assert not (out / "segments.json").exists() and not (out / "report.md").exists()
+    assert json.loads((out / "run.json").read_text())["run"] == 3
 
 
 @pytest.mark.parametrize(
@@ -288,7 +331,8 @@ def test_a_new_run_replaces_the_outputs_whole_and_drops_the_old_evaluation(small
 
     out = tmp_path / "map"
     out.mkdir()
-    earlier = {"trajectory.tum": "an earlier run\n", "run.json": "{}\n", "evaluation.json": "{}\n", "notes.txt": "mine\n"}
+    earlier = {"trajectory.tum": "an earlier run\n", "run.json": '{"counts": {}, "timings_s": {}}\n',
+               "evaluation.json": "{}\n", "notes.txt": "mine\n"}
     for name, text in earlier.items():
         (out / name).write_text(text)
     write_text = outputs.atomic_write_text
@@ -307,6 +351,25 @@ def test_a_new_run_replaces_the_outputs_whole_and_drops_the_old_evaluation(small
     names = {p.name for p in out.iterdir()}
     assert "evaluation.json" not in names and (out / "notes.txt").read_text() == "mine\n"
     assert (out / "trajectory.tum").read_text() != "an earlier run\n" and not any(n.startswith(".") for n in names)
+
+
+def test_map_refuses_to_replace_files_that_no_earlier_run_wrote(small_bag, tmp_path) -> None:
+    """A folder with a user's own odometry.tum (and no run.json of an earlier run) is not a map
+    folder: map stops before reading the bag, unless told to overwrite."""
+    from slam_pr.errors import ConfigError
+    from slam_pr.mapping.map_bag import _check_out_dir, map_bag
+
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "odometry.tum").write_text("my own odometry\n")
+    with pytest.raises(ConfigError, match="holds odometry.tum, but no run.json of an earlier slam-pr map run; "
+                                          "pass --overwrite"):
+        map_bag(small_bag.bag, out)
+    assert [p.name for p in out.iterdir()] == ["odometry.tum"]
+    _check_out_dir(out, (), overwrite=True)
+    (out / "notes").mkdir()
+    (out / "run.json").write_text('{"counts": {}, "timings_s": {}}')  # an earlier run's folder
+    _check_out_dir(out, ())
 
 
 def test_map_refuses_an_output_folder_inside_a_ros2_bag(tmp_path) -> None:
@@ -417,3 +480,37 @@ def test_describer_uses_its_threads_without_changing_the_callers():
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+def test_the_plugin_api_refuses_input_it_would_get_wrong() -> None:
+    """Mistakes a ROS node makes, each an error at the call that makes it rather than a wrong
+    trajectory later: a stamp in float seconds, absolute per-point times, a misaligned intensity
+    array, raw scans mixed with poses from another odometry, a setting assigned out of range."""
+    from pydantic import ValidationError
+
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-20, 20, (3000, 3))
+    stamp = 1_750_000_000 * 10**9
+    lc = LoopClosure(MapConfig.model_validate({"descriptor": {"model": "scancontext"}}))
+    with pytest.raises(TypeError, match="integer number of nanoseconds.*float 1750000000.5"):
+        lc.process_scan(points, None, 1_750_000_000.5)  # header.stamp.to_sec()
+    with pytest.raises(ValueError, match="relative to stamp_ns.*absolute times"):
+        lc.process_scan(points, np.full(len(points), 1_750_000_000.05), stamp)
+    with pytest.raises(ValueError, match="3000 points but intensity of shape"):
+        lc.process_scan(points, None, stamp, np.zeros(len(points) - 1))
+    lc.process_scan(points, np.linspace(-0.1, 0.0, len(points)), stamp)
+    with pytest.raises(ValueError, match="fed with process_scan.*add_pose\\(\\) cannot be mixed"):
+        lc.add_pose(np.eye(4), points, stamp + 10**8)
+    assert lc.finish().poses.shape == (1, 4, 4)
+    with pytest.raises(RuntimeError, match="finish"):
+        lc.add_gnss(stamp, np.zeros(3), np.eye(3))
+
+    nothing = LoopClosure(MapConfig.model_validate({"descriptor": {"model": "scancontext"}})).finish()
+    assert nothing.poses.shape == (0, 4, 4) and nothing.counts["scans"] == 0  # shut down before the first scan
+
+    cfg = MapConfig()
+    with pytest.raises(ValidationError, match="voxel_size"):
+        cfg.odometry.voxel_size = -1.0
+    cfg.odometry.max_range = 10.0
+    with pytest.raises(ValidationError, match="min_range .* must be below max_range"):
+        cfg.odometry.min_range = 15.0

@@ -170,8 +170,17 @@ def test_bad_times_are_rejected():
             decode(hand_cloud(rec))
     rec2 = structured(["x", "y", "z", "t"], ["<f4", "<f4", "<f4", "<u4"], [0, 4, 8, 12], 16, 2)
     rec2["x"], rec2["t"] = [1, 2], [0, 2_000_000_000]  # 2 s "sweep"
-    with pytest.raises(InputError, match="spans"):
+    with pytest.raises(InputError, match="beyond one sweep"):
         decode(hand_cloud(rec2))
+    # absolute nanoseconds wrapped into 32 bits: not offsets, whatever the wrap gives
+    rec2["t"] = (np.array([STAMP, STAMP + 50_000_000]) % 2**32).astype(np.uint32)
+    with pytest.raises(InputError, match="absolute times cut to 32 bits"):
+        decode(hand_cloud(rec2))
+    # absolute seconds in float32 (a resolution of 128 s): every point would get one time
+    rec3 = structured(["x", "y", "z", "time"], ["<f4"] * 4, [0, 4, 8, 12], 16, 2)
+    rec3["x"], rec3["time"] = [1, 2], [STAMP_S, STAMP_S + 0.05]
+    with pytest.raises(InputError, match="float32, which resolves them to 128 s"):
+        decode(hand_cloud(rec3))
 
 
 def _xyz(n=3):

@@ -92,6 +92,17 @@ def test_a_model_setting_of_the_wrong_type_is_named_once():
     assert "t.yaml" in str(e.value) and "cr" in str(e.value) and str(e.value).count("abc") == 1
 
 
+@pytest.mark.parametrize("model, setting, value", [
+    ("spvsoap3d", "cr", 0.0), ("spvsoap3d", "cr", 0.001), ("spvsoap3d", "c", 0), ("spvsoap3d", "d", 0),
+    ("spvsoap3d", "log_eps", -1.0), ("spvsoap3d", "xyz_scale", 0.0), ("spvsoap3d", "num_points", 0),
+    ("logg3d", "power", 0.0), ("logg3d", "cr", -1.0),
+])
+def test_a_model_setting_out_of_range_is_an_error_naming_it(model, setting, value):
+    """Not a ZeroDivisionError at build time, nor a NaN or empty descriptor later."""
+    with pytest.raises(PRModelError, match=f"{setting}"):
+        TrainConfig.parse({"model": model, "model_config": {setting: value}}, "t.yaml")
+
+
 # --- devices ----------------------------------------------------------------------------------
 
 
@@ -212,6 +223,22 @@ def test_nan_weights_are_refused_by_describe_evaluate_and_cross_validate(run, se
 def test_a_scan_without_a_finite_point_is_named(run, seq, tmp_path, content):
     seq.scan_paths[2].write_bytes(content)
     failed(run("describe", seq.root, "-m", "scancontext", "-o", tmp_path / "d.npy"), seq.scan_paths[2], "empty cloud")
+    assert not (tmp_path / "d.npy").exists()
+
+
+def test_a_scan_the_model_cannot_describe_is_named(run, seq, tmp_path, good):
+    """One stray point 300 km out (a unit error), or no point inside crop_radius: the error names
+    the scan's file, not just what went wrong."""
+    path = tmp_path / "good.pt"
+    torch.save(good, path)
+    scan = np.fromfile(seq.scan_paths[3], "<f4").reshape(-1, 4)
+    scan[0, 0] = 3e5
+    scan.tofile(seq.scan_paths[3])
+    failed(run("describe", seq.root, "-k", path, "-o", tmp_path / "d.npy"), seq.scan_paths[3], "300000 m")
+    crop = build_model("spvsoap3d", **{**TINY, "crop_radius": 0.01})
+    save_checkpoint(tmp_path / "crop.pt", crop)
+    failed(run("describe", seq.root, "-k", tmp_path / "crop.pt", "-o", tmp_path / "d.npy"), seq.scan_paths[0],
+           "crop_radius")
     assert not (tmp_path / "d.npy").exists()
 
 

@@ -143,3 +143,66 @@ def test_non_increasing_stamps_raise_or_are_skipped(tmp_path):
         assert sorted((m.topic, m.index) for m in reader.skipped.messages) == [
             ("/fix", 2), ("/fix", 4), ("/odom", 2), ("/odom", 4)]
         assert "is before" in reader.skipped.messages[1].reason
+
+
+def _fix_bag(path: Path, fixes: list[tuple]) -> Path:
+    """A ROS 1 bag of NavSatFix messages: (lat, lon, alt, status, covariance, covariance_type)."""
+    with BagWriter(path, "ros1") as bag:
+        for k, (lat, lon, alt, status, cov, kind) in enumerate(fixes):
+            bag.write_navsatfix("/gnss", T0 + k * DT, "gps", lat, lon, alt, cov, status, covariance_type=kind)
+    return path
+
+
+def test_a_fix_whose_covariance_cannot_be_used_names_its_message(tmp_path):
+    good = (44.1, 7.9, 300.0, 2, np.eye(3) * 0.01, 2)
+    bad_variance = (44.1, 7.9, 300.0, 2, np.diag([np.nan, 0.01, 0.01]), 2)
+    bad_type = (44.1, 7.9, 300.0, 2, np.eye(3), 7)
+    path = _fix_bag(tmp_path / "g.bag", [good, bad_variance, good, bad_type, good])
+    with open_bag(path) as reader:
+        with pytest.raises(InputError, match=r"g.bag: topic /gnss, message 1: .*non-finite or negative variance"):
+            read_navsatfix(reader, "/gnss")
+    with open_bag(path, skip_bad=True) as reader:
+        gnss = read_navsatfix(reader, "/gnss")
+        assert len(gnss) == 3 and reader.skipped.count == 2
+        assert "position_covariance_type 7" in reader.skipped.messages[-1].reason
+
+
+def test_a_fix_without_altitude_is_kept_with_a_nan_up(tmp_path):
+    """ROS: altitude NaN "if no altitude is available". The fix still places the antenna on the map."""
+    cov = np.eye(3) * 0.01
+    path = _fix_bag(tmp_path / "g.bag", [(44.1, 7.9, float("nan"), 0, cov, 2), (44.1001, 7.9, 300.0, 0, cov, 2),
+                                         (44.1002, 7.9, float("nan"), 0, cov, 2)])
+    with open_bag(path) as reader:
+        gnss = read_navsatfix(reader, "/gnss")
+    enu, datum = gnss.enu()
+    assert len(gnss) == 3 and gnss.has_altitude.tolist() == [False, True, False]
+    assert datum.alt == 300.0  # the first altitude reported
+    assert np.isnan(enu[[0, 2], 2]).all() and abs(enu[1, 2]) < 0.01
+    np.testing.assert_allclose(enu[:, 1], [0.0, 11.1, 22.2], atol=0.05)  # 1e-4 degrees of latitude: 11.1 m
+
+
+def test_gnss_factors_from_fixes_without_altitude_or_without_any_fix(tmp_path):
+    from slam_pr.mapping.map_bag import NO_ALTITUDE_SIGMA_M, _gnss_fixes
+
+    cov = np.eye(3) * 0.01
+    path = _fix_bag(tmp_path / "g.bag", [(44.1, 7.9, float("nan"), 0, cov, 3), (44.1001, 7.9, float("nan"), 0, cov, 3)])
+    with open_bag(path) as reader:
+        fixes = _gnss_fixes(reader, "/gnss")[::-1]
+    assert [f[1][2] for f in fixes] == [0.0, 0.0]  # up is free: horizontal constraint only
+    assert all(f[2][2, 2] == NO_ALTITUDE_SIGMA_M**2 and f[2][0, 0] == 0.01 for f in fixes)
+
+    path = _fix_bag(tmp_path / "none.bag", [(44.1, 7.9, 300.0, -1, cov, 2)] * 3)  # receiver still acquiring
+    with open_bag(path) as reader, pytest.raises(InputError, match=r"none.bag: topic /gnss: graph.gnss is on but "
+                                                                   r"none of its 3 messages .*\(3 without a fix\)"):
+        _gnss_fixes(reader, "/gnss")
+
+
+def test_an_evaluation_reference_leaves_out_fixes_without_altitude(tmp_path):
+    from slam_pr.evaluation import load_reference
+
+    cov = np.eye(3) * 0.01
+    rows = [(44.1 + 1e-5 * k, 7.9, float("nan") if k % 3 == 0 else 300.0, 0, cov, 2) for k in range(12)]
+    ref = load_reference(_fix_bag(tmp_path / "g.bag", rows), "/gnss")
+    assert len(ref.stamps_ns) == 8 and np.isfinite(ref.positions).all()
+    with pytest.raises(InputError, match=r"only 0 usable fixes \(0 without a fix, 3 without an altitude left out\)"):
+        load_reference(_fix_bag(tmp_path / "h.bag", [rows[0]] * 3), "/gnss")

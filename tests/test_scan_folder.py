@@ -149,6 +149,9 @@ def test_bin_round_trip_and_folder_order_and_stamps(tmp_path: Path) -> None:
     (tmp_path / "timestamps.txt").write_text("1.0\n")
     with pytest.raises(InputError, match="1 stamps for 3 scans"):
         ScanFolder(tmp_path)
+    (tmp_path / "timestamps.txt").write_text("1.0\n1.2\n1.1\n")
+    with pytest.raises(InputError, match=r"timestamps.txt: line 3: stamp 1100000000 ns is not after the previous"):
+        ScanFolder(tmp_path)
 
 
 def test_horto_point_cloud_folder_uses_the_sequence_stamps(tmp_path: Path) -> None:
@@ -184,6 +187,18 @@ def test_bad_files_are_reported_by_name(tmp_path: Path) -> None:
     _pcd(tmp_path / "n.pcd", "ascii", b"1 2 3 4\n" * 6, fields="a b c intensity")
     with pytest.raises(InputError, match=r"n.pcd: no x/y/z field"):
         read_scan_file(tmp_path / "n.pcd")
+    _pcd(tmp_path / "m.pcd", "ascii", b"1 2 3 4\n" * 7)
+    with pytest.raises(InputError, match=r"m.pcd: malformed ascii data: expected 6 lines of 4 numbers"):
+        read_scan_file(tmp_path / "m.pcd")  # a line more than declared
+    _pcd(tmp_path / "c.pcd", "ascii", b"1 2 3 4 5\n" * 6, count="2 1 1 1")
+    with pytest.raises(InputError, match=r"c.pcd: field x has 2 values per point"):
+        read_scan_file(tmp_path / "c.pcd")
+    np.full((5, 4), np.nan, "<f4").tofile(tmp_path / "nan.bin")
+    (tmp_path / "empty.bin").write_bytes(b"")
+    with pytest.raises(InputError, match=r"nan.bin: no points: all 5 are NaN"):
+        read_scan_file(tmp_path / "nan.bin")
+    with pytest.raises(InputError, match=r"empty.bin: no points: empty"):
+        read_scan_file(tmp_path / "empty.bin")
 
 
 @pytest.mark.skipif(not REAL_PLY.is_file(), reason=f"shared real data not found at {REAL_PLY}")

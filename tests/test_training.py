@@ -231,6 +231,36 @@ def test_resume_continues_from_the_last_epoch(sequences, tmp_path):
     assert load_checkpoint(run / "last.pt")["epoch"] == 2 and second.epochs == 2
 
 
+def test_an_interrupted_run_resumes_to_the_history_of_an_uninterrupted_one(sequences, tmp_path):
+    """Stopped in its first epoch (no last.pt yet) a run starts again; stopped later, with last.pt
+    two epochs old (checkpoint_every=2) and best.pt perhaps newer, it resumes and records the same
+    epochs, best flags and best epoch as a run never stopped."""
+    from pr_model.train.trainer import train
+
+    cfg = tiny_config(max_tuples_per_epoch=8, epochs=4, checkpoint_every=2, lr=3e-3)
+    data = [sequences[0].root]
+
+    def stop_in(epoch: int):
+        def progress(event: dict) -> None:
+            if event["event"] == "step" and event["epoch"] == epoch:
+                raise KeyboardInterrupt
+        return progress
+
+    run = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, data, run, progress=stop_in(1))
+    assert (run / "history.json").exists() and not (run / "last.pt").exists()
+    with pytest.raises(KeyboardInterrupt):
+        train(cfg, data, run, progress=stop_in(4))  # starts again; last.pt from epoch 2
+    train(cfg, data, run, resume=True)
+    full = train(cfg, data, tmp_path / "full")
+
+    def record(history: dict) -> tuple:
+        return [(e["epoch"], e["val"]["recall@1"], e["best"]) for e in history["epochs"]], history["best"]
+
+    assert record(json.loads((run / "history.json").read_text())) == record(json.loads(json.dumps(full.history)))
+
+
 def test_hand_crafted_model_cannot_be_trained(sequences, tmp_path):
     from pr_model.train.trainer import train
 

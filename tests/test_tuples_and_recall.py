@@ -75,6 +75,21 @@ def test_recall_on_a_hand_built_retrieval():
     assert r["1"] == 0.5 and r["2"] == 0.5 and r["1%"] == 0.5
 
 
+def test_the_top_k_is_the_exact_ranking_with_ties_to_the_earlier_scan():
+    """Descriptors that sit close together (an untrained network's) and exact repeats: the top k
+    is the order of the exact distances, equal ones by scan index, as the models' ``rank`` gives."""
+    rng = np.random.default_rng(3)
+    base = rng.normal(size=256).astype(np.float32) * 30.0
+    desc = base + rng.normal(size=(300, 256)).astype(np.float32) * 1e-3  # large norm, tiny differences
+    desc[::7] = desc[0]  # exact ties
+    k, window = 5, 10
+    topk = earlier_topk_euclidean(desc, k=k, window=window, chunk=64)
+    exact = desc.astype(np.float64)
+    for q in range(window + 1, len(desc)):
+        d = np.linalg.norm(exact[: q - window] - exact[q], axis=1)
+        np.testing.assert_array_equal(topk[q][: min(k, q - window)], np.argsort(d, kind="stable")[:k])
+
+
 def test_recall_of_random_descriptors_is_near_chance_and_perfect_descriptors_hit():
     pos, labels = two_pass_row()
     gt = loop_ground_truth(pos, labels, loop_range=3.0, revisit_gap=50)

@@ -25,20 +25,40 @@ RankFn = Callable[[int, int, int], np.ndarray]
 
 def earlier_topk_euclidean(descriptors: np.ndarray, k: int, window: int, chunk: int = 512) -> np.ndarray:
     """(N, k) nearest earlier scans (index < q - window) by Euclidean descriptor distance,
-    nearest first, -1 where the database has fewer than k scans."""
-    desc = np.asarray(descriptors, dtype=np.float32)
+    nearest first, -1 where the database has fewer than k scans.
+
+    The ranking is that of the exact distances, equal ones by scan index (the earlier scan
+    first), as the models' ``rank`` gives: it does not depend on rounding
+    (:func:`~pr_model.models.base.exact_topk`)."""
+    from pr_model.models.base import exact_topk
+
+    exact_desc = np.asarray(descriptors, dtype=np.float64)
+    desc = exact_desc.astype(np.float32)  # the product in float32 (BLAS, 2-4x faster); ties re-ranked exactly
     n = len(desc)
     out = np.full((n, k), -1, dtype=np.int64)
-    sq = (desc * desc).sum(1)
+    sq = (desc * desc).sum(1, dtype=np.float64).astype(np.float32)
+    largest = float(sq.max()) if n else 0.0
+    kk = min(k, n)
     for start in range(0, n, chunk):
         rows = np.arange(start, min(n, start + chunk))
         dist = sq[rows, None] + sq[None, :] - 2.0 * desc[rows] @ desc.T
         dist[np.arange(n)[None, :] >= (rows - window)[:, None]] = np.inf
-        kk = min(k, n)
         part = np.argpartition(dist, kk - 1, axis=1)[:, :kk]
-        order = np.argsort(np.take_along_axis(dist, part, 1), axis=1, kind="stable")
-        best = np.take_along_axis(part, order, 1)
-        valid = np.isfinite(np.take_along_axis(dist, best, 1))
+        part_dist = np.take_along_axis(dist, part, 1)
+        order = np.lexsort((part, part_dist), axis=1)
+        best, best_dist = np.take_along_axis(part, order, 1), np.take_along_axis(part_dist, order, 1)
+        # Rows where rounding could decide the order (two candidates, or the k-th and one left
+        # out, closer than the product's rounding) are ranked exactly; elsewhere the order stands.
+        tol = 64 * np.finfo(np.float32).eps * (sq[rows].astype(np.float64) + largest)
+        with np.errstate(invalid="ignore"):
+            close = (np.diff(best_dist, axis=1) < tol[:, None]).any(1)
+        near_kth = (dist <= (best_dist[:, -1] + tol)[:, None]).sum(1) > kk
+        for r in np.flatnonzero(close | near_kth):
+            exact = exact_topk(exact_desc[rows[r]], exact_desc, dist[r].astype(np.float64), kk, largest,
+                               rounding=np.finfo(np.float32).eps)
+            best[r] = -1
+            best[r, : len(exact)] = exact
+        valid = np.isfinite(np.take_along_axis(dist, np.maximum(best, 0), 1)) & (best >= 0)
         out[rows, :kk] = np.where(valid, best, -1)
     return out
 

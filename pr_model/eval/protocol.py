@@ -75,7 +75,16 @@ def describe_sequence(model, seq: HortoSequence | str | Path, batch_size: int = 
     with bar:
         for start in range(0, len(idx), batch_size):
             chunk = idx[start : start + batch_size]
-            desc = model.describe_batch([_cloud(seq, int(i)) for i in chunk], batch_size=len(chunk))
+            clouds = [_cloud(seq, int(i)) for i in chunk]
+            try:
+                desc = model.describe_batch(clouds, batch_size=len(chunk))
+            except ValueError:
+                for i, cloud in zip(chunk, clouds):  # which scan: describe them one by one
+                    try:
+                        model.describe_batch([cloud])
+                    except ValueError as e:
+                        raise DatasetError(f"{seq.scan_paths[i]}: {e}") from None
+                raise
             bad = ~np.isfinite(desc).all(axis=1)
             if bad.any():
                 raise PRModelError(f"{seq.scan_paths[chunk[np.argmax(bad)]]}: {model.name} gives a descriptor that "

@@ -82,11 +82,44 @@ class PlaceRecognitionModel(nn.Module):
 
     def rank(self, queries: np.ndarray, database: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Indices (Q, k') and distances of the ``k`` nearest database entries per query,
-        nearest first (k' = min(k, N))."""
+        nearest first, equal distances by index (k' = min(k, N)). Euclidean descriptors are
+        ranked by their exact distances (:func:`exact_topk`)."""
         dist = self.distance(queries, database)
         k = min(k, dist.shape[1])
-        idx = np.argsort(dist, axis=1, kind="stable")[:, :k]
+        if type(self).distance is PlaceRecognitionModel.distance:
+            q = np.atleast_2d(queries).astype(np.float64)
+            d = np.atleast_2d(database).astype(np.float64)
+            largest = float((d * d).sum(1).max()) if len(d) else 0.0
+            idx = np.array([exact_topk(q[i], d, dist[i] ** 2, k, largest) for i in range(len(q))],
+                           np.int64).reshape(-1, k)
+        else:
+            idx = np.argsort(dist, axis=1, kind="stable")[:, :k]
         return idx, np.take_along_axis(dist, idx, axis=1)
+
+
+def exact_topk(query: np.ndarray, database: np.ndarray, approx_sq: np.ndarray, k: int,
+               largest_sq: float | None = None, rounding: float = float(np.finfo(np.float64).eps)) -> np.ndarray:
+    """Indices of the ``k`` finite-distance rows of ``database`` nearest to ``query``, nearest
+    first, equal distances by index.
+
+    ``approx_sq`` (N,) are squared distances from ``|a|^2 + |b|^2 - 2 a.b`` (one matrix product
+    for all pairs; ``inf`` where a row may not be retrieved). They pick the candidates, with a
+    margin for their rounding, which are then ranked by distances computed from the differences:
+    those are exact for equal descriptors (0) and do not depend on how the product was blocked.
+    ``largest_sq``: the largest squared norm in ``database`` (computed when None); ``rounding``:
+    the machine epsilon of the precision ``approx_sq`` was computed in.
+    """
+    finite = np.isfinite(approx_sq)
+    k = min(k, int(finite.sum()))
+    if k == 0:
+        return np.zeros(0, np.int64)
+    kth = np.partition(np.where(finite, approx_sq, np.inf), k - 1)[k - 1]
+    if largest_sq is None:
+        largest_sq = float((database[finite] ** 2).sum(1).max())
+    scale = float(query @ query) + largest_sq
+    cand = np.flatnonzero(finite & (approx_sq <= kth + 64 * rounding * scale))
+    exact = np.sqrt(((database[cand] - query) ** 2).sum(1))
+    return cand[np.lexsort((cand, exact))][:k]
 
 
 def as_cloud(points: np.ndarray) -> np.ndarray:

@@ -99,6 +99,9 @@ class SPVCNN(nn.Module):
     def __init__(self, cr: float = 0.64, in_channels: int = 4, out_channels: int = 16, dropout: float = 0.3) -> None:
         super().__init__()
         cs = spvcnn_channels(cr)
+        if min(cs) < 1:
+            raise ValueError(f"cr={cr} leaves a layer without channels ({cs}); cr must be at least "
+                             f"{1 / min(BASE_CHANNELS):.4g}")
         self.channels = cs
         self.in_channels, self.out_channels = in_channels, out_channels
         self.stem = nn.Sequential(ConvBNReLU(in_channels, cs[0]), ConvBNReLU(cs[0], cs[0]))

@@ -54,6 +54,11 @@ from pr_model.models.spvcnn import SPVCNN
 from pr_model.sparse import SparseTensor, batch_sparse, sparse_quantize
 
 
+MAX_COORDINATE_M = 10_000.0
+"""Farther points are refused: a cloud is described in its own frame, and 0.1 m voxels of
+coordinates far beyond any LiDAR's range would overflow the voxel hashing."""
+
+
 class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
 
@@ -66,6 +71,13 @@ class _VoxelModel(PlaceRecognitionModel):
                  **config: Any) -> None:
         if crop_radius is not None and crop_radius <= 0:
             raise ValueError(f"crop_radius must be > 0 m (or None), got {crop_radius}")
+        values = {"num_points": num_points, "voxel_size": voxel_size, "xyz_scale": xyz_scale,
+                  **{k: config[k] for k in ("cr", "c", "dropout") if k in config}}
+        valid = {"num_points": lambda v: v >= 1, "c": lambda v: v >= 1, "dropout": lambda v: 0 <= v < 1}
+        bad = [f"{k}={v}" for k, v in values.items() if not valid.get(k, lambda v: v > 0)(v)]
+        if bad:
+            raise ValueError(f"{self.name}: out of range: {', '.join(bad)} (num_points, c >= 1; voxel_size, xyz_scale, "
+                             "cr > 0; 0 <= dropout < 1)")
         super().__init__(num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius,
                          **config)
         self.num_points, self.voxel_size, self.xyz_scale = num_points, voxel_size, xyz_scale
@@ -73,6 +85,10 @@ class _VoxelModel(PlaceRecognitionModel):
 
     def preprocess(self, points: np.ndarray, *, train: bool = False, rng: np.random.Generator | None = None):
         pts = as_cloud(points)
+        reach = float(np.abs(pts[:, :3]).max())
+        if reach > MAX_COORDINATE_M:
+            raise ValueError(f"a point lies {reach:.0f} m from the cloud's origin (more than {MAX_COORDINATE_M:g} m): "
+                             "not a scan in its sensor frame (map or UTM coordinates? millimetres?)")
         if self.crop_radius is not None:
             pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < self.crop_radius]
             if not len(pts):
@@ -143,6 +159,10 @@ class SPVSoAP3D(_VoxelModel):
         pos_max_range: float = 40.0,
         pos_heights: Sequence[float] = (-1.5, 3.5),
     ) -> None:
+        bad = [f"{k}={v}" for k, v, ok in (("d", d, d >= 1), ("log_eps", log_eps, log_eps > 0),
+                                             ("pn_init", pn_init, 0 <= pn_init <= 1)) if not ok]
+        if bad:
+            raise ValueError(f"spvsoap3d: out of range: {', '.join(bad)} (d >= 1, log_eps > 0, 0 <= pn_init <= 1)")
         extra = {}
         if positional:
             if not (pos_max_range > 0 and len(pos_heights) == 2 and pos_heights[1] > pos_heights[0]):
@@ -185,6 +205,8 @@ class LOGG3D(_VoxelModel):
         xyz_scale: float = 30.0,
         crop_radius: float | None = None,
     ) -> None:
+        if not power > 0:
+            raise ValueError(f"logg3d: out of range: power={power} (> 0)")
         super().__init__(
             num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius, cr=cr, c=c,
             power=power, dropout=dropout,

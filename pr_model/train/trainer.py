@@ -241,7 +241,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
             raise PRModelError(f"{out_dir}: nothing to resume (no last.pt)")
         ckpt = load_checkpoint(last_path)
         _check_resume(config, ckpt.get("meta", {}).get("train_config", {}), last_path)
-    elif last_path.exists() or history_path.exists():
+    elif last_path.exists():  # a run stopped before its first last.pt has nothing to keep: start again
         raise PRModelError(f"{out_dir}: already holds a training run; resume it or choose another output folder")
 
     ctx = _init_distributed(config.device)
@@ -267,7 +267,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
         optimizer = torch.optim.AdamW(trained, lr=config.lr, weight_decay=config.weight_decay)
         start = 0
         history: dict[str, Any] = {"epochs": []}
-        best = -math.inf
+        best, best_epoch = -math.inf, None
         if ckpt is not None:
             load_weights(model, ckpt, last_path)
             if "optimizer" in ckpt:
@@ -278,10 +278,14 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
 
                 history = json.loads(history_path.read_text(encoding="utf-8"))
                 history["epochs"] = [e for e in history.get("epochs", []) if e["epoch"] <= start]
-            recalls = [e["val"]["recall@1"] for e in history["epochs"] if e.get("val", {}).get("recall@1") is not None]
+            recalls = [(e["val"]["recall@1"], e["epoch"]) for e in history["epochs"]
+                       if e.get("val", {}).get("recall@1") is not None]
             if best_path.is_file():  # it may come from an epoch after last.pt (checkpoint_every > 1)
-                recalls.append(load_checkpoint(best_path).get("meta", {}).get("val", {}).get("recall@1"))
-            best = max((r for r in recalls if r is not None), default=-math.inf)
+                saved = load_checkpoint(best_path)
+                recalls.append((saved.get("meta", {}).get("val", {}).get("recall@1"), saved.get("epoch")))
+            recalls = [r for r in recalls if r[0] is not None]
+            if recalls:
+                best, best_epoch = max(recalls, key=lambda r: r[0])
         history["config"] = config.to_dict()
         history["data"] = data.summary()
 
@@ -365,12 +369,12 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                     meta = {"train_config": config.to_dict(), "val": _json_safe(val), "sequences": [s.name for s in data.sequences]}
                     improved = math.isfinite(val["recall@1"]) and val["recall@1"] > best
                     if improved:
-                        best = val["recall@1"]
+                        best, best_epoch = val["recall@1"], epoch + 1
                         save_checkpoint(best_path, model, epoch=epoch + 1, meta=meta)
-                    entry["best"] = improved
+                    # an epoch re-run after a resume whose best.pt it made is still the best one
+                    entry["best"] = improved or best_epoch == epoch + 1
                     history["epochs"].append(entry)
-                    history["best"] = {"epoch": max((e["epoch"] for e in history["epochs"] if e.get("best")), default=None),
-                                       "recall@1": best if math.isfinite(best) else None}
+                    history["best"] = {"epoch": best_epoch, "recall@1": best if math.isfinite(best) else None}
                     if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
                         save_checkpoint(last_path, model, optimizer=optimizer, epoch=epoch + 1, meta=meta)
                     _write_json(history_path, history)

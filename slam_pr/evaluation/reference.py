@@ -6,7 +6,7 @@
 - A bag with a ``sensor_msgs/NavSatFix`` topic (``/gnss``): positions only, in a local
   East-North-Up frame at the first usable fix (:func:`slam_pr.io.gnss.geodetic_to_enu`). Which
   datum does not matter: every metric aligns the estimate onto the reference first. Fixes
-  without a fix (status < 0) are left out by the reader.
+  without a fix (status < 0) are left out by the reader, and those without an altitude here.
 
 Without ``topic`` a bag's reference is, in this order: ``/ground_truth`` (Odometry), the only
 Odometry topic, ``/gnss`` (NavSatFix), the only NavSatFix topic. Anything else (several
@@ -96,13 +96,13 @@ def _from_bag(path: Path, topic: str | None) -> Reference:
             _enough(len(stamps), "poses", reader.name, topic)
             return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), topic, "nav_msgs/Odometry", "reference")
         fixes = read_navsatfix(reader, topic)
-        _enough(len(fixes), f"fixes ({fixes.dropped} without a fix left out)", reader.name, topic)
-    from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
-
-    datum = GeodeticDatum(float(fixes.lat[0]), float(fixes.lon[0]), float(fixes.alt[0]))
-    enu = geodetic_to_enu(fixes.lat, fixes.lon, fixes.alt, datum)
-    return Reference(fixes.stamps_ns, enu, None, str(path), topic, "sensor_msgs/NavSatFix", "ENU at the first fix",
-                     datum=datum.to_dict())
+        # positions are compared in 3-D, so a fix without altitude is left out
+        usable = fixes.has_altitude
+        _enough(int(usable.sum()), f"fixes ({fixes.dropped} without a fix, {int((~usable).sum())} without an "
+                "altitude left out)", reader.name, topic)
+    enu, datum = fixes.enu()
+    return Reference(fixes.stamps_ns[usable], enu[usable], None, str(path), topic, "sensor_msgs/NavSatFix",
+                     "ENU at the first fix", datum=datum.to_dict())
 
 
 def _default_topic(topics: dict[str, str], name: str, odometry: str, navsatfix: str) -> str:

@@ -231,25 +231,46 @@ class BagReader:
         return self.counts[self.pointcloud_topic]
 
     def __iter__(self) -> Iterator[Scan]:
-        """Scans of the point-cloud topic in log-time order, each stamped after the last."""
+        """Scans of the point-cloud topic in log-time order, each stamped after the last.
+
+        A stamp that is not after the last scan's is an error naming both messages. With
+        ``skip_bad`` a scan is yielded only once the next one is decoded, so that when two scans
+        are out of order the one whose stamp is off is skipped: the one whose header stamp
+        strays further from its log time (when the recorder received it) than the last good
+        scan's did. A single scan stamped an hour ahead is then skipped, not every good scan
+        after it; a scan stamped back in time, or a duplicate, likewise."""
         topic = self.pointcloud_topic
-        previous: int | None = None
-        for index, _, msg, path in self._messages(topic):
+        previous: tuple[Scan, int, int] | None = None  # (scan, index, log time) of the last scan yielded
+        pending: tuple[Scan, int, int] | None = None  # with skip_bad: decoded, not yet yielded
+
+        for index, log_time, msg, path, file_index in self._messages(topic):
             try:
                 scan = decode(msg, file=str(path), topic=topic, index=index)
-                if previous is not None and scan.stamp_ns <= previous:
-                    raise InputError(
-                        f"header stamp {scan.stamp_ns} ns is not after the previous scan's "
-                        f"{previous} ns" + (" (duplicate)" if scan.stamp_ns == previous else ""),
-                        file=str(path), topic=topic, index=index,
-                    )
+                last = pending or previous
+                if last is not None and scan.stamp_ns <= last[0].stamp_ns:
+                    if self.skip_bad and pending and _pending_is_off(pending, (scan, index, log_time), previous):
+                        self.skipped.add(topic, pending[1], f"header stamp {pending[0].stamp_ns} ns is not before "
+                                                            f"the next scan's {scan.stamp_ns} ns, and further from "
+                                                            "its log time (a stamp out of order)")
+                        pending = (scan, index, log_time)
+                        continue
+                    raise InputError(_not_after(scan.stamp_ns, last[0].stamp_ns, f"message {last[1]}'s"),
+                                     file=str(path), topic=topic, index=index)
             except InputError as err:
                 if not self.skip_bad:
-                    raise
+                    raise InputError(err.reason, file=err.file, topic=topic, index=index, file_index=file_index) from err
                 self.skipped.add(topic, index, err.reason)
                 continue
-            previous = scan.stamp_ns
-            yield scan
+            if not self.skip_bad:
+                previous = (scan, index, log_time)
+                yield scan
+                continue
+            if pending is not None:
+                previous = pending
+                yield pending[0]
+            pending = (scan, index, log_time)
+        if pending is not None:
+            yield pending[0]
 
     def messages(self, topic: str) -> Iterator[tuple[int, int, Any]]:
         """``(index, log_time_ns, message)`` for every message on ``topic``, in log-time order.
@@ -257,7 +278,7 @@ class BagReader:
         The log time is when the recorder received the message; header stamps are read by the
         caller (see :mod:`slam_pr.io.reference`).
         """
-        for index, log_time, msg, _ in self._messages(topic):
+        for index, log_time, msg, _, _ in self._messages(topic):
             yield index, log_time, msg
 
     def close(self) -> None:
@@ -295,8 +316,9 @@ class BagReader:
             )
         return self.topics[topic]
 
-    def _messages(self, topic: str) -> Iterator[tuple[int, int, Any, Path]]:
-        """Merged, deserialized messages of one topic with their index and source path."""
+    def _messages(self, topic: str) -> Iterator[tuple[int, int, Any, Path, int]]:
+        """Merged, deserialized messages of one topic: ``(index, log_time, message, source path,
+        index within that source)``."""
         self.require_topic(topic)
         streams = [_guarded(i, s.raw(topic)) for i, s in enumerate(self._sources)]
         delivered = [0] * len(self._sources)
@@ -308,7 +330,8 @@ class BagReader:
                 lost = max(expected - delivered[i], 1)
                 reason = f"bag unreadable from here on: {raw}"
                 if not self.skip_bad:
-                    raise InputError(reason, file=str(source.path), topic=topic, index=index) from raw
+                    raise InputError(reason, file=str(source.path), topic=topic, index=index,
+                                     file_index=delivered[i]) from raw
                 for k in range(lost):
                     self.skipped.add(topic, index + k, reason)
                 index += lost
@@ -320,13 +343,29 @@ class BagReader:
                 if not self.skip_bad:
                     raise InputError(
                         f"cannot deserialize {msgtype}: {err}",
-                        file=str(source.path), topic=topic, index=index,
+                        file=str(source.path), topic=topic, index=index, file_index=delivered[i] - 1,
                     ) from err
                 self.skipped.add(topic, index, f"cannot deserialize {msgtype}: {err}")
                 index += 1
                 continue
-            yield index, log_time, msg, source.path
+            yield index, log_time, msg, source.path, delivered[i] - 1
             index += 1
+
+
+def _pending_is_off(pending: tuple, new: tuple, previous: tuple | None) -> bool:
+    """Of two scans out of order, ``(scan, index, log_time)`` each, whether the earlier-read one
+    is the scan to skip: its header stamp strays further from its log time than the new one's,
+    measured against the last good scan's offset, and the new one still follows that scan."""
+    if previous is None:
+        return False
+    offset = lambda item: item[0].stamp_ns - item[2]  # noqa: E731
+    if new[0].stamp_ns <= previous[0].stamp_ns:
+        return False
+    return abs(offset(pending) - offset(previous)) > abs(offset(new) - offset(previous))
+
+
+def _not_after(stamp: int, before: int, whose: str) -> str:
+    return f"header stamp {stamp} ns is not after {whose} {before} ns" + (" (duplicate)" if stamp == before else "")
 
 
 # --- sources: one opened file or directory ---------------------------------------------------
@@ -393,6 +432,19 @@ def _as_paths(paths: PathsLike) -> tuple[Path, ...]:
     return out
 
 
+def _declared_storage(metadata: Path) -> str | None:
+    """``storage_identifier`` (``sqlite3``, ``mcap``) of a ROS 2 ``metadata.yaml``, or None when
+    it cannot be read (rosbags then reports the file itself)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(metadata.read_text(encoding="utf-8"))
+        value = data["rosbag2_bagfile_information"]["storage_identifier"]
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, KeyError, TypeError):
+        return None
+    return str(value) if value in ("sqlite3", "mcap") else None
+
+
 def _resolve(paths: tuple[Path, ...]) -> tuple[str, list[Path]]:
     """Storage kind of the paths (``ros1``, ``ros2 sqlite3``, ``ros2 mcap``) and the paths to open."""
     kinds, resolved = [], []
@@ -401,8 +453,13 @@ def _resolve(paths: tuple[Path, ...]) -> tuple[str, list[Path]]:
             raise InputError("no such file or directory", file=path)
         if not (path.is_dir() or path.is_file()):
             raise InputError("not a regular file or a directory", file=path)
+        suffix = path.suffix
         if path.is_dir():
-            storage = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+            try:
+                storage = sorted(p for p in path.iterdir() if p.suffix in (".mcap", ".db3"))
+            except OSError as e:
+                raise InputError(f"cannot read folder ({e.strerror or e})", file=path) from e
+            declared = _declared_storage(path / "metadata.yaml")
             if not (path / "metadata.yaml").exists():
                 if len(storage) != 1:
                     raise InputError(
@@ -410,16 +467,21 @@ def _resolve(paths: tuple[Path, ...]) -> tuple[str, list[Path]]:
                         ".mcap or .db3 file in it)", file=path,
                     )
                 path = storage[0]
-            kind = "ros2 mcap" if any(p.suffix == ".mcap" for p in storage) else "ros2 sqlite3"
-        elif path.suffix == ".bag":
+            if declared is not None:
+                kind = "ros2 mcap" if declared == "mcap" else "ros2 sqlite3"
+            else:
+                kind = "ros2 mcap" if any(p.suffix == ".mcap" for p in storage) else "ros2 sqlite3"
+        elif suffix == ".bag":
             kind = "ros1"
-        elif path.suffix == ".mcap":
+        elif suffix == ".mcap":
             kind = "ros2 mcap"
-        elif path.suffix == ".db3":
+        elif suffix == ".db3":
             kind = "ros2 sqlite3"
         else:
+            hint = (f" (rosbags reads only the lower-case suffix: rename it to {suffix.lower()})"
+                    if suffix.lower() in (".bag", ".mcap", ".db3") else "")
             raise InputError(
-                "not a bag: expected a .bag file, a .mcap or .db3 file, or a ROS 2 bag directory",
+                f"not a bag: expected a .bag file, a .mcap or .db3 file, or a ROS 2 bag directory{hint}",
                 file=path,
             )
         kinds.append(kind)
@@ -443,7 +505,10 @@ def _open_source(path: Path, storage: str, skip_bad: bool, log: SkipLog) -> list
         raise InputError(f"cannot open bag: {why}", file=path) from opened
     kind = "ros1" if storage == "ros1" else "mcap"
     files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
-    scanned = [ScannedSource(f, kind, why) for f in files]
+    try:
+        scanned = [ScannedSource(f, kind, why) for f in files]
+    except OSError as e:  # unreadable (permissions): the salvage scan cannot read it either
+        raise InputError(f"cannot open bag: {e.strerror or e}", file=e.filename or path) from e
     if not any(s.message_count for s in scanned):
         damage = next((s.damage for s in scanned if s.damage), None)
         detail = f" ({damage.reason})" if damage else ""

@@ -17,6 +17,7 @@ size of padded layouts such as Ouster's.
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 from pathlib import Path
 from types import TracebackType
@@ -76,6 +77,10 @@ class BagWriter:
         self.counts: dict[str, int] = {}
 
     def __enter__(self) -> BagWriter:
+        if self.fmt != "ros1" and self.path.is_dir() and not (self.path / "metadata.yaml").is_file() \
+                and any(self.path.iterdir()):
+            raise FileExistsError(errno.EEXIST, "is a folder that holds no ROS 2 bag (no metadata.yaml); "
+                                                "refusing to replace it with the bag", str(self.path))
         stack = contextlib.ExitStack()
         try:
             tmp = stack.enter_context(atomic_path(self.path, directory=self.fmt != "ros1"))

@@ -67,7 +67,7 @@ def navsatfix_covariance_enu(position_covariance: np.ndarray, covariance_type: i
     if covariance_type == COVARIANCE_TYPE_DIAGONAL_KNOWN:
         cov = np.diag(np.diag(cov))
     elif covariance_type not in (COVARIANCE_TYPE_APPROXIMATED, COVARIANCE_TYPE_KNOWN):
-        raise ValueError(f"unknown NavSatFix position_covariance_type {covariance_type}")
+        raise ValueError(f"unknown NavSatFix position_covariance_type {covariance_type} (NavSatFix defines 0-3)")
     if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
         raise ValueError("NavSatFix covariance has a non-finite or negative variance")
     return 0.5 * (cov + cov.T)  # receivers print rounded values; keep the matrix symmetric

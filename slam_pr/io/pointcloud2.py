@@ -16,7 +16,8 @@ Per-point time
     (Velodyne), ``timestamp`` (Hesai, Robosense, Livox ROS 2), ``offset_time`` (Livox). Units:
 
     - integer datatypes: nanoseconds relative to ``header.stamp`` (Ouster ``t`` uint32,
-      Livox ``offset_time`` uint32); 32-bit integers cannot hold absolute nanoseconds.
+      Livox ``offset_time`` uint32), within :data:`MAX_SWEEP_S` of it; 32-bit integers cannot
+      hold absolute nanoseconds, and such values are rejected rather than read as offsets.
     - float datatypes, tried in this order on the kept points' values ``v``:
 
       1. every ``|v| <= MAX_SWEEP_S``: seconds relative to the stamp (Velodyne ``time``). This
@@ -25,6 +26,9 @@ Per-point time
          the stamp is subtracted.
       3. median within :data:`ABSOLUTE_WINDOW_S` of the stamp in nanoseconds: absolute
          nanoseconds; the stamp is subtracted and the result scaled to seconds.
+
+      Absolute times must be resolved to 0.1 ms by their datatype: float32 holds an epoch time
+      to 128 s, and is rejected.
 
     The result, ``Scan.times``, is float64 seconds relative to ``header.stamp``. It must be
     finite, span at most :data:`MAX_SWEEP_S` (a sweep lasts about 0.1 s) and lie within
@@ -222,6 +226,10 @@ def _relative_times(raw: np.ndarray, stamp: Any, name: str, fail: Any) -> np.nda
     if raw.dtype.kind in "iu":
         rel = raw.astype(np.float64) * 1e-9
         unit = "relative ns"
+        if float(np.abs(rel).max()) > MAX_SWEEP_S:
+            raise fail(f"per-point time field {name!r} ({raw.dtype}) is integer, so nanoseconds relative to "
+                       f"header.stamp, but reaches {float(np.abs(rel).max()):.6g} s, beyond one sweep "
+                       f"({MAX_SWEEP_S} s): absolute times cut to {raw.dtype.itemsize * 8} bits?")
     else:
         v = raw.astype(np.float64)
         if not np.isfinite(v).all():
@@ -240,6 +248,12 @@ def _relative_times(raw: np.ndarray, stamp: Any, name: str, fail: Any) -> np.nda
                 f"relative seconds within {MAX_SWEEP_S} s nor absolute seconds/nanoseconds "
                 f"within {ABSOLUTE_WINDOW_S} s of header.stamp {sec + nanosec * 1e-9:.9f}"
             )
+    if unit.startswith("absolute"):
+        step = float(np.spacing(np.abs(np.asarray(med, dtype=raw.dtype))))
+        step *= 1e-9 if unit == "absolute ns" else 1.0
+        if step > 1e-4:  # float32 holds an epoch time to 128 s: the sweep's times would all be one value
+            raise fail(f"per-point time field {name!r} holds {unit[9:]} since the epoch in {raw.dtype}, which "
+                       f"resolves them to {step:.3g} s only: no sweep can be deskewed from it")
     span = float(rel.max() - rel.min())
     if span > MAX_SWEEP_S:
         raise fail(

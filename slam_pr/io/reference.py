@@ -53,6 +53,25 @@ class GnssRecords:
     def __len__(self) -> int:
         return len(self.stamps_ns)
 
+    @property
+    def has_altitude(self) -> np.ndarray:
+        """(N,) bool: the fix reports an altitude."""
+        return np.isfinite(self.alt)
+
+    def enu(self):
+        """``(enu, datum)``: (N, 3) metres in the local ENU frame at the first fix, and that
+        :class:`~slam_pr.io.gnss.GeodeticDatum`. The datum's altitude is the first reported one
+        (0 when none is); a fix without altitude has NaN for up."""
+        from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
+
+        if len(self) == 0:
+            raise ValueError("no GNSS fixes")
+        known = np.flatnonzero(self.has_altitude)
+        datum = GeodeticDatum(float(self.lat[0]), float(self.lon[0]), float(self.alt[known[0]]) if len(known) else 0.0)
+        enu = geodetic_to_enu(self.lat, self.lon, np.where(self.has_altitude, self.alt, datum.alt), datum)
+        enu[~self.has_altitude, 2] = np.nan
+        return enu, datum
+
 
 def read_odometry(reader: BagReader, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """Poses of ``child_frame_id`` in ``header.frame_id`` from a ``nav_msgs/Odometry`` topic.
@@ -106,6 +125,9 @@ def read_navsatfix(reader: BagReader, topic: str) -> GnssRecords:
 
     Fixes with ``status.status < 0`` (STATUS_NO_FIX) or a non-finite latitude or longitude are
     left out and counted in ``dropped``; they are normal while a receiver acquires, not errors.
+    A NaN altitude is kept (see :class:`GnssRecords`). A covariance that cannot be used (an
+    unknown ``position_covariance_type``, or a non-finite or negative variance under a known
+    type) is an :class:`~slam_pr.errors.InputError` naming the message, skipped under ``skip_bad``.
     """
     reader.require_topic(topic, [NAVSATFIX])
     rows: list[tuple[int, float, float, float, np.ndarray, int, int]] = []
@@ -119,6 +141,10 @@ def read_navsatfix(reader: BagReader, topic: str) -> GnssRecords:
         cov = np.asarray(msg.position_covariance, dtype=np.float64)
         if cov.size != 9:
             _fail(reader, topic, index, f"position_covariance has {cov.size} values, not 9")
+            continue
+        problem = _covariance_problem(cov, int(msg.position_covariance_type))
+        if problem:
+            _fail(reader, topic, index, problem)
             continue
         if not check(index, stamp):
             continue
@@ -136,6 +162,17 @@ def read_navsatfix(reader: BagReader, topic: str) -> GnssRecords:
         frame_id=frame_id,
         dropped=dropped,
     )
+
+
+def _covariance_problem(cov: np.ndarray, kind: int) -> str | None:
+    """Why a NavSatFix covariance of type ``kind`` cannot be used, or None."""
+    from slam_pr.io.gnss import navsatfix_covariance_enu
+
+    try:
+        navsatfix_covariance_enu(cov, kind)
+    except ValueError as e:
+        return f"{e}: {np.asarray(cov).ravel().tolist()}" if "variance" in str(e) else str(e)
+    return None
 
 
 class _Monotonic:

@@ -209,7 +209,9 @@ def read_pcd(path: Path, data: bytes) -> dict[str, np.ndarray]:
         width = sum(counts)
         try:
             table = np.array(data[body:].decode("ascii").split(), dtype=np.float64)
-            table = table[: points * width].reshape(points, width)
+            if table.size != points * width:
+                raise ValueError
+            table = table.reshape(points, width)
         except (UnicodeDecodeError, ValueError):
             raise InputError(f"malformed ascii data: expected {points} lines of {width} numbers", file=path) from None
         starts = np.cumsum([0, *counts])
@@ -262,10 +264,17 @@ def read_scan_file(path: str | Path, stamp_ns: int = 0, frame_id: str = "") -> S
     missing = [a for a in "xyz" if a not in fields]
     if missing:
         raise InputError(f"no {'/'.join(missing)} field (has {', '.join(fields)})", file=path)
+    several = [a for a in "xyz" if fields[a].ndim != 1]
+    if several:
+        raise InputError(f"field {'/'.join(several)} has {fields[several[0]].shape[1]} values per point, not 1",
+                         file=path)
     points = np.stack([fields[a].astype(np.float64).reshape(-1) for a in "xyz"], axis=1)
     name = next((n for n in INTENSITY_NAMES if n in fields and fields[n].ndim == 1), None)
     intensity = None if name is None else fields[name].astype(np.float32)
     keep = np.all(np.isfinite(points), axis=1) & np.any(points != 0.0, axis=1)
+    if not keep.any():
+        raise InputError(f"no points: {'empty' if not len(points) else f'all {len(points)} are NaN or at the origin'}",
+                         file=path)
     return Scan(points[keep], None, None if intensity is None else intensity[keep], int(stamp_ns), frame_id)
 
 
@@ -319,6 +328,9 @@ class ScanFolder:
                 stamps.append(parse_stamp_ns(tokens[0]))
             except ValueError as e:
                 raise InputError(f"line {number}: {e}", file=path) from None
+            if len(stamps) > 1 and stamps[-1] <= stamps[-2]:
+                raise InputError(f"line {number}: stamp {stamps[-1]} ns is not after the previous one, {stamps[-2]} ns",
+                                 file=path)
         if len(stamps) != len(self.files):
             raise InputError(f"{len(stamps)} stamps for {len(self.files)} scans in {self.path}", file=path)
         return np.asarray(stamps, dtype=np.int64)

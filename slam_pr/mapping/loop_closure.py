@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slam_pr.geometry import invert
+from slam_pr.io.pointcloud2 import MAX_SWEEP_S
 from slam_pr.mapping.candidates import CandidateIndex
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
@@ -127,6 +128,7 @@ class LoopClosure:
         self.timer = _Timer()
         self.counts: dict[str, int] = defaultdict(int)
         self._finished = False
+        self._input: str | None = None  # "process_scan" or "add_pose": one odometry per run
         self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS not yet given a keypose
         self.gnss_max_gap_ns = 100_000_000  # a fix within 0.1 s of a keypose's stamp is its fix
 
@@ -136,9 +138,11 @@ class LoopClosure:
         """Register a raw sweep with KISS-ICP and map it; returns its odometry pose.
 
         ``points`` (N, 3) in the sensor frame, ``timestamps`` (N,) seconds relative to
-        ``stamp_ns`` (``header.stamp``) for deskewing, or None. Non-finite points are dropped."""
-        if self._odometry is None:
-            self._odometry = Odometry(self.config.odometry)
+        ``stamp_ns`` (``header.stamp``, integer nanoseconds) for deskewing, or None; times of
+        more than :data:`~slam_pr.io.pointcloud2.MAX_SWEEP_S` from the stamp are an error (absolute
+        times, or nanoseconds: :func:`slam_pr.io.pointcloud2.decode` converts those). Non-finite
+        points are dropped. ``intensity`` (N,) is optional."""
+        self._check_input("process_scan")
         points = np.asarray(points, dtype=np.float64)
         if points.ndim != 2 or points.shape[1] != 3:
             raise ValueError(f"points must be (N, 3), got {points.shape}")
@@ -149,9 +153,18 @@ class LoopClosure:
                 raise ValueError(f"{len(points)} points but timestamps of shape {timestamps.shape}")
             finite &= np.isfinite(timestamps)
             timestamps = timestamps[finite]
+            if len(timestamps) and float(np.abs(timestamps).max()) > MAX_SWEEP_S:
+                raise ValueError(f"timestamps must be seconds relative to stamp_ns, within {MAX_SWEEP_S} s of it "
+                                 f"(a sweep lasts about 0.1 s); got up to {float(np.abs(timestamps).max()):.6g}: "
+                                 "absolute times, or nanoseconds?")
         if intensity is not None:
-            intensity = np.asarray(intensity)[finite]
+            intensity = np.asarray(intensity)
+            if intensity.shape != (len(points),):
+                raise ValueError(f"{len(points)} points but intensity of shape {intensity.shape}")
+            intensity = intensity[finite]
         step = self._step(stamp_ns)
+        if self._odometry is None:
+            self._odometry = Odometry(self.config.odometry)
         t = time.perf_counter()
         pose, deskewed = self._odometry.register(points[finite], timestamps, intensity, step.periods)
         self.timer.add("odometry", t)
@@ -160,7 +173,9 @@ class LoopClosure:
 
     def add_pose(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
         """Map a scan whose pose comes from another odometry: ``pose`` (4, 4) sensor pose in
-        the odometry frame at ``stamp_ns``, ``points`` (N, 3|4) deskewed, in the sensor frame."""
+        the odometry frame at ``stamp_ns`` (integer nanoseconds), ``points`` (N, 3|4) deskewed, in
+        the sensor frame (the 4th column is intensity)."""
+        self._check_input("add_pose")
         pose = np.asarray(pose, dtype=np.float64)
         if pose.shape != (4, 4) or not np.isfinite(pose).all():
             raise ValueError("pose must be a finite 4x4 matrix")
@@ -176,6 +191,8 @@ class LoopClosure:
         """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance).
         Used only with ``graph.gnss``; it becomes a factor on the keypose within 0.1 s of it.
         Fixes may come before or after the scans around them."""
+        if self._finished:
+            raise RuntimeError("finish() was called; start a new LoopClosure")
         if self.config.graph.gnss:
             self._fixes.append((int(stamp_ns), np.asarray(enu, np.float64), np.asarray(covariance, np.float64)))
             self._attach_fixes()
@@ -195,10 +212,23 @@ class LoopClosure:
                 left.append((stamp, enu, cov))  # its keypose may come later
         self._fixes = left
 
-    def _step(self, stamp_ns: int) -> Step:
-        """Check the next scan's stamp; the gap before it, if any (:class:`ScanClock`)."""
+    def _check_input(self, kind: str) -> None:
+        """One run takes raw scans (KISS-ICP inside) or poses from another odometry, not both:
+        KISS-ICP would carry on from a map and motion that the other odometry's scans never reached."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
+        if self._input is None:
+            self._input = kind
+        elif self._input != kind:
+            raise ValueError(f"this LoopClosure was fed with {self._input}(); {kind}() cannot be mixed with it "
+                             "(one odometry per run): start a new LoopClosure")
+
+    def _step(self, stamp_ns: int) -> Step:
+        """Check the next scan's stamp; the gap before it, if any (:class:`ScanClock`)."""
+        if isinstance(stamp_ns, bool) or not isinstance(stamp_ns, (int, np.integer)):
+            raise TypeError(f"stamp_ns must be an integer number of nanoseconds (header.stamp: sec * 10**9 + "
+                            f"nanosec), got {type(stamp_ns).__name__} {stamp_ns!r}")
+        stamp_ns = int(stamp_ns)
         if self.stamps_ns and stamp_ns <= self.stamps_ns[-1]:
             raise ValueError(f"scan stamp {stamp_ns} ns is not after the previous one ({self.stamps_ns[-1]} ns)")
         return self.clock.step(stamp_ns)
@@ -308,7 +338,10 @@ class LoopClosure:
         return 0 if self._odometry is None else self._odometry.unregistered
 
     def finish(self) -> MapResult:
-        """Close the last sub-map, run the final queries and the batch optimisation."""
+        """Close the last sub-map, run the final queries and the batch optimisation. Without any
+        scan the result is empty (no poses)."""
+        if not self._finished and not self.stamps_ns:
+            self._finished = True
         if not self._finished:
             self.builder.flush()
             self._query_ready(final=True)

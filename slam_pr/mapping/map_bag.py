@@ -8,6 +8,8 @@ as they are; other frames (``enu``) need ``T_frame_map``.
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,9 +20,10 @@ import numpy as np
 from slam_pr.errors import ConfigError, InputError
 from slam_pr.io.bag import PathsLike, open_bag
 from slam_pr.mapping.config import MapConfig
+from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.mapping.odometry import MIN_POINTS
-from slam_pr.mapping.outputs import peak_memory_mb, write_outputs
+from slam_pr.mapping.outputs import OUTPUTS, STALE, peak_memory_mb, write_outputs
 from slam_pr.mapping.segment_source import FileSegments, load_segments_file
 from slam_pr.segments import Segments
 
@@ -47,13 +50,20 @@ def map_bag(
     segments_file: str | Path | None = None,
     T_frame_map: np.ndarray | None = None,
     skip_bad: bool = False,
+    overwrite: bool = False,
+    describer: Describer | None = None,
     progress: Callable[..., None] | None = None,
 ) -> MapRun:
-    """Map ``bag`` and write every output into ``out_dir`` (see :mod:`slam_pr.mapping.outputs`)."""
+    """Map ``bag`` and write every output into ``out_dir`` (see :mod:`slam_pr.mapping.outputs`).
+
+    ``out_dir`` may hold an earlier run (its ``run.json``), whose outputs are replaced; files
+    under the outputs' names that no run wrote are an error unless ``overwrite``. ``describer``:
+    a ready :class:`Describer` (the CLI builds it first, so a bad model or checkpoint fails
+    before the bag is read); None builds the one the config names."""
     config = config or MapConfig()
     start = time.perf_counter()
     with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
-        _check_out_dir(out_dir, reader.paths)
+        _check_out_dir(out_dir, reader.paths, overwrite)
         scan_topic = reader.pointcloud_topic
         segments = None
         if segments_file is not None:
@@ -61,7 +71,7 @@ def map_bag(
             if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
                 T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
             segments = FileSegments(data, T_frame_map)
-        lc = LoopClosure(config, segments)
+        lc = LoopClosure(config, segments, describer)
         fixes = _gnss_fixes(reader, gnss_topic) if config.graph.gnss else []
         total = len(reader)
         for i, scan in enumerate(reader):
@@ -70,21 +80,26 @@ def map_bag(
             lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
             if progress is not None:
                 progress(i + 1, total, f"{lc.num_accepted} loops")
-        skipped = reader.skipped.count
+        skipped = reader.skipped
     for fix in reversed(fixes):
         lc.add_gnss(*fix)
     if not lc.stamps_ns:
-        raise ConfigError(f"{reader.name}: topic {scan_topic} holds no scans to map")
+        why = f" ({skipped.count} bad messages skipped)" if skipped.count else ""
+        raise ConfigError(f"{reader.name}: topic {scan_topic} holds no scans to map{why}")
     if lc.unregistered_scans == len(lc.stamps_ns):
         raise InputError(f"no scan has the {MIN_POINTS} points within range that registering one takes "
                          f"(odometry.min_range / max_range); nothing to map", file=reader.name, topic=scan_topic)
     result = lc.finish()
+    if progress is not None:  # loops found by the final queries
+        progress(total, total, f"{lc.num_accepted} loops")
     t = time.perf_counter()
     run = {
         "bag": [str(p) for p in reader.paths],
         "topic": scan_topic,
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
-        "counts": result.counts | {"skipped_messages": skipped},
+        "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged)},
+        "skipped": [m._asdict() for m in skipped.messages],
+        "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
@@ -95,36 +110,63 @@ def map_bag(
     return MapRun(Path(out_dir), result, lc, run, paths)
 
 
+# A fix without altitude constrains the keypose horizontally only: its up gets this sigma.
+NO_ALTITUDE_SIGMA_M = 1000.0
+
+
 def _gnss_fixes(reader, topic: str) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """The fixes of ``topic`` in a local ENU frame at the first fix, latest first (to pop)."""
-    from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu, navsatfix_covariance_enu
+    from slam_pr.io.gnss import navsatfix_covariance_enu
     from slam_pr.io.reference import read_navsatfix
 
     if topic not in reader.topics:
         raise ConfigError(f"{reader.name}: graph.gnss is on but the bag has no {topic} topic")
     rec = read_navsatfix(reader, topic)
-    enu = geodetic_to_enu(rec.lat, rec.lon, rec.alt, GeodeticDatum(rec.lat[0], rec.lon[0], rec.alt[0]))
     fixes = []
-    for k in range(len(rec)):
-        cov = navsatfix_covariance_enu(rec.covariance[k], int(rec.covariance_type[k]))
-        if cov is not None:
-            fixes.append((int(rec.stamps_ns[k]), enu[k], cov))
+    if len(rec):
+        enu, _ = rec.enu()
+        for k in range(len(rec)):
+            cov = navsatfix_covariance_enu(rec.covariance[k], int(rec.covariance_type[k]))
+            if cov is None:
+                continue
+            position = enu[k].copy()
+            if not rec.has_altitude[k]:
+                position[2] = 0.0
+                cov = cov.copy()
+                cov[2, :2] = cov[:2, 2] = 0.0
+                cov[2, 2] = NO_ALTITUDE_SIGMA_M**2
+            fixes.append((int(rec.stamps_ns[k]), position, cov))
     if not fixes:
         raise InputError(f"graph.gnss is on but none of its {reader.counts.get(topic, 0)} messages is a fix with "
-                         "a known covariance", file=reader.name, topic=topic)
+                         f"a known covariance ({rec.dropped} without a fix)", file=reader.name, topic=topic)
     return fixes[::-1]
 
 
-def _check_out_dir(out_dir: str | Path, bags: tuple[Path, ...]) -> None:
-    """Refuse an output folder that is a file, or that is (or lies inside) a ROS 2 bag folder."""
+def _check_out_dir(out_dir: str | Path, bags: tuple[Path, ...], overwrite: bool = False) -> None:
+    """Refuse an output folder that is a file, that is (or lies inside) a ROS 2 bag folder, or
+    that holds files under the outputs' names which no earlier run wrote (unless ``overwrite``)."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder")
+    if out.is_dir() and not overwrite and not _holds_a_run(out):
+        taken = [name for name in OUTPUTS + STALE if os.path.lexists(out / name)]
+        if taken:
+            raise ConfigError(f"{out}: holds {', '.join(taken)}, but no run.json of an earlier slam-pr map run; "
+                              "pass --overwrite (overwrite=True) to replace them, or choose another folder")
     target = out.resolve()
     for bag in bags:
         bag = bag.resolve()
         if bag.is_dir() and (bag == target or bag in target.parents):
             raise ConfigError(f"{out}: lies inside the bag folder {bag}; choose another output folder")
+
+
+def _holds_a_run(out: Path) -> bool:
+    """``out`` holds the ``run.json`` of an earlier ``slam-pr map``."""
+    try:
+        run = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return False
+    return isinstance(run, dict) and {"counts", "timings_s"} <= set(run)
 
 
 def _first_ground_truth(reader, frame: str, path) -> np.ndarray:
@@ -137,4 +179,7 @@ def _first_ground_truth(reader, frame: str, path) -> np.ndarray:
             "or segments in the map frame"
         )
     _, poses = read_odometry(reader, GROUND_TRUTH_TOPIC)
+    if not len(poses):
+        raise InputError(f"no usable pose to place the segments of {path} (frame {frame!r}) in the map",
+                         file=reader.name, topic=GROUND_TRUTH_TOPIC)
     return poses[0]

@@ -48,7 +48,7 @@ from __future__ import annotations
 
 import numpy as np
 import small_gicp
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg, turn_z
@@ -87,6 +87,12 @@ class OdometryParams(StrictModel):
         description="deg; a sweep whose registered motion turns this far from the predicted one is deskewed with "
                     "the registered motion and registered again (0 = never)",
     )
+
+    @model_validator(mode="after")
+    def _range_is_an_interval(self) -> "OdometryParams":
+        if self.min_range >= self.max_range:
+            raise ValueError(f"min_range ({self.min_range} m) must be below max_range ({self.max_range} m)")
+        return self
 
 
 class Odometry:

@@ -2,7 +2,8 @@
 into a staging folder inside the output folder and then moved in, so an interrupted run, or one
 that fails while writing (a full disk), leaves the output folder as it was. Files of an earlier
 run's evaluation (``evaluation.json``, ``report.md`` and its figures), which describe the earlier
-trajectory, are removed once the new files are in.
+trajectory, are removed with the earlier run's outputs: the folder holds one run's files, or
+the earlier run's as they were (see :func:`write_outputs`).
 
 - ``odometry.tum``, ``trajectory.tum``: one pose per scan at ``header.stamp`` (KISS-ICP alone,
   and after loop closure).
@@ -15,6 +16,7 @@ trajectory, are removed once the new files are in.
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import os
@@ -90,24 +92,60 @@ def global_map(lc: LoopClosure, keyposes: np.ndarray, voxel: float) -> np.ndarra
 # Written by ``slam-pr evaluate`` (or by an earlier ``slam-pr map``) into a map folder: they
 # describe the trajectory of the run that was there, so a new run removes them.
 STALE = ("evaluation.json", "report.md", "top_view.png", "translation_error.png")
+#: every file a run writes; ``segments.json`` only when there are polygons
+OUTPUTS = ("odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "segments.json", "config.yaml",
+           "run.json")
 
 
 def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
     """Write every output of a finished run into ``out_dir``; returns the paths written.
-    ``run.json`` is written last, with the peak memory including building the global map."""
+    ``run.json`` is written last, with the peak memory including building the global map.
+
+    The outputs replace an earlier run's as one set. The new files are written into a staging
+    folder; the earlier run's files (its outputs, and the :data:`STALE` evaluation files) are
+    moved aside into it, the new ones moved in, and only then is the staging folder removed. If
+    anything fails or is interrupted on the way, the new files are taken out and the earlier
+    ones put back, so the folder never holds a mix of two runs (an earlier ``segments.json``
+    beside a run that derived its segments, say)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for name in OUTPUTS + STALE:
+        if (out / name).is_dir() and not (out / name).is_symlink():
+            raise IsADirectoryError(errno.EISDIR, "is a folder, where slam-pr map writes a file; move it away",
+                                    str(out / name))
     staging = Path(tempfile.mkdtemp(prefix=".slam-pr-map.tmp-", dir=out))
     try:
         staged = _write(staging, lc, result, run)
-        for name, path in staged.items():
-            os.chmod(path, 0o644)
-            os.replace(path, out / name)
+        previous = staging / ".previous"
+        previous.mkdir()
+        moved_aside: list[str] = []
+        moved_in: list[str] = []
+        try:
+            for name in OUTPUTS + STALE:
+                if os.path.lexists(out / name):
+                    os.replace(out / name, previous / name)
+                    moved_aside.append(name)
+            for name, path in staged.items():
+                os.chmod(path, 0o644)
+                os.replace(path, out / name)
+                moved_in.append(name)
+        except BaseException:
+            for name in moved_in:
+                (out / name).unlink(missing_ok=True)
+            lost = []
+            for name in moved_aside:
+                try:
+                    os.replace(previous / name, out / name)
+                except OSError:
+                    lost.append(name)
+            if lost:  # keep what could not be put back rather than removing it with the staging folder
+                keep = out / f"slam-pr-map.previous-{os.getpid()}"
+                os.replace(previous, keep)
+                raise OSError(f"{out}: writing the outputs failed, and the earlier run's {', '.join(lost)} "
+                              f"could not be put back; they are in {keep}")
+            raise
     finally:
         shutil.rmtree(staging, ignore_errors=True)
-    for name in STALE:
-        if name not in staged:
-            (out / name).unlink(missing_ok=True)
     return {name: out / name for name in staged}
 
 

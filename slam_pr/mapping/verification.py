@@ -91,7 +91,10 @@ class VerificationParams(StrictModel):
     reject_degeneracy: float = Field(0.01, ge=0.0, le=1.0, description="λmin/λmax below this: the loop is rejected")
     effective_points: float = Field(50.0, gt=0.0, description="independent points the loop's information is worth")
     min_sigma_translation: float = Field(0.01, gt=0.0, description="m, least translational standard deviation claimed")
-    min_sigma_rotation: float = Field(0.1, gt=0.0, description="deg, least rotational standard deviation claimed")
+    min_sigma_rotation: float = Field(
+        0.5, gt=0.0, description="deg, least rotational standard deviation claimed (loops between sub-maps of "
+                                 "headland turns were measured 0.4-1.4 deg off where the Hessian claimed 0.1)",
+    )
     num_threads: int = Field(1, ge=1, le=256, description="threads of small_gicp (more help only on idle cores)")
 
     @model_validator(mode="after")
