@@ -221,6 +221,8 @@ def test_resume_continues_from_the_last_epoch(sequences, tmp_path):
         train(cfg, [sequences[0].root], run)
     with pytest.raises(PRModelError, match="lr"):
         train(cfg.replace(epochs=2, lr=1e-3), [sequences[0].root], run, resume=True)
+    with pytest.raises(PRModelError, match="was trained on SEQA, not SEQA, SEQB"):
+        train(cfg.replace(epochs=2), [sequences[0].root, sequences[1].root], run, resume=True)
     second = train(cfg.replace(epochs=2), [sequences[0].root], run, resume=True)
     history = json.loads((run / "history.json").read_text())
     assert [e["epoch"] for e in history["epochs"]] == [1, 2]

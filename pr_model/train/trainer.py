@@ -250,6 +250,12 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
         data = load_training_data(data_dirs, config.tuple_params(), val_fraction=config.val_fraction,
                                   val_r_th=config.val_r_th, seed=config.seed)
         tuples = data.tuples
+        if ckpt is not None:
+            before = ckpt.get("meta", {}).get("sequences")
+            now = [s.name for s in data.sequences]
+            if before is not None and list(before) != now:
+                raise PRModelError(f"{last_path}: was trained on {', '.join(before)}, not {', '.join(now)}; "
+                                   "resume with the same sequences, or start a new run")
         if not tuples:
             raise PRModelError("no training tuples: the sequences have no revisit within pos_radius in the same "
                                "segment with a negative outside the held-out segments")

@@ -219,7 +219,7 @@ class BagReader:
             return candidates[0]
         if candidates:
             raise InputError(
-                f"several {POINTCLOUD2} topics ({', '.join(candidates)}); choose one with a topic",
+                f"several {POINTCLOUD2} topics ({', '.join(candidates)}); choose one with --topic (API: topic=...)",
                 file=self.name,
             )
         raise InputError(
