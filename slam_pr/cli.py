@@ -139,7 +139,10 @@ def info(
 
 @app.command("map")
 def map_(
-    bag: list[Path] = typer.Argument(..., help="Bag file(s) (ROS 1 .bag, split bags) or a ROS 2 / mcap bag."),
+    bag: list[Path] = typer.Argument(
+        ..., help="Bag file(s) (ROS 1 .bag, split bags), a ROS 2 / mcap bag, or a folder of .bin/.ply/.pcd scans "
+                  "(stamps from its timestamps.txt; no per-point times, so no deskewing)."
+    ),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if missing)."),
     topic: Optional[str] = typer.Option(None, "--topic", "-t", help="PointCloud2 topic; default: the only one."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML MapConfig (see slam-pr dump-config)."),
@@ -180,7 +183,12 @@ def map_(
         data["candidates"]["same_segment"] = False
     cfg = load_model(MapConfig, data, name=str(config) if config else "command line")
     if export_horto is not None:  # refuse a non-empty export folder before mapping, not after
+        from slam_pr.errors import ConfigError
         from slam_pr.horto_export import check_export_dir
+        from slam_pr.io.scan_folder import is_scan_folder
+
+        if is_scan_folder(bag):
+            raise ConfigError(f"{bag[0]}: --export-horto exports from a bag, not from a folder of scan files")
 
         check_export_dir(export_horto, overwrite=overwrite, protect=[out, *bag])
     describer = Describer(cfg.descriptor)  # a bad model or checkpoint fails here, before the bag is read

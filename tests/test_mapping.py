@@ -514,3 +514,37 @@ def test_the_plugin_api_refuses_input_it_would_get_wrong() -> None:
     cfg.odometry.max_range = 10.0
     with pytest.raises(ValidationError, match="min_range .* must be below max_range"):
         cfg.odometry.min_range = 15.0
+
+
+def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path) -> None:
+    """A HORTO point_cloud/ folder (or any folder of .bin/.ply/.pcd with timestamps.txt): one
+    pose per file at the folder's stamps, and a bad file named, or skipped with --skip-bad."""
+    import shutil
+    import subprocess
+    import sys
+
+    from slam_pr.io.tum import read_tum
+    from slam_pr.sim.sequence import simulate
+
+    sim = simulate(small_config(max_scans=40), tmp_path / "sim", horto=True)
+    folder = tmp_path / "scans"
+    shutil.copytree(sim.out_dir / "horto" / "point_cloud", folder)
+    shutil.copy(sim.out_dir / "horto" / "point_cloud_timestamp.txt", folder / "timestamps.txt")
+    stamps, _ = read_tum(sim.out_dir / "ground_truth.tum")
+
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "slam_pr.cli", "map", str(folder), "-q", *map(str, args)],
+                              capture_output=True, text=True)
+
+    res = run("--out", tmp_path / "map", "--descriptor", "scancontext")
+    assert res.returncode == 0, res.stderr
+    got, poses = read_tum(tmp_path / "map" / "trajectory.tum")
+    np.testing.assert_array_equal(got, stamps)
+    assert np.isfinite(poses).all()
+    (folder / "0000007.bin").write_bytes(b"\0" * 20)  # truncated
+    res = run("--out", tmp_path / "bad", "--descriptor", "scancontext")
+    assert res.returncode == 1 and "0000007.bin: 20 bytes is not a whole number" in res.stderr
+    assert "Traceback" not in res.stderr
+    res = run("--out", tmp_path / "skipped", "--descriptor", "scancontext", "--skip-bad")
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "skipped" / "run.json").read_text())["counts"]["skipped_messages"] == 1

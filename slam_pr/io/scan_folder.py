@@ -344,3 +344,61 @@ class ScanFolder:
     def __iter__(self) -> Iterator[Scan]:
         for i in range(len(self)):
             yield self[i]
+
+
+def is_scan_folder(paths) -> bool:
+    """``paths`` is one folder of scan files (not a ROS 2 bag folder)."""
+    if isinstance(paths, (list, tuple)):
+        if len(paths) != 1:
+            return False
+        paths = paths[0]
+    path = Path(paths)
+    if not path.is_dir() or (path / "metadata.yaml").exists():
+        return False
+    try:
+        names = [p.suffix.lower() for p in path.iterdir() if p.is_file()]
+    except OSError:
+        return False
+    return any(s in EXTENSIONS for s in names) and not any(s in (".mcap", ".db3") for s in names)
+
+
+class ScanFolderReader:
+    """A :class:`ScanFolder` read the way ``slam-pr map`` reads a bag (:class:`~slam_pr.io.bag.BagReader`'s
+    interface: ``paths``, ``name``, ``pointcloud_topic``, ``topics``, ``counts``, ``skipped``,
+    ``len`` and iteration). A folder has no other topics (no GNSS, no ground truth) and its scans
+    no per-point times, so they are registered without deskewing. With ``skip_bad`` an
+    unreadable file is skipped and logged (its index is its place in name order)."""
+
+    TOPIC = "(scan files)"
+
+    def __init__(self, path: str | Path, *, skip_bad: bool = False) -> None:
+        from slam_pr.io.bag import SkipLog
+
+        self.folder = ScanFolder(path)
+        if not len(self.folder):
+            raise InputError(f"no scan files ({', '.join(EXTENSIONS)})", file=path)
+        self.paths = (self.folder.path,)
+        self.name = str(self.folder.path)
+        self.pointcloud_topic = self.TOPIC
+        self.topics: dict[str, str] = {}
+        self.counts = {self.TOPIC: len(self.folder)}
+        self.skip_bad = skip_bad
+        self.skipped = SkipLog()
+
+    def __len__(self) -> int:
+        return len(self.folder)
+
+    def __iter__(self) -> Iterator[Scan]:
+        for index in range(len(self.folder)):
+            try:
+                yield self.folder[index]
+            except InputError as err:
+                if not self.skip_bad:
+                    raise
+                self.skipped.add(self.TOPIC, index, f"{self.folder.files[index].name}: {err.reason}")
+
+    def __enter__(self) -> ScanFolderReader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None

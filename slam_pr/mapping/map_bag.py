@@ -1,4 +1,5 @@
-"""``slam-pr map``: read a bag's scans, run :class:`LoopClosure` over them, write the outputs.
+"""``slam-pr map``: read a bag's scans (or a folder of scan files), run :class:`LoopClosure` over
+them, write the outputs.
 
 Segments: ``segments_file`` (``segments.json`` or HORTO row boxes) or, without one, segments
 derived from the trajectory. Polygons in a ``world`` frame (simulated sequences) are placed in
@@ -62,7 +63,7 @@ def map_bag(
     before the bag is read); None builds the one the config names."""
     config = config or MapConfig()
     start = time.perf_counter()
-    with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
+    with _open_input(bag, topic, skip_bad) as reader:
         _check_out_dir(out_dir, reader.paths, overwrite)
         scan_topic = reader.pointcloud_topic
         segments = None
@@ -140,6 +141,18 @@ def _gnss_fixes(reader, topic: str) -> list[tuple[int, np.ndarray, np.ndarray]]:
         raise InputError(f"graph.gnss is on but none of its {reader.counts.get(topic, 0)} messages is a fix with "
                          f"a known covariance ({rec.dropped} without a fix)", file=reader.name, topic=topic)
     return fixes[::-1]
+
+
+def _open_input(bag: PathsLike, topic: str | None, skip_bad: bool):
+    """The bag's reader, or a folder of scan files read the same way (no topics, no per-point times)."""
+    from slam_pr.io.scan_folder import ScanFolderReader, is_scan_folder
+
+    if is_scan_folder(bag):
+        if topic is not None:
+            raise ConfigError(f"{bag if not isinstance(bag, (list, tuple)) else bag[0]}: a folder of scan files "
+                              "has no topics; leave out --topic")
+        return ScanFolderReader(bag[0] if isinstance(bag, (list, tuple)) else bag, skip_bad=skip_bad)
+    return open_bag(bag, topic=topic, skip_bad=skip_bad)
 
 
 def _check_out_dir(out_dir: str | Path, bags: tuple[Path, ...], overwrite: bool = False) -> None:
