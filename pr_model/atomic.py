@@ -10,7 +10,7 @@ import errno
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 
@@ -55,6 +55,53 @@ def atomic_path(final: str | Path, *, directory: bool = False) -> Iterator[Path]
         else:
             tmp.unlink(missing_ok=True)
         raise
+
+
+def replace_together(folder: str | Path, staged: dict[str, Path], replaces: Iterable[str] = ()) -> None:
+    """Move each ``staged`` file or folder into ``folder`` under its name, as one set.
+
+    What ``folder`` held under those names, and under ``replaces`` (earlier outputs this set
+    makes stale), is moved aside first and removed once every new one is in. If a move fails or
+    is interrupted, the new ones are taken out and the earlier ones put back, so ``folder`` never
+    holds a mix of two sets. Staged paths must lie on ``folder``'s file system (a staging folder
+    inside it), so that each move is a rename.
+    """
+    folder = Path(folder)
+    aside = Path(tempfile.mkdtemp(prefix=".previous.tmp-", dir=folder))
+    moved_aside: list[str] = []
+    moved_in: list[str] = []
+    try:
+        for name in dict.fromkeys([*staged, *replaces]):
+            if os.path.lexists(folder / name):
+                os.replace(folder / name, aside / name)
+                moved_aside.append(name)
+        for name, path in staged.items():
+            os.replace(path, folder / name)
+            moved_in.append(name)
+    except BaseException:
+        for name in moved_in:
+            _remove(folder / name)
+        lost = []
+        for name in moved_aside:
+            try:
+                os.replace(aside / name, folder / name)
+            except OSError:
+                lost.append(name)
+        if lost:  # keep what could not be put back rather than removing it
+            keep = folder / f"previous-{os.getpid()}"
+            os.replace(aside, keep)
+            raise OSError(f"{folder}: moving the new files in failed, and the earlier {', '.join(lost)} could not be "
+                          f"put back; they are in {keep}")
+        shutil.rmtree(aside, ignore_errors=True)
+        raise
+    shutil.rmtree(aside, ignore_errors=True)
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        path.unlink(missing_ok=True)
 
 
 def atomic_write_text(final: str | Path, text: str) -> None:

@@ -238,3 +238,30 @@ def test_a_ray_that_hits_otherwise_changes_only_its_own_point(sensor):
     assert len(b0) == len(a0) - 1 and same.sum() == len(a0) - 1  # that one point is gone
     np.testing.assert_array_equal(a0[same], b0)  # every other point as it was, noise and intensity included
     assert a1.tobytes() == b1.tobytes()  # and the next sweep is untouched
+
+
+def test_a_failed_simulation_leaves_the_earlier_sequence_whole(tmp_path):
+    """The bag, ground truth, segments and simulation.yaml are moved in as one set: a run that
+    stops half-way leaves the earlier sequence's files as they were, none of its own."""
+    import hashlib
+
+    from conftest import small_config
+    from slam_pr.sim.sequence import simulate
+
+    def snapshot():
+        return {p.relative_to(tmp_path).as_posix(): hashlib.md5(p.read_bytes()).hexdigest()
+                for p in tmp_path.rglob("*") if p.is_file()}
+
+    simulate(small_config(max_scans=4), tmp_path)
+    before = snapshot()
+
+    def stop(done: int, total: int) -> None:
+        if done == 3:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        simulate(small_config(max_scans=4, seed=1), tmp_path, progress=stop)
+    assert snapshot() == before and not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    result = simulate(small_config(max_scans=4, seed=1), tmp_path)
+    assert result.bag.parent == tmp_path and snapshot() != before
+    assert str(tmp_path) in (tmp_path / "simulation.yaml").read_text()  # the final paths, not the staging folder's

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pr_model.atomic import atomic_write_bytes, atomic_write_text
+from pr_model.atomic import atomic_write_bytes, atomic_write_text, replace_together
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.io.tum import write_tum
 
@@ -101,12 +101,11 @@ def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: 
     """Write every output of a finished run into ``out_dir``; returns the paths written.
     ``run.json`` is written last, with the peak memory including building the global map.
 
-    The outputs replace an earlier run's as one set. The new files are written into a staging
-    folder; the earlier run's files (its outputs, and the :data:`STALE` evaluation files) are
-    moved aside into it, the new ones moved in, and only then is the staging folder removed. If
-    anything fails or is interrupted on the way, the new files are taken out and the earlier
-    ones put back, so the folder never holds a mix of two runs (an earlier ``segments.json``
-    beside a run that derived its segments, say)."""
+    The outputs replace an earlier run's as one set (:func:`pr_model.atomic.replace_together`):
+    written into a staging folder, then moved in, the earlier run's files (its outputs, and the
+    :data:`STALE` evaluation files) moved aside and put back if anything fails, so the folder
+    never holds a mix of two runs (an earlier ``segments.json`` beside a run that derived its
+    segments, say)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     for name in OUTPUTS + STALE:
@@ -116,34 +115,9 @@ def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: 
     staging = Path(tempfile.mkdtemp(prefix=".slam-pr-map.tmp-", dir=out))
     try:
         staged = _write(staging, lc, result, run)
-        previous = staging / ".previous"
-        previous.mkdir()
-        moved_aside: list[str] = []
-        moved_in: list[str] = []
-        try:
-            for name in OUTPUTS + STALE:
-                if os.path.lexists(out / name):
-                    os.replace(out / name, previous / name)
-                    moved_aside.append(name)
-            for name, path in staged.items():
-                os.chmod(path, 0o644)
-                os.replace(path, out / name)
-                moved_in.append(name)
-        except BaseException:
-            for name in moved_in:
-                (out / name).unlink(missing_ok=True)
-            lost = []
-            for name in moved_aside:
-                try:
-                    os.replace(previous / name, out / name)
-                except OSError:
-                    lost.append(name)
-            if lost:  # keep what could not be put back rather than removing it with the staging folder
-                keep = out / f"slam-pr-map.previous-{os.getpid()}"
-                os.replace(previous, keep)
-                raise OSError(f"{out}: writing the outputs failed, and the earlier run's {', '.join(lost)} "
-                              f"could not be put back; they are in {keep}")
-            raise
+        for path in staged.values():
+            os.chmod(path, 0o644)
+        replace_together(out, staged, replaces=OUTPUTS + STALE)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return {name: out / name for name in staged}

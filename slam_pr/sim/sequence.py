@@ -11,12 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 import json
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from pr_model.atomic import atomic_write_text
+from pr_model.atomic import atomic_write_text, replace_together
 from slam_pr.errors import ConfigError
 from slam_pr.geometry import invert
 from slam_pr.io.bag_writer import BagWriter
@@ -159,6 +161,20 @@ def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, pro
     path = bag_path(out_dir, config.resolved())
     _refuse_mixing(out_dir, path, horto)
     out_dir.mkdir(parents=True, exist_ok=True)
+    # Everything is written into a staging folder and moved in as one set at the end, so a run
+    # that fails leaves an earlier sequence in out_dir whole, not mixed with half of this one.
+    staging = Path(tempfile.mkdtemp(prefix=".slam-pr-simulate.tmp-", dir=out_dir))
+    try:
+        result = _simulate_into(config, staging, path, horto, progress)
+        replace_together(out_dir, {p.name: p for p in staging.iterdir()})
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return result
+
+
+def _simulate_into(config: SimConfig, out_dir: Path, final_bag: Path, horto: bool, progress: Progress | None) -> SimResult:
+    """Write the sequence into ``out_dir`` (the staging folder); the result names ``final_bag``."""
+    path = out_dir / final_bag.name
     sim = Simulation(config)
     cfg = sim.config
     frame = FRAME_LIDAR[sim.spec.layout]
@@ -210,8 +226,8 @@ def simulate(config: SimConfig, out_dir: str | Path, *, horto: bool = False, pro
     write_tum(out_dir / "ground_truth.tum", sim.stamps_ns, sim.poses)
     sim.world.segments.save(out_dir / "segments.json")
     result = SimResult(
-        out_dir=out_dir,
-        bag=path,
+        out_dir=final_bag.parent,
+        bag=final_bag,
         config=cfg,
         num_scans=sim.num_scans,
         lost_scans=sim.lost_scans,
