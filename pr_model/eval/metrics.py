@@ -23,15 +23,38 @@ RankFn = Callable[[int, int, int], np.ndarray]
 """rank(query_index, database_end, k) -> indices (<= k) of the nearest database scans [0, end)."""
 
 
+def exact_topk(query: np.ndarray, database: np.ndarray, approx_sq: np.ndarray, k: int,
+               largest_sq: float | None = None, rounding: float = float(np.finfo(np.float64).eps)) -> np.ndarray:
+    """Indices of the ``k`` finite-distance rows of ``database`` nearest to ``query``, nearest
+    first, equal distances by index.
+
+    ``approx_sq`` (N,) are squared distances from ``|a|^2 + |b|^2 - 2 a.b`` (one matrix product
+    for all pairs; ``inf`` where a row may not be retrieved). They pick the candidates, with a
+    margin for their rounding, which are then ranked by distances computed from the differences:
+    those are exact for equal descriptors (0) and do not depend on how the product was blocked.
+    ``largest_sq``: the largest squared norm in ``database`` (computed when None); ``rounding``:
+    the machine epsilon of the precision ``approx_sq`` was computed in.
+    """
+    finite = np.isfinite(approx_sq)
+    k = min(k, int(finite.sum()))
+    if k == 0:
+        return np.zeros(0, np.int64)
+    kth = np.partition(np.where(finite, approx_sq, np.inf), k - 1)[k - 1]
+    if largest_sq is None:
+        largest_sq = float((database[finite] ** 2).sum(1).max())
+    scale = float(query @ query) + largest_sq
+    cand = np.flatnonzero(finite & (approx_sq <= kth + 64 * rounding * scale))
+    exact = np.sqrt(((database[cand] - query) ** 2).sum(1))
+    return cand[np.lexsort((cand, exact))][:k]
+
+
 def earlier_topk_euclidean(descriptors: np.ndarray, k: int, window: int, chunk: int = 512) -> np.ndarray:
     """(N, k) nearest earlier scans (index < q - window) by Euclidean descriptor distance,
     nearest first, -1 where the database has fewer than k scans.
 
     The ranking is that of the exact distances, equal ones by scan index (the earlier scan
     first), as the models' ``rank`` gives: it does not depend on rounding
-    (:func:`~pr_model.models.base.exact_topk`)."""
-    from pr_model.models.base import exact_topk
-
+    (:func:`exact_topk`)."""
     exact_desc = np.asarray(descriptors, dtype=np.float64)
     desc = exact_desc.astype(np.float32)  # the product in float32 (BLAS, 2-4x faster); ties re-ranked exactly
     n = len(desc)

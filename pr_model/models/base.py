@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from pr_model.eval.metrics import exact_topk
+
 
 class PlaceRecognitionModel(nn.Module):
     """Base class. Subclasses set ``name`` and ``descriptor_dim`` and implement ``preprocess``,
@@ -95,31 +97,6 @@ class PlaceRecognitionModel(nn.Module):
         else:
             idx = np.argsort(dist, axis=1, kind="stable")[:, :k]
         return idx, np.take_along_axis(dist, idx, axis=1)
-
-
-def exact_topk(query: np.ndarray, database: np.ndarray, approx_sq: np.ndarray, k: int,
-               largest_sq: float | None = None, rounding: float = float(np.finfo(np.float64).eps)) -> np.ndarray:
-    """Indices of the ``k`` finite-distance rows of ``database`` nearest to ``query``, nearest
-    first, equal distances by index.
-
-    ``approx_sq`` (N,) are squared distances from ``|a|^2 + |b|^2 - 2 a.b`` (one matrix product
-    for all pairs; ``inf`` where a row may not be retrieved). They pick the candidates, with a
-    margin for their rounding, which are then ranked by distances computed from the differences:
-    those are exact for equal descriptors (0) and do not depend on how the product was blocked.
-    ``largest_sq``: the largest squared norm in ``database`` (computed when None); ``rounding``:
-    the machine epsilon of the precision ``approx_sq`` was computed in.
-    """
-    finite = np.isfinite(approx_sq)
-    k = min(k, int(finite.sum()))
-    if k == 0:
-        return np.zeros(0, np.int64)
-    kth = np.partition(np.where(finite, approx_sq, np.inf), k - 1)[k - 1]
-    if largest_sq is None:
-        largest_sq = float((database[finite] ** 2).sum(1).max())
-    scale = float(query @ query) + largest_sq
-    cand = np.flatnonzero(finite & (approx_sq <= kth + 64 * rounding * scale))
-    exact = np.sqrt(((database[cand] - query) ** 2).sum(1))
-    return cand[np.lexsort((cand, exact))][:k]
 
 
 def as_cloud(points: np.ndarray) -> np.ndarray:

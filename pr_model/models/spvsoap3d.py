@@ -59,6 +59,13 @@ MAX_COORDINATE_M = 10_000.0
 coordinates far beyond any LiDAR's range would overflow the voxel hashing."""
 
 
+def _check_ranges(model: str, rule: str, **checks: tuple[Any, bool]) -> None:
+    """A ValueError naming every setting whose check (``name=(value, ok)``) failed, and ``rule``."""
+    bad = [f"{name}={value}" for name, (value, ok) in checks.items() if not ok]
+    if bad:
+        raise ValueError(f"{model}: out of range: {', '.join(bad)} ({rule})")
+
+
 class _VoxelModel(PlaceRecognitionModel):
     """Shared input pipeline of the SPVCNN-based models."""
 
@@ -71,13 +78,11 @@ class _VoxelModel(PlaceRecognitionModel):
                  **config: Any) -> None:
         if crop_radius is not None and crop_radius <= 0:
             raise ValueError(f"crop_radius must be > 0 m (or None), got {crop_radius}")
-        values = {"num_points": num_points, "voxel_size": voxel_size, "xyz_scale": xyz_scale,
-                  **{k: config[k] for k in ("cr", "c", "dropout") if k in config}}
-        valid = {"num_points": lambda v: v >= 1, "c": lambda v: v >= 1, "dropout": lambda v: 0 <= v < 1}
-        bad = [f"{k}={v}" for k, v in values.items() if not valid.get(k, lambda v: v > 0)(v)]
-        if bad:
-            raise ValueError(f"{self.name}: out of range: {', '.join(bad)} (num_points, c >= 1; voxel_size, xyz_scale, "
-                             "cr > 0; 0 <= dropout < 1)")
+        cr, c, dropout = config["cr"], config["c"], config["dropout"]
+        _check_ranges(self.name, "num_points, c >= 1; voxel_size, xyz_scale, cr > 0; 0 <= dropout < 1",
+                      num_points=(num_points, num_points >= 1), voxel_size=(voxel_size, voxel_size > 0),
+                      xyz_scale=(xyz_scale, xyz_scale > 0), cr=(cr, cr > 0), c=(c, c >= 1),
+                      dropout=(dropout, 0 <= dropout < 1))
         super().__init__(num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius,
                          **config)
         self.num_points, self.voxel_size, self.xyz_scale = num_points, voxel_size, xyz_scale
@@ -159,10 +164,8 @@ class SPVSoAP3D(_VoxelModel):
         pos_max_range: float = 40.0,
         pos_heights: Sequence[float] = (-1.5, 3.5),
     ) -> None:
-        bad = [f"{k}={v}" for k, v, ok in (("d", d, d >= 1), ("log_eps", log_eps, log_eps > 0),
-                                             ("pn_init", pn_init, 0 <= pn_init <= 1)) if not ok]
-        if bad:
-            raise ValueError(f"spvsoap3d: out of range: {', '.join(bad)} (d >= 1, log_eps > 0, 0 <= pn_init <= 1)")
+        _check_ranges(self.name, "d >= 1, log_eps > 0, 0 <= pn_init <= 1", d=(d, d >= 1),
+                      log_eps=(log_eps, log_eps > 0), pn_init=(pn_init, 0 <= pn_init <= 1))
         extra = {}
         if positional:
             if not (pos_max_range > 0 and len(pos_heights) == 2 and pos_heights[1] > pos_heights[0]):
@@ -205,8 +208,7 @@ class LOGG3D(_VoxelModel):
         xyz_scale: float = 30.0,
         crop_radius: float | None = None,
     ) -> None:
-        if not power > 0:
-            raise ValueError(f"logg3d: out of range: power={power} (> 0)")
+        _check_ranges(self.name, "power > 0", power=(power, power > 0))
         super().__init__(
             num_points=num_points, voxel_size=voxel_size, xyz_scale=xyz_scale, crop_radius=crop_radius, cr=cr, c=c,
             power=power, dropout=dropout,

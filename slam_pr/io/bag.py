@@ -356,12 +356,10 @@ def _pending_is_off(pending: tuple, new: tuple, previous: tuple | None) -> bool:
     """Of two scans out of order, ``(scan, index, log_time)`` each, whether the earlier-read one
     is the scan to skip: its header stamp strays further from its log time than the new one's,
     measured against the last good scan's offset, and the new one still follows that scan."""
-    if previous is None:
+    if previous is None or new[0].stamp_ns <= previous[0].stamp_ns:
         return False
-    offset = lambda item: item[0].stamp_ns - item[2]  # noqa: E731
-    if new[0].stamp_ns <= previous[0].stamp_ns:
-        return False
-    return abs(offset(pending) - offset(previous)) > abs(offset(new) - offset(previous))
+    pending_off, new_off, previous_off = (scan.stamp_ns - log_time for scan, _, log_time in (pending, new, previous))
+    return abs(pending_off - previous_off) > abs(new_off - previous_off)
 
 
 def _not_after(stamp: int, before: int, whose: str) -> str:

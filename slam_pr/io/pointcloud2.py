@@ -248,12 +248,12 @@ def _relative_times(raw: np.ndarray, stamp: Any, name: str, fail: Any) -> np.nda
                 f"relative seconds within {MAX_SWEEP_S} s nor absolute seconds/nanoseconds "
                 f"within {ABSOLUTE_WINDOW_S} s of header.stamp {sec + nanosec * 1e-9:.9f}"
             )
-    if unit.startswith("absolute"):
-        step = float(np.spacing(np.abs(np.asarray(med, dtype=raw.dtype))))
-        step *= 1e-9 if unit == "absolute ns" else 1.0
+    if unit in ("absolute s", "absolute ns"):
+        seconds = 1e-9 if unit == "absolute ns" else 1.0
+        step = float(np.spacing(np.abs(np.asarray(med, dtype=raw.dtype)))) * seconds
         if step > 1e-4:  # float32 holds an epoch time to 128 s: the sweep's times would all be one value
-            raise fail(f"per-point time field {name!r} holds {unit[9:]} since the epoch in {raw.dtype}, which "
-                       f"resolves them to {step:.3g} s only: no sweep can be deskewed from it")
+            raise fail(f"per-point time field {name!r} holds {unit.split()[1]} since the epoch in {raw.dtype}, "
+                       f"which resolves them to {step:.3g} s only: no sweep can be deskewed from it")
     span = float(rel.max() - rel.min())
     if span > MAX_SWEEP_S:
         raise fail(

@@ -171,7 +171,7 @@ def _covariance_problem(cov: np.ndarray, kind: int) -> str | None:
     try:
         navsatfix_covariance_enu(cov, kind)
     except ValueError as e:
-        return f"{e}: {np.asarray(cov).ravel().tolist()}" if "variance" in str(e) else str(e)
+        return f"{e} (position_covariance {np.asarray(cov).ravel().tolist()})"
     return None
 
 

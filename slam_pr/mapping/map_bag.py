@@ -148,10 +148,10 @@ def _open_input(bag: PathsLike, topic: str | None, skip_bad: bool):
     from slam_pr.io.scan_folder import ScanFolderReader, is_scan_folder
 
     if is_scan_folder(bag):
+        folder = bag[0] if isinstance(bag, (list, tuple)) else bag
         if topic is not None:
-            raise ConfigError(f"{bag if not isinstance(bag, (list, tuple)) else bag[0]}: a folder of scan files "
-                              "has no topics; leave out --topic")
-        return ScanFolderReader(bag[0] if isinstance(bag, (list, tuple)) else bag, skip_bad=skip_bad)
+            raise ConfigError(f"{folder}: a folder of scan files has no topics; leave out --topic")
+        return ScanFolderReader(folder, skip_bad=skip_bad)
     return open_bag(bag, topic=topic, skip_bad=skip_bad)
 
 
