@@ -106,3 +106,26 @@ def test_an_error_is_one_line_that_holds_its_whole_path(tmp_path):
 def test_missing_file(tmp_path):
     res = run_cli("info", str(tmp_path / "nope.bag"))
     assert res.returncode == 1 and "nope.bag" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_info_on_a_bag_without_messages_says_it_is_empty(tmp_path):
+    """A bag with no message at all, or a point-cloud topic with none, is summarised (duration
+    0 s, the empty topic named as such) with exit status 0: it is a readable bag, not an error."""
+    from rosbags.rosbag1 import Writer
+
+    from slam_pr.io.bag_writer import BagWriter
+
+    nothing = tmp_path / "nothing.bag"
+    with BagWriter(nothing, "ros1"):
+        pass
+    no_scans = tmp_path / "no scans.bag"
+    with Writer(no_scans) as writer:
+        writer.add_connection("/points", "sensor_msgs/msg/PointCloud2", typestore=BagWriter(no_scans, "ros1").typestore)
+    for bag, expected in ((nothing, ["time:     empty (no messages, duration 0 s)", "topics:   none",
+                                     "point cloud topic: none"]),
+                          (no_scans, ["time:     empty (no messages, duration 0 s)",
+                                      "point cloud topic: /points (no messages)"])):
+        res = run_cli("info", str(bag))
+        assert res.returncode == 0 and not res.stderr, res.stderr
+        lines = res.stdout.splitlines()
+        assert all(line in lines for line in expected), res.stdout

@@ -109,19 +109,25 @@ class BagInfo:
         return (self.end_ns - self.start_ns) * 1e-9
 
     def format(self) -> str:
-        """Plain-text table of the summary."""
+        """Plain-text table of the summary; a bag without messages reads as empty, duration 0 s."""
         lines = [f"bag:      {', '.join(str(p) for p in self.paths)}", f"storage:  {self.storage}"]
         if self.start_ns is not None and self.end_ns is not None:
             lines.append(
                 f"time:     {self.start_ns * 1e-9:.3f} .. {self.end_ns * 1e-9:.3f} s "
                 f"({self.duration:.3f} s)"
             )
-        name_w = max([len("topic")] + [len(t.name) for t in self.topics])
-        type_w = max([len("type")] + [len(t.msgtype) for t in self.topics])
-        lines.append(f"{'topic':<{name_w}}  {'type':<{type_w}}  {'count':>7}")
-        lines += [f"{t.name:<{name_w}}  {t.msgtype:<{type_w}}  {t.count:>7}" for t in self.topics]
+        else:
+            lines.append("time:     empty (no messages, duration 0 s)")
+        if self.topics:
+            name_w = max([len("topic")] + [len(t.name) for t in self.topics])
+            type_w = max([len("type")] + [len(t.msgtype) for t in self.topics])
+            lines.append(f"{'topic':<{name_w}}  {'type':<{type_w}}  {'count':>7}")
+            lines += [f"{t.name:<{name_w}}  {t.msgtype:<{type_w}}  {t.count:>7}" for t in self.topics]
+        else:
+            lines.append("topics:   none")
         if self.pointcloud_topic is not None:
-            lines.append(f"point cloud topic: {self.pointcloud_topic}")
+            empty = any(t.name == self.pointcloud_topic and t.count == 0 for t in self.topics)
+            lines.append(f"point cloud topic: {self.pointcloud_topic}{' (no messages)' if empty else ''}")
         elif self.pointcloud_candidates:
             lines.append(f"point cloud topic: choose one of {', '.join(self.pointcloud_candidates)}")
         else:
