@@ -16,7 +16,8 @@ class Scan:
             measured (that is, not deskewed).
         times: (N,) float64 seconds relative to ``stamp_ns`` (may be negative when the stamp is
             the end of the sweep), or None when the cloud carries no per-point time.
-        intensity: (N,) float32 in the sensor's own units, or None.
+        intensity: (N,) float32 in the sensor's own units, or None; the readers make it finite
+            (:func:`finite_intensity`).
         stamp_ns: ``header.stamp`` in nanoseconds since the epoch; the scan's time.
         frame_id: ``header.frame_id``.
     """
@@ -43,3 +44,11 @@ class Scan:
     def stamp(self) -> float:
         """``header.stamp`` in seconds (float; use ``stamp_ns`` for exact arithmetic)."""
         return self.stamp_ns * 1e-9
+
+
+def finite_intensity(values: np.ndarray) -> np.ndarray:
+    """``values`` as float32 intensities, with a NaN or infinite one set to 0.
+
+    The point keeps its place: its geometry does not depend on its intensity, and 0 is what a
+    scan without intensity is described with."""
+    return np.nan_to_num(np.asarray(values).astype(np.float32), copy=False, nan=0.0, posinf=0.0, neginf=0.0)

@@ -108,6 +108,20 @@ def test_organised_cloud_with_row_padding_and_nans_keeps_times_and_intensity_ali
     assert (np.diff(x) > 0).all()
 
 
+def test_a_nan_or_infinite_intensity_keeps_its_point_with_intensity_zero():
+    """Geometry does not depend on intensity: the point stays, with times still aligned, and the
+    descriptor sees 0 (as for a scan without intensity), not a NaN."""
+    rec = np.zeros(5, velodyne_dtype())
+    rec["x"], rec["y"], rec["z"] = np.arange(1, 6), 2.0, 3.0
+    rec["time"] = np.linspace(0.0, 0.04, 5)
+    rec["intensity"] = [10, np.nan, 30, np.inf, -np.inf]
+    rec["x"][2] = np.nan  # a point without geometry is still dropped, intensity and all
+    scan = decode(hand_cloud(rec))
+    np.testing.assert_array_equal(scan.points[:, 0], [1, 2, 4, 5])
+    np.testing.assert_array_equal(scan.intensity, np.array([10, 0, 0, 0], np.float32))
+    np.testing.assert_allclose(scan.times, rec["time"][[0, 1, 3, 4]], atol=1e-9)
+
+
 @pytest.mark.parametrize(
     ("name", "fmt", "raw", "expected"),
     [

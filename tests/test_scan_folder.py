@@ -94,6 +94,18 @@ def test_pcd_ascii_and_binary_with_mixed_types_and_counts(tmp_path: Path) -> Non
     _check(read_scan_file(tmp_path / "b.pcd"))
 
 
+def test_a_nan_or_infinite_intensity_keeps_its_point_with_intensity_zero(tmp_path: Path) -> None:
+    intensity = np.array([np.nan, 200, 0, np.inf, 1, -np.inf])
+    np.c_[XYZ, intensity].astype("<f4").tofile(tmp_path / "a.bin")
+    _ply(tmp_path / "b.ply", "ascii", [("x", "float"), ("y", "float"), ("z", "float"), ("intensity", "float")],
+         np.c_[XYZ, intensity])
+    _pcd(tmp_path / "c.pcd", "binary", np.c_[XYZ, intensity].astype("<f4").tobytes())
+    for name in ("a.bin", "b.ply", "c.pcd"):
+        scan = read_scan_file(tmp_path / name)
+        np.testing.assert_allclose(scan.points, XYZ[KEPT], rtol=1e-6)
+        np.testing.assert_array_equal(scan.intensity, np.array([0, 200, 0, 0], np.float32), err_msg=name)
+
+
 def test_pcd_binary_compressed_with_literals_and_back_references(tmp_path: Path) -> None:
     # The body is column-major (6 x, 6 y, 6 z, 6 intensity, float32) and LZF-packed. Hand-packed
     # here: literal runs (ctrl < 32), then back-references given as (length, distance).

@@ -37,7 +37,8 @@ Per-point time
 
 Intensity
     The first field present among :data:`INTENSITY_FIELDS` (``intensity``, ``i``,
-    ``reflectivity``), as float32 in the sensor's own units; None when there is none.
+    ``reflectivity``), as float32 in the sensor's own units; None when there is none. A NaN or
+    infinite intensity of a point with valid x, y, z becomes 0, and the point is kept.
 
 Encoding (:func:`encode`) is the inverse for simulated data: a structured array whose dtype,
 padding included, becomes the ``PointField`` list.
@@ -51,7 +52,7 @@ from typing import Any
 import numpy as np
 
 from slam_pr.errors import InputError
-from slam_pr.scan import Scan
+from slam_pr.scan import Scan, finite_intensity
 
 TIME_FIELDS: tuple[str, ...] = ("t", "time", "timestamp", "offset_time")
 """Per-point time field names, in order of preference."""
@@ -202,7 +203,7 @@ def decode(
     times = None
     if time_name is not None:
         times = _relative_times(cols[time_name][keep], msg.header.stamp, time_name, fail)
-    intensity = None if inten_name is None else cols[inten_name][keep].astype(np.float32)
+    intensity = None if inten_name is None else finite_intensity(cols[inten_name][keep])
     return Scan(points, times, intensity, stamp_ns, str(msg.header.frame_id))
 
 

@@ -10,8 +10,8 @@ Small numpy parsers, because Open3D's readers drop intensity:
   and COUNT, with ``x y z`` required and ``intensity`` optional.
 
 Points are in the sensor frame, metres. Non-finite points and points at exactly (0, 0, 0), which
-drivers emit for beams with no return, are dropped. Files carry no per-point time, so
-``Scan.times`` is None.
+drivers emit for beams with no return, are dropped; a NaN or infinite intensity of a kept point
+becomes 0. Files carry no per-point time, so ``Scan.times`` is None.
 
 Stamps: a file alone has none, so :func:`read_scan_file` takes one. :class:`ScanFolder` reads
 them from a timestamps file, one stamp per scan in name order (seconds with a decimal point, or
@@ -31,7 +31,7 @@ import numpy as np
 
 from pr_model.horto import parse_stamp_ns
 from slam_pr.errors import InputError
-from slam_pr.scan import Scan
+from slam_pr.scan import Scan, finite_intensity
 
 EXTENSIONS = (".bin", ".ply", ".pcd")
 INTENSITY_NAMES = ("intensity", "scalar_intensity")
@@ -270,7 +270,7 @@ def read_scan_file(path: str | Path, stamp_ns: int = 0, frame_id: str = "") -> S
                          file=path)
     points = np.stack([fields[a].astype(np.float64).reshape(-1) for a in "xyz"], axis=1)
     name = next((n for n in INTENSITY_NAMES if n in fields and fields[n].ndim == 1), None)
-    intensity = None if name is None else fields[name].astype(np.float32)
+    intensity = None if name is None else finite_intensity(fields[name])
     keep = np.all(np.isfinite(points), axis=1) & np.any(points != 0.0, axis=1)
     if not keep.any():
         raise InputError(f"no points: {'empty' if not len(points) else f'all {len(points)} are NaN or at the origin'}",
