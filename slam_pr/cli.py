@@ -228,10 +228,18 @@ def evaluate(
     map_dir: Path = typer.Argument(..., help="Output folder of slam-pr map (trajectory.tum, odometry.tum, loops.csv)."),
     reference: Path = typer.Option(
         ..., "--reference", "-r",
-        help="TUM file, or a bag with nav_msgs/Odometry (default /ground_truth) or sensor_msgs/NavSatFix (/gnss).",
+        help="TUM file, or a bag with nav_msgs/Odometry (default /ground_truth), sensor_msgs/NavSatFix (/gnss) "
+             "or TF (see --reference-tf).",
     ),
     reference_topic: Optional[str] = typer.Option(
-        None, "--reference-topic", help="Bag topic of the reference; default /ground_truth, else the only Odometry, else /gnss."
+        None, "--reference-topic",
+        help="Bag topic of the reference; default /ground_truth, else the only Odometry, else /gnss; "
+             "with --reference-tf, /tf.",
+    ),
+    reference_tf: Optional[tuple[str, str]] = typer.Option(
+        None, "--reference-tf", metavar="PARENT CHILD",
+        help="Reference poses of frame CHILD in frame PARENT, from the bag's tf2_msgs/TFMessage topic (transforms "
+             "published directly between the two).",
     ),
     tolerance: float = typer.Option(0.05, "--tolerance", min=0.0, help="s, largest stamp difference of a pose pair."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the report; default MAP_DIR."),
@@ -239,7 +247,8 @@ def evaluate(
     """Drift (ATE, RPE, KITTI %) before and after loop closure, and loop precision/recall, against a reference."""
     from slam_pr.evaluation import evaluate_run
 
-    ev = evaluate_run(map_dir, reference, topic=reference_topic, tolerance_s=tolerance, out_dir=out)
+    ev = evaluate_run(map_dir, reference, topic=reference_topic, tf_frames=reference_tf, tolerance_s=tolerance,
+                      out_dir=out)
     _print_summary("evaluated", ev.summary())
 
 

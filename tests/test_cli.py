@@ -129,3 +129,40 @@ def test_info_on_a_bag_without_messages_says_it_is_empty(tmp_path):
         assert res.returncode == 0 and not res.stderr, res.stderr
         lines = res.stdout.splitlines()
         assert all(line in lines for line in expected), res.stdout
+
+
+def test_evaluate_takes_its_reference_from_tf_between_two_frames(tmp_path):
+    """Poses of base_link in map on /tf are a reference like Odometry: the same drive seen from
+    another frame has no error, and the bag's other transforms are not mixed in. Frames with no
+    transform between them are one line naming the bag and both frames, and exit status 1."""
+    import json
+
+    import numpy as np
+
+    from slam_pr.geometry import pose_matrix, rpy_to_matrix
+    from slam_pr.io.bag_writer import BagWriter
+    from slam_pr.io.tum import write_tum
+
+    n = 30
+    stamps = 1_700_000_000_000_000_000 + 100_000_000 * np.arange(n)
+    yaw = np.radians(np.linspace(0.0, 90.0, n))  # a quarter circle of 10 m radius
+    truth = pose_matrix(np.stack([10 * np.sin(yaw), 10 * (1 - np.cos(yaw)), 0 * yaw], 1), rpy_to_matrix(0, 0, yaw))
+    (tmp_path / "map").mkdir()
+    write_tum(tmp_path / "map" / "trajectory.tum", stamps, pose_matrix([5.0, -3.0, 1.0], rpy_to_matrix(0, 0, 1.0)) @ truth)
+    bag = tmp_path / "tf.bag"
+    with BagWriter(bag, "ros1") as writer:
+        for stamp, pose in zip(stamps, truth):
+            writer.write_tf("/tf", int(stamp), "map", "base_link", pose)
+            writer.write_tf("/tf", int(stamp), "base_link", "lidar", pose_matrix([0.0, 0.0, 1.5], np.eye(3)))
+
+    res = run_cli("evaluate", str(tmp_path / "map"), "-r", str(bag), "--reference-tf", "map", "base_link",
+                  "-o", str(tmp_path / "report"))
+    assert res.returncode == 0, res.stderr
+    ev = json.loads((tmp_path / "report" / "evaluation.json").read_text())
+    assert ev["reference"]["source"] == "tf2_msgs/TFMessage map -> base_link" and ev["reference"]["records"] == n
+    assert ev["alignment"] == "SE(3)" and ev["headline"]["ate_after_m"] < 1e-6
+
+    res = run_cli("evaluate", str(tmp_path / "map"), "-r", str(bag), "--reference-tf", "map", "odom")
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 1 and len(lines) == 1, res.stderr
+    assert str(bag) in lines[0] and "no transform from map to odom" in lines[0] and "map -> base_link" in lines[0]

@@ -418,16 +418,23 @@ def test_references_with_nothing_usable_are_clear_errors(tmp_path, mapped):
             bag.write_tf("/tf", T0_NS + k * DT_NS, "map", "base_link", pose(float(k)))
     with pytest.raises(InputError, match="no nav_msgs/msg/Odometry or sensor_msgs/msg/NavSatFix topic") as e:
         load_reference(tf_only)
-    assert "tf.bag" in str(e.value) and "/tf" in str(e.value)
-    with pytest.raises(InputError, match="carries tf2_msgs/msg/TFMessage") as e:
+    assert "tf.bag" in str(e.value) and "/tf" in str(e.value) and "--reference-tf PARENT CHILD" in str(e.value)
+    with pytest.raises(InputError, match="carries tf2_msgs/msg/TFMessage: name the reference's two frames") as e:
         load_reference(tf_only, "/tf")
     assert "topic /tf" in str(e.value)
+    ref = load_reference(tf_only, tf_frames=("map", "base_link"))  # the poses of base_link in map
+    assert ref.source == "tf2_msgs/TFMessage map -> base_link" and ref.frame == "map" and ref.has_orientation
+    np.testing.assert_allclose(ref.positions[:, 0], [0.0, 1.0, 2.0])
+    with pytest.raises(InputError, match=r"tf.bag: topic /tf: no transform from base_link to map"):
+        load_reference(tf_only, tf_frames=("base_link", "map"))
     short = tmp_path / "short.tum"
     write_tum(short, stamps(2), np.array([pose(), pose(1.0)]))
     with pytest.raises(InputError, match="only 2 usable poses"):
         load_reference(short)
     with pytest.raises(InputError, match="applies to a bag"):
         load_reference(mapped.gt, "/ground_truth")
+    with pytest.raises(InputError, match=r"a reference TF \(map -> base_link\) applies to a bag"):
+        load_reference(mapped.gt, tf_frames=("map", "base_link"))
     # A reference from another time: nothing pairs, and the message says so.
     later = tmp_path / "later.tum"
     write_tum(later, mapped.stamps + 3_600_000_000_000, mapped.world)

@@ -63,7 +63,9 @@ def test_odometry_tf_and_fixes_round_trip(tmp_path, fmt):
         np.testing.assert_allclose(got, poses, atol=1e-12)
         _, got = read_tf(reader, "base_link", "/os_sensor")
         np.testing.assert_allclose(got, other, atol=1e-12)
-        with pytest.raises(InputError, match="no transform from os_sensor to map"):
+        # only direct edges count, and the error lists those the topic carries
+        with pytest.raises(InputError, match=r"topic /tf: no transform from os_sensor to map \(transforms on the "
+                                             r"topic: base_link -> map, base_link -> os_sensor, map -> base_link\)"):
             read_tf(reader, "os_sensor", "map")
 
         gnss = read_navsatfix(reader, "/gps/fix")
@@ -103,6 +105,18 @@ def test_tf_messages_with_several_transforms(tmp_path):
         stamps, got = read_tf(reader, "map", "odom")
     np.testing.assert_array_equal(stamps, T0 + DT * np.arange(3))
     np.testing.assert_allclose(got, poses, atol=1e-12)
+
+
+def test_a_missing_transform_in_a_large_tf_tree_names_a_few_of_the_others(tmp_path):
+    path = tmp_path / "tree.bag"
+    with BagWriter(path, "ros1") as bag:
+        for k in range(10):
+            bag.write_tf("/tf", T0 + k * DT, "base_link", f"link_{k}", np.eye(4))
+    with open_bag(path) as reader, pytest.raises(InputError) as e:
+        read_tf(reader, "map", "base_link")
+    assert str(e.value).startswith(f"{path}: topic /tf: no transform from map to base_link")
+    assert "base_link -> link_7" in str(e.value) and "base_link -> link_8" not in str(e.value)
+    assert str(e.value).endswith(" and 2 more)")
 
 
 def test_unknown_topic_and_wrong_type(tmp_path):

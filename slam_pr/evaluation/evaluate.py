@@ -133,6 +133,7 @@ def evaluate_run(
     reference: str | Path | Reference,
     *,
     topic: str | None = None,
+    tf_frames: tuple[str, str] | None = None,
     tolerance_s: float = metrics.DEFAULT_TOLERANCE_S,
     out_dir: str | Path | None = None,
     rpe_deltas: Sequence[float] = metrics.RPE_DELTAS_M,
@@ -142,7 +143,8 @@ def evaluate_run(
     write_report: bool = True,
 ) -> Evaluation:
     """Evaluate the output folder ``map_dir`` of ``slam-pr map`` against ``reference`` (a TUM
-    file, a bag, read from ``topic``, or a loaded :class:`Reference`).
+    file, a bag, read from ``topic`` or, with ``tf_frames`` ``(parent, child)``, from TF, or a
+    loaded :class:`Reference`; see :func:`~slam_pr.evaluation.reference.load_reference`).
 
     Writes ``evaluation.json``, ``report.md`` and PNG figures into ``out_dir`` (default
     ``map_dir``) unless ``write_report`` is False.
@@ -161,7 +163,7 @@ def evaluate_run(
     trajectory = map_dir / "trajectory.tum"
     if not trajectory.is_file():
         raise InputError("no trajectory.tum here: not an output folder of slam-pr map", file=map_dir)
-    ref = reference if isinstance(reference, Reference) else load_reference(reference, topic)
+    ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames)
     notes: list[str] = []
     cfg = _map_config(map_dir, notes)
 

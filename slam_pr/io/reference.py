@@ -24,6 +24,7 @@ from slam_pr.io.pointcloud2 import stamp_of
 ODOMETRY = "nav_msgs/msg/Odometry"
 TFMESSAGE = "tf2_msgs/msg/TFMessage"
 NAVSATFIX = "sensor_msgs/msg/NavSatFix"
+MAX_LISTED = 8  # transforms named in the error for a missing one; a TF tree can have hundreds
 
 
 @dataclass
@@ -104,19 +105,29 @@ def read_tf(
 
     Returns:
         ``(stamps_ns, poses)`` as :func:`read_odometry`.
+
+    Raises:
+        InputError: as :func:`read_odometry`, and no transform from ``parent`` to ``child`` on
+            the topic (the message lists the transforms it does carry).
     """
     reader.require_topic(topic, [TFMESSAGE])
     want = (parent.lstrip("/"), child.lstrip("/"))
+    seen: set[tuple[str, str]] = set()
 
     def records() -> Iterator[tuple[int, int, Any]]:
         for index, _, msg in reader.messages(topic):
             for tf in msg.transforms:
-                if (tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/")) == want:
+                edge = (tf.header.frame_id.lstrip("/"), tf.child_frame_id.lstrip("/"))
+                seen.add(edge)
+                if edge == want:
                     yield index, stamp_of(tf), tf.transform
 
     stamps, poses = _poses(reader, topic, records(), position="translation", orientation="rotation")
-    if len(stamps) == 0:
-        raise InputError(f"no transform from {parent} to {child}", file=reader.name, topic=topic)
+    if want not in seen:
+        edges = sorted(f"{p} -> {c}" for p, c in seen)
+        more = f" and {len(edges) - MAX_LISTED} more" if len(edges) > MAX_LISTED else ""
+        raise InputError(f"no transform from {parent} to {child} (transforms on the topic: "
+                         f"{', '.join(edges[:MAX_LISTED]) or 'none'}{more})", file=reader.name, topic=topic)
     return stamps, poses
 
 
