@@ -150,7 +150,8 @@ def evaluate(
 @app.command("cross-validate")
 def cross_validate(
     data: list[Path] = typer.Argument(..., help="All sequence folders; each is held out once."),
-    config: Path = typer.Option(..., "--config", "-c", help="YAML with 'models' (name: TrainConfig or {checkpoint: PATH}), r_th, window."),
+    config: Path = typer.Option(..., "--config", "-c", help="YAML with 'models' (name: TrainConfig or {checkpoint: "
+                                "PATH}), r_th, window; its relative paths are read from its folder."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for folds/, results.csv, results.md."),
     batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass when describing."),
 ) -> None:

@@ -38,9 +38,9 @@ def cmd_data(args: argparse.Namespace) -> None:
 
 def cmd_run(args: argparse.Namespace) -> None:
     from pr_model.eval.protocol import cross_validate
-    from pr_model.train.config import CrossValidationConfig, read_yaml
+    from pr_model.train.config import CrossValidationConfig
 
-    cfg = CrossValidationConfig.parse(read_yaml(CONFIG), str(CONFIG))
+    cfg = CrossValidationConfig.from_yaml(CONFIG)
     missing = [str(d) for d in horto_dirs(args.root) if not (d / "positions.txt").is_file()]
     if missing:
         sys.exit(f"missing sequences (run `python scripts/loo_ablation.py data --root {args.root}` first): {missing}")

@@ -86,6 +86,22 @@ def test_resuming_from_a_train_config_that_is_no_mapping_names_it(run, seq, tmp_
     failed(run("train", seq.root, "-o", out, "--resume"), out / "train_config.yaml", "got list")
 
 
+def test_relative_paths_in_a_cross_validation_config_are_read_from_its_folder(tmp_path, monkeypatch):
+    """A cv.yaml names its checkpoints and backbones beside it, wherever the command runs from."""
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    stage1 = tmp_path / "runs" / "stage1.pt"
+    write_yaml(folder / "cv.yaml", "models:\n  fixed: {checkpoint: w/best.pt}\n"
+               "  stage2: {model: scancontext, init_backbone: w/stage1.pt}\n"
+               f"  absolute: {{model: scancontext, init_backbone: {stage1}}}\n")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    models = CrossValidationConfig.from_yaml(Path("../configs/cv.yaml")).models
+    assert models["fixed"].checkpoint.resolve() == (folder / "w" / "best.pt").resolve()
+    assert models["stage2"].init_backbone.resolve() == (folder / "w" / "stage1.pt").resolve()
+    assert models["absolute"].init_backbone == stage1
+
+
 def test_a_model_setting_of_the_wrong_type_is_named_once():
     with pytest.raises(PRModelError) as e:
         TrainConfig.parse({"model_config": {"cr": "abc"}}, "t.yaml")

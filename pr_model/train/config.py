@@ -159,6 +159,8 @@ class CrossValidationConfig(BaseModel):
           pretrained: {checkpoint: weights/best.pt}      # evaluated as is
         r_th: 10
         window: 100
+
+    :meth:`from_yaml` reads relative paths in the file from the file's folder.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
@@ -197,10 +199,11 @@ class CrossValidationConfig(BaseModel):
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> CrossValidationConfig:
-        """Read a YAML file; relative checkpoint paths are relative to the file's folder."""
+        """Read a YAML file. Every relative path in it (``checkpoint``, ``init_backbone``) is
+        relative to the file's folder, not to the working directory."""
         cv = cls.parse(read_yaml(path), str(path))
         base = Path(path).parent
-        models = {name: CheckpointEntry(checkpoint=base / m.checkpoint) if isinstance(m, CheckpointEntry) else m
+        models = {name: m.model_copy(update={k: base / v for k, v in m if isinstance(v, Path)})
                   for name, m in cv.models.items()}
         return cv.model_copy(update={"models": models})
 
