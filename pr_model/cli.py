@@ -121,18 +121,22 @@ def evaluate(
 ) -> None:
     """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
     from pr_model.eval.protocol import (
-        check_protocol, describe_sequence, evaluate_sequence, plot_range_sweep, range_sweep, write_json,
+        check_protocol, describe_sequence, evaluate_sequence, plot_range_sweep, protocol_queries, range_sweep,
+        write_json,
     )
     from pr_model.horto import read_sequence
     from pr_model.train.data import sequence_names
 
     check_protocol(r_th, window)
     net = _load(checkpoint, model, device)
+    names = sequence_names(data)
+    sequences = [read_sequence(path) for path in data]
+    for seq in sequences:  # a sequence without queries fails before any is described
+        protocol_queries(seq, r_th, window)
     label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
               "r_th": r_th, "window": window, "sequences": {}}
-    for path, name in zip(data, sequence_names(data)):
-        seq = read_sequence(path)
+    for seq, name in zip(sequences, names):
         desc = describe_sequence(net, seq, batch_size, progress=True)
         res = evaluate_sequence(net, seq, r_th, window, descriptors=desc)
         if sweep:

@@ -227,7 +227,7 @@ def nan_checkpoint(good, tmp_path):
 def test_nan_weights_are_refused_by_describe_evaluate_and_cross_validate(run, seq, tmp_path, nan_checkpoint):
     scan = seq.scan_paths[0]
     failed(run("describe", seq.root, "-k", nan_checkpoint, "-o", tmp_path / "d.npy"), scan, "not finite")
-    failed(run("evaluate", seq.root, "-k", nan_checkpoint, "-o", tmp_path / "e"), scan, "not finite")
+    failed(run("evaluate", seq.root, "-k", nan_checkpoint, "--window", "1", "-o", tmp_path / "e"), scan, "not finite")
     other = make_sequence(tmp_path / "B", 1)
     cfg = write_yaml(tmp_path / "cv.yaml", f"models:\n  nan: {{checkpoint: {nan_checkpoint}}}\nwindow: 1\n")
     failed(run("cross-validate", seq.root, other.root, "-c", cfg, "-o", tmp_path / "cv"), scan, "not finite")
@@ -296,6 +296,21 @@ def test_a_failed_sweep_writes_no_figure(run, seq, tmp_path):
     failed(run("evaluate", seq.root, other.root, "-m", "scancontext", "--sweep", "--window", "1", "-o", out),
            other.scan_paths[1])
     assert not out.exists()
+
+
+def test_a_sequence_without_queries_is_an_error_naming_it_not_a_nan_recall(run, seq, tmp_path):
+    """No scans, or no scan with a true revisit more than --window scans back: no recall to report."""
+    from pr_model.eval.protocol import evaluate_sequence
+
+    empty = write_sequence(tmp_path / "empty", [], np.zeros((0, 4, 4)))
+    failed(run("evaluate", empty.root, "-m", "scancontext", "-o", tmp_path / "e"), empty.root, "no scans")
+    failed(run("evaluate", seq.root, "-m", "scancontext", "-o", tmp_path / "e"), seq.root, "no queries",
+           "none of its 6 scans", "window = 100")
+    cfg = write_yaml(tmp_path / "cv.yaml", "models:\n  sc: {model: scancontext}\nwindow: 1\n")
+    failed(run("cross-validate", seq.root, empty.root, "-c", cfg, "-o", tmp_path / "cv"), empty.root, "no scans")
+    assert not (tmp_path / "e").exists() and not (tmp_path / "cv").exists()  # refused before any fold
+    with pytest.raises(DatasetError, match="no queries to evaluate"):
+        evaluate_sequence(build_model("scancontext"), seq.root)
 
 
 # --- cross-validation -------------------------------------------------------------------------

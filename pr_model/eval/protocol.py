@@ -5,7 +5,8 @@ Queries, database and hits are those of :mod:`pr_model.eval.metrics`: the querie
 at threshold r_th are its scans with a same-segment scan within r_th (2-D) among the scans more
 than ``window`` (100) earlier (:func:`pr_model.data.tuples.loop_ground_truth`), computed from
 ``positions.txt`` and ``point_row_labels.pkl`` (not read from ``eval/``, so that every r_th
-of the sweep uses one definition). A sequence without labels is taken as one segment.
+of the sweep uses one definition). A sequence without labels is taken as one segment, and one
+without queries cannot be evaluated (:func:`protocol_queries`).
 Models with the default Euclidean ``distance`` are ranked by
 :func:`~pr_model.eval.metrics.earlier_topk_euclidean`; others (Scan Context's yaw-shift
 distance) through their own ``rank`` (:func:`~pr_model.eval.metrics.earlier_topk`).
@@ -56,6 +57,20 @@ def check_protocol(r_th: float, window: int) -> None:
         raise ValueError(f"r_th must be a finite distance > 0 m, got {r_th}")
     if window < 0:
         raise ValueError(f"window must be >= 0 scans, got {window}")
+
+
+def protocol_queries(seq: HortoSequence, r_th: float, window: int) -> np.ndarray:
+    """The query scans of ``seq``: those with a true revisit among the scans more than ``window``
+    earlier. None (no scans, or no revisit) is a :class:`DatasetError` naming the sequence's
+    folder, since recall over no query is undefined."""
+    check_protocol(r_th, window)
+    queries = loop_ground_truth(seq.positions, sequence_labels(seq), r_th, window).anchors
+    if len(queries) == 0:
+        why = "it has no scans" if len(seq) == 0 else (
+            f"none of its {len(seq)} scans has a scan of its segment within r_th = {r_th:g} m among the scans more "
+            f"than window = {window} earlier")
+        raise DatasetError(f"{seq.root}: no queries to evaluate: {why}")
+    return queries
 
 
 # --- descriptors ------------------------------------------------------------------------------
@@ -180,15 +195,15 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
         descriptors: (N, d) descriptors of every scan, if already computed.
 
     Returns a dict with ``recall@1``, ``recall@1%``, ``recall@<k>``, ``queries`` (count),
-    ``scans``, ``r_th``, ``window``.
+    ``scans``, ``r_th``, ``window``. A sequence without queries is a :class:`DatasetError`
+    (:func:`protocol_queries`); ``queries`` or ``stride`` that leave none give NaN recalls.
     """
-    check_protocol(r_th, window)
     seq = _as_sequence(seq)
+    q_all = protocol_queries(seq, r_th, window)
     n = len(seq)
     labels, positions = sequence_labels(seq), seq.positions
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
-    q_all = loop_ground_truth(positions, labels, r_th, window).anchors
     q = q_all if queries is None else np.intersect1d(q_all, np.asarray(queries, np.int64))
     ks = sorted({int(k) for k in ks})
     result: dict[str, Any] = {"scans": n, "r_th": float(r_th), "window": int(window), "labels": seq.labels is not None}
@@ -384,6 +399,8 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
     for name, m in models.items():
         check_folder_name(name, "model name")
         entries[name] = CheckpointEntry(checkpoint=Path(m)) if isinstance(m, (str, Path)) else m
+    for path in paths:  # before any fold: each sequence is the test set of one
+        protocol_queries(read_sequence(path), r_th, window)
     results: dict[str, dict[str, Any]] = {name: {} for name in entries}
 
     def notify(**event: Any) -> None:
@@ -434,6 +451,6 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
 
 
 __all__ = [
-    "check_protocol", "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep", "range_sweep",
-    "results_table", "segment_length", "uses_euclidean", "write_json",
+    "check_protocol", "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep",
+    "protocol_queries", "range_sweep", "results_table", "segment_length", "uses_euclidean", "write_json",
 ]
