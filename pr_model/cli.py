@@ -130,6 +130,7 @@ def evaluate(
     check_protocol(r_th, window)
     net = _load(checkpoint, model, device)
     names = sequence_names(data)
+    figures = _sweep_figures(out, names) if sweep else {}
     sequences = [read_sequence(path) for path in data]
     for seq in sequences:  # a sequence without queries fails before any is described
         protocol_queries(seq, r_th, window)
@@ -141,7 +142,7 @@ def evaluate(
         res = evaluate_sequence(net, seq, r_th, window, descriptors=desc)
         if sweep:
             res["sweep"] = range_sweep(net, seq, window=window, descriptors=desc)
-            res["sweep_png"] = str(out / f"range_sweep_{name}.png")
+            res["sweep_png"] = str(figures[name])
         report["sequences"][name] = res
         _echo(f"{name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  ({res['queries']} queries)")
     if sweep:  # the figures, like the report, only once every sequence is done
@@ -149,6 +150,19 @@ def evaluate(
             plot_range_sweep({label: res["sweep"]}, res["sweep_png"], title=name)
     write_json(out / "evaluation.json", report)
     _echo(f"wrote {out / 'evaluation.json'}")
+
+
+def _sweep_figures(out: Path, names: list[str]) -> dict[str, Path]:
+    """OUT/range_sweep_<name>.png for each sequence's report name, flat in OUT: ``a/horto`` (two
+    sequences called horto) draws range_sweep_a_horto.png. Two names that give one file are an error."""
+    figures: dict[str, Path] = {}
+    for name in names:
+        path = out / f"range_sweep_{name.replace('/', '_')}.png"
+        clash = next((other for other, p in figures.items() if p == path), None)
+        if clash is not None:
+            raise _error(f"--sweep: sequences {clash} and {name} would both draw {path}; rename one of their folders")
+        figures[name] = path
+    return figures
 
 
 @app.command("cross-validate")

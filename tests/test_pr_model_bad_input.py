@@ -3,6 +3,7 @@ no traceback, and no output written, or none that looks complete."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -296,6 +297,23 @@ def test_a_failed_sweep_writes_no_figure(run, seq, tmp_path):
     failed(run("evaluate", seq.root, other.root, "-m", "scancontext", "--sweep", "--window", "1", "-o", out),
            other.scan_paths[1])
     assert not out.exists()
+
+
+def test_sweep_figures_of_sequences_with_one_folder_name_are_files_in_out_named_after_them(run, tmp_path):
+    """a/horto and b/horto (two simulated sequences) draw range_sweep_a_horto.png and
+    range_sweep_b_horto.png in OUT; a third sequence called a_horto would overwrite one, and is refused."""
+    a, b = make_sequence(tmp_path / "a" / "horto"), make_sequence(tmp_path / "b" / "horto", 1)
+    out = tmp_path / "e"
+    code, _, err = run("evaluate", a.root, b.root, "-m", "scancontext", "--sweep", "--window", "1", "-o", out)
+    assert code == 0, err
+    figures = {"a/horto": out / "range_sweep_a_horto.png", "b/horto": out / "range_sweep_b_horto.png"}
+    assert sorted(out.iterdir()) == sorted([out / "evaluation.json", *figures.values()])
+    report = json.loads((out / "evaluation.json").read_text())
+    assert {name: r["sweep_png"] for name, r in report["sequences"].items()} == {k: str(v) for k, v in figures.items()}
+    clash = make_sequence(tmp_path / "a_horto", 2)
+    failed(run("evaluate", a.root, b.root, clash.root, "-m", "scancontext", "--sweep", "--window", "1", "-o",
+               tmp_path / "e2"), "a/horto and a_horto", "range_sweep_a_horto.png")
+    assert not (tmp_path / "e2").exists()
 
 
 def test_a_sequence_without_queries_is_an_error_naming_it_not_a_nan_recall(run, seq, tmp_path):
