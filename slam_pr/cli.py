@@ -147,7 +147,7 @@ def map_(
     topic: Optional[str] = typer.Option(None, "--topic", "-t", help="PointCloud2 topic; default: the only one."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML MapConfig (see slam-pr dump-config)."),
     segments: Optional[Path] = typer.Option(
-        None, "--segments", help="segments.json or HORTO row boxes; default: derived from the trajectory."
+        None, "--segments", help="segments.json, GeoJSON (WGS84, placed by GNSS) or HORTO row boxes; default: derived from the trajectory."
     ),
     descriptor: Optional[str] = typer.Option(None, "--descriptor", "-d", help="pr_model model name (overrides the config)."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint of the descriptor model."),
@@ -206,6 +206,10 @@ def map_(
     if counts["skipped_messages"] or counts["damaged_files"]:
         damaged = f"; {counts['damaged_files']} file(s) read only up to damage" if counts["damaged_files"] else ""
         notes["skipped (--skip-bad)"] = f"{counts['skipped_messages']} bad messages{damaged}: run.json lists them"
+    if "keyposes_placed_by_fix" in counts:
+        notes["segments placed by GNSS"] = (f"{counts['keyposes_placed_by_fix']} keyposes by their fix, "
+                                            f"{counts['keyposes_placed_by_fit']} by the fit, "
+                                            f"{counts['keyposes_unplaced']} in no segment (too few fixes)")
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))
@@ -272,7 +276,7 @@ def export(
     ),
     topic: Optional[str] = typer.Option(None, "--topic", "-t", help="PointCloud2 topic; default: the only one."),
     segments: Optional[Path] = typer.Option(
-        None, "--segments", help="segments.json or HORTO row boxes; default: MAP/segments.json, else derived."
+        None, "--segments", help="segments.json, GeoJSON (WGS84, placed by GNSS) or HORTO row boxes; default: MAP/segments.json, else derived."
     ),
     merge_distance: Optional[float] = typer.Option(
         None, "--merge-distance", min=0.0, help="m of path either side merged into a cloud (--cloud merged)."

@@ -170,17 +170,20 @@ def _keypose_indices(positions: np.ndarray, params: SubmapParams) -> np.ndarray:
     return np.asarray(starts, dtype=np.int64)
 
 
-def _labels(reader, positions: np.ndarray, poses: np.ndarray, map_dir: Path,
-            segments_file: str | Path | None) -> tuple[np.ndarray, str]:
+def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segments_file: str | Path | None,
+            gnss_topic: str) -> tuple[np.ndarray, str]:
     """Segment id per scan and where they came from."""
     from slam_pr.mapping.segment_source import load_segments_file
     from slam_pr.segments import Segments
 
+    positions = poses[:, :3, 3]
     path = Path(segments_file) if segments_file is not None else map_dir / SEGMENTS
     if segments_file is not None or path.is_file():
         data = load_segments_file(path)
         if not isinstance(data, Segments):  # HORTO row boxes: applied to the map-frame positions
             return data.label(positions), str(path)
+        if data.frame == "enu":
+            return _gnss_labels(reader, stamps, poses, data, path, gnss_topic), f"{path}, placed by {gnss_topic}"
         T_frame_map = np.eye(4)
         if data.frame != "map":
             from slam_pr.mapping.map_bag import _first_ground_truth
@@ -197,6 +200,25 @@ def _labels(reader, positions: np.ndarray, poses: np.ndarray, map_dir: Path,
     for k in _keypose_indices(positions, cfg.submaps):
         segmenter.add(poses[k])
     return segmenter.segments().label(positions[:, :2]), "derived from the trajectory"
+
+
+def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: Path, topic: str) -> np.ndarray:
+    """Labels of ``enu`` segments placed as ``slam-pr map`` places them (:class:`GnssSegments`),
+    with every scan a keypose: the fix within 0.1 s of a scan places it, a fit the others."""
+    from slam_pr.mapping.map_bag import _gnss_fixes, enu_datum
+    from slam_pr.mapping.segment_source import GnssSegments
+
+    fixes = _gnss_fixes(reader, topic, f"the segments of {path} are placed by GNSS", enu_datum(segments, path))[::-1]
+    fix_stamps = np.array([f[0] for f in fixes], dtype=np.int64)
+    source = GnssSegments(segments)
+    for k, pose in enumerate(poses):
+        source.add(pose)
+    after = np.searchsorted(fix_stamps, stamps).clip(0, len(fix_stamps) - 1)
+    before = (after - 1).clip(0)
+    nearest = np.where(np.abs(fix_stamps[before] - stamps) < np.abs(fix_stamps[after] - stamps), before, after)
+    for k in np.flatnonzero(np.abs(fix_stamps[nearest] - stamps) <= 100_000_000):
+        source.add_fix(int(k), fixes[nearest[k]][1])
+    return source.labels()
 
 
 def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, dict | None]:
@@ -412,7 +434,7 @@ def export_horto(
     skipped: list[int] = []
 
     with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
-        labels, label_source = _labels(reader, positions, poses, map_dir, segments_file)
+        labels, label_source = _labels(reader, stamps, poses, map_dir, segments_file, gnss_topic)
         gps, datum = _gps(reader, gnss_topic, stamps)
         triplets = build_triplets(positions, labels, tuples)
         loops = loop_ground_truth(positions, labels, loop_range, tuples.revisit_gap)

@@ -7,8 +7,12 @@ query and match lie in the same segment. Segments are stored as ``segments.json`
         {"id": 0, "name": "row_1", "kind": "row", "heading": 0.0, "polygon": [[x, y], ...]},
         {"id": 4, "name": "headland_west", "kind": "headland", "heading": null, "polygon": [...]}]}
 
-Polygons are in metres in the named frame (``world`` for simulated data, ``enu`` or ``map``
-otherwise). A point inside several polygons takes the id of the last one, as HORTO-3DLM's boxes do.
+Polygons are in metres in the named frame: ``world`` for simulated data, ``map`` for the map
+frame (the first scan's), ``enu`` for east-north-up at the geodetic datum in
+``meta["datum"]`` (``{"lat", "lon", "alt"}``, degrees and metres), which GNSS places in the map.
+Segments drawn in a GIS come as GeoJSON (:meth:`Segments.from_geojson`): polygons in WGS84
+longitude and latitude, turned into ``enu`` at their first vertex. A point inside several
+polygons takes the id of the last one, as HORTO-3DLM's boxes do.
 """
 
 from __future__ import annotations
@@ -112,6 +116,24 @@ class Segments:
     def save(self, path: str | Path) -> None:
         atomic_write_text(path, json.dumps(self.to_dict(), indent=1) + "\n")
 
+    def to_geojson(self, datum) -> dict:
+        """A GeoJSON ``FeatureCollection`` (WGS84 ``[lon, lat]``) of these segments, whose frame is
+        ENU at ``datum`` (a :class:`~slam_pr.io.gnss.GeodeticDatum`): what a GIS draws and
+        :meth:`from_geojson` reads."""
+        from slam_pr.io.gnss import enu_to_geodetic
+
+        features = []
+        for s in self.segments:
+            lat, lon, _ = enu_to_geodetic(np.column_stack([s.polygon, np.zeros(len(s.polygon))]), datum)
+            ring = np.column_stack([lon, lat])
+            features.append({
+                "type": "Feature", "id": int(s.id),
+                "properties": {"id": int(s.id), "name": s.name, "kind": s.kind,
+                               "heading_deg": None if s.heading is None else round(float(np.degrees(s.heading)), 6)},
+                "geometry": {"type": "Polygon", "coordinates": [np.round(np.vstack([ring, ring[:1]]), 9).tolist()]},
+            })
+        return {"type": "FeatureCollection", "features": features}
+
     @classmethod
     def load(cls, path: str | Path) -> "Segments":
         return cls.from_dict(read_json(path), path)
@@ -152,6 +174,51 @@ class Segments:
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"malformed segments file: {e}", file=path) from e
         return cls(segments, frame=str(data.get("frame", "world")), meta=dict(data.get("meta", {})))
+
+    @property
+    def datum(self):
+        """The :class:`~slam_pr.io.gnss.GeodeticDatum` of an ``enu`` frame, None without one."""
+        from slam_pr.io.gnss import GeodeticDatum
+
+        d = self.meta.get("datum")
+        return None if d is None else GeodeticDatum(float(d["lat"]), float(d["lon"]), float(d.get("alt", 0.0)))
+
+    @classmethod
+    def from_geojson(cls, data: dict, path: str | Path | None = None) -> "Segments":
+        """Segments from a GeoJSON ``FeatureCollection`` of ``Polygon`` features (WGS84
+        ``[lon, lat]``, RFC 7946; each polygon's outer ring), with properties ``id`` (else the
+        feature's ``id``), ``name``, ``kind`` (``row``/``headland``) and ``heading_deg`` (the row's
+        direction, counter-clockwise from east). In ``enu`` at the first vertex of the first polygon."""
+        from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
+
+        try:
+            features = data["features"]
+            if not isinstance(features, list) or not features:
+                raise ValueError("'features' must be a non-empty list of Polygon features")
+            rings = []
+            for i, f in enumerate(features):
+                geometry = f.get("geometry") or {}
+                if geometry.get("type") != "Polygon":
+                    raise ValueError(f"feature {i} is a {geometry.get('type')!r}, not a 'Polygon'")
+                ring = np.asarray(geometry["coordinates"][0], dtype=np.float64)
+                if ring.ndim != 2 or ring.shape[1] < 2 or len(ring) < 4:
+                    raise ValueError(f"feature {i}: a polygon's ring must be at least 4 [lon, lat] positions")
+                if np.any(np.abs(ring[:, 1]) > 90) or np.any(np.abs(ring[:, 0]) > 180):
+                    raise ValueError(f"feature {i}: coordinates must be [longitude, latitude] in degrees")
+                rings.append(ring[:-1, :2] if np.array_equal(ring[0], ring[-1]) else ring[:, :2])
+            datum = GeodeticDatum(float(rings[0][0, 1]), float(rings[0][0, 0]))
+            segments = []
+            for i, (f, ring) in enumerate(zip(features, rings)):
+                props = f.get("properties") or {}
+                heading = props.get("heading_deg")
+                segments.append({
+                    "id": props.get("id", f.get("id", i)), "name": props.get("name", f"S{i}"),
+                    "kind": props.get("kind", "row"), "heading": None if heading is None else np.radians(float(heading)),
+                    "polygon": geodetic_to_enu(ring[:, 1], ring[:, 0], 0.0, datum)[:, :2].tolist(),
+                })
+        except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
+            raise InputError(f"malformed GeoJSON segments file: {e}", file=path) from e
+        return cls.from_dict({"frame": "enu", "meta": {"datum": datum.to_dict()}, "segments": segments}, path)
 
 
 def read_json(path: str | Path):

@@ -187,6 +187,21 @@ def test_merged_clouds_hold_the_scan_and_its_neighbours(exported, tmp_path) -> N
     assert all(len_merged > 1.5 * len_own for len_merged, len_own in sizes), sizes
 
 
+def test_geojson_segments_label_the_export_by_the_bags_gnss(exported, tmp_path) -> None:
+    """The same rows drawn in WGS84 and placed by the bag's RTK fixes label the scans as the
+    simulator's true poses do, but for a scan at a boundary: closer than the world polygons
+    placed through the first ``/ground_truth`` pose, which carry the trajectory's residual
+    error (measured: 1 scan of 342 against 13)."""
+    from slam_pr.horto_export import export_horto, read_export_info
+
+    sim, map_dir, export_dir = exported
+    seq = export_horto(sim.bag, map_dir, tmp_path / "export", segments_file=sim.out_dir / "segments.geojson")
+    assert read_export_info(seq)["labels"].endswith("segments.geojson, placed by /gnss")
+    true = read_sequence(sim.out_dir / "horto").labels
+    wrong, wrong_by_first_pose = np.sum(seq.labels != true), np.sum(read_sequence(export_dir).labels != true)
+    assert len(np.unique(seq.labels)) == 3 and wrong <= 0.01 * len(seq) and wrong <= wrong_by_first_pose
+
+
 def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "1000"}  # so that rich does not wrap the error line
     return subprocess.run([sys.executable, "-m", "slam_pr.cli", *args], capture_output=True, text=True, cwd=cwd,

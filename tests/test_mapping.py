@@ -393,7 +393,7 @@ def test_gnss_factors_asked_for_without_a_usable_fix_is_an_error(small_bag, tmp_
 
     monkeypatch.setattr(gnss, "navsatfix_covariance_enu", lambda cov, kind: None)  # every covariance unknown
     config = MapConfig.model_validate({"graph": {"gnss": True}})
-    with pytest.raises(InputError, match="topic /gnss.*graph.gnss is on but none of its"):
+    with pytest.raises(InputError, match="topic /gnss.*graph.gnss is on, but none of its"):
         map_bag(small_bag.bag, tmp_path / "map", config)
     assert not (tmp_path / "map").exists()
 

@@ -206,7 +206,7 @@ def test_gnss_factors_from_fixes_without_altitude_or_without_any_fix(tmp_path):
     assert all(f[2][2, 2] == NO_ALTITUDE_SIGMA_M**2 and f[2][0, 0] == 0.01 for f in fixes)
 
     path = _fix_bag(tmp_path / "none.bag", [(44.1, 7.9, 300.0, -1, cov, 2)] * 3)  # receiver still acquiring
-    with open_bag(path) as reader, pytest.raises(InputError, match=r"none.bag: topic /gnss: graph.gnss is on but "
+    with open_bag(path) as reader, pytest.raises(InputError, match=r"none.bag: topic /gnss: graph.gnss is on, but "
                                                                    r"none of its 3 messages .*\(3 without a fix\)"):
         _gnss_fixes(reader, "/gnss")
 

@@ -59,16 +59,18 @@ class GnssRecords:
         """(N,) bool: the fix reports an altitude."""
         return np.isfinite(self.alt)
 
-    def enu(self):
-        """``(enu, datum)``: (N, 3) metres in the local ENU frame at the first fix, and that
-        :class:`~slam_pr.io.gnss.GeodeticDatum`. The datum's altitude is the first reported one
-        (0 when none is); a fix without altitude has NaN for up."""
+    def enu(self, datum=None):
+        """``(enu, datum)``: (N, 3) metres in the local ENU frame at ``datum`` (a
+        :class:`~slam_pr.io.gnss.GeodeticDatum`), and that datum. By default it is the first fix,
+        at the first reported altitude (0 when none is). A fix without altitude has NaN for up."""
         from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
 
         if len(self) == 0:
             raise ValueError("no GNSS fixes")
-        known = np.flatnonzero(self.has_altitude)
-        datum = GeodeticDatum(float(self.lat[0]), float(self.lon[0]), float(self.alt[known[0]]) if len(known) else 0.0)
+        if datum is None:
+            known = np.flatnonzero(self.has_altitude)
+            datum = GeodeticDatum(float(self.lat[0]), float(self.lon[0]),
+                                  float(self.alt[known[0]]) if len(known) else 0.0)
         enu = geodetic_to_enu(self.lat, self.lon, np.where(self.has_altitude, self.alt, datum.alt), datum)
         enu[~self.has_altitude, 2] = np.nan
         return enu, datum

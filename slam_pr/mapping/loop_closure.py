@@ -34,7 +34,7 @@ from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.odometry import Odometry
 from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
 from slam_pr.mapping.scan_clock import ScanClock, Step
-from slam_pr.mapping.segment_source import FileSegments, TrajectorySegments
+from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
 from slam_pr.mapping.verification import verify
 
@@ -95,8 +95,8 @@ class LoopClosure:
 
     Args:
         config: every setting (:class:`MapConfig`).
-        segments: a :class:`FileSegments` (from a segments file); None derives rows and
-            headlands from the trajectory.
+        segments: a :class:`FileSegments` or :class:`GnssSegments` (from a segments file);
+            None derives rows and headlands from the trajectory.
         describer: a ready :class:`Describer` (to share one model between runs); None builds
             the one the config names.
     """
@@ -104,13 +104,14 @@ class LoopClosure:
     def __init__(
         self,
         config: MapConfig | None = None,
-        segments: FileSegments | None = None,
+        segments: FileSegments | GnssSegments | None = None,
         describer: Describer | None = None,
     ) -> None:
         self.config = config or MapConfig()
         cfg = self.config
         self.describer = describer or Describer(cfg.descriptor)
         self.segments = segments or TrajectorySegments(cfg.segments)
+        self._gnss_segments = isinstance(self.segments, GnssSegments)
         self.graph = PoseGraph(cfg.graph)
         self.index = CandidateIndex()
         # faiss searches Euclidean descriptors only; other models use their own distance.
@@ -189,11 +190,12 @@ class LoopClosure:
 
     def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray) -> None:
         """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance).
-        Used only with ``graph.gnss``; it becomes a factor on the keypose within 0.1 s of it.
-        Fixes may come before or after the scans around them."""
+        With ``graph.gnss`` it becomes a factor on the keypose within 0.1 s of it; with
+        :class:`GnssSegments` (``enu`` polygons, in the same ENU frame) it places that keypose in
+        its segment. Otherwise it is unused. Fixes may come before or after the scans around them."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
-        if self.config.graph.gnss:
+        if self.config.graph.gnss or self._gnss_segments:
             self._fixes.append((int(stamp_ns), np.asarray(enu, np.float64), np.asarray(covariance, np.float64)))
             self._attach_fixes()
 
@@ -206,8 +208,11 @@ class LoopClosure:
         for stamp, enu, cov in self._fixes:
             k = int(np.argmin(np.abs(stamps - stamp)))
             if abs(int(stamps[k]) - stamp) <= self.gnss_max_gap_ns:
-                self.graph.add_gnss(k, enu, cov)
-                self.counts["gnss_factors"] += 1
+                if self._gnss_segments:
+                    self.segments.add_fix(k, enu)
+                if self.config.graph.gnss:
+                    self.graph.add_gnss(k, enu, cov)
+                    self.counts["gnss_factors"] += 1
             elif stamp > stamps[-1]:
                 left.append((stamp, enu, cov))  # its keypose may come later
         self._fixes = left
@@ -367,6 +372,8 @@ class LoopClosure:
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
             "odometry_jumps": len(self.builder.jumps),
         }
+        if self._gnss_segments:
+            counts |= self.segments.placement_counts()
         return MapResult(
             stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=np.array(self.scan_poses).reshape(-1, 4, 4),
             poses=poses, keyposes=self.graph.poses(), timings=dict(self.timer.seconds), counts=counts,

@@ -4,7 +4,8 @@ them, write the outputs.
 Segments: ``segments_file`` (``segments.json`` or HORTO row boxes) or, without one, segments
 derived from the trajectory. Polygons in a ``world`` frame (simulated sequences) are placed in
 the map frame with the bag's ``/ground_truth`` pose of the first scan; ``map`` polygons are used
-as they are; other frames (``enu``) need ``T_frame_map``.
+as they are; ``enu`` polygons (and GeoJSON) are placed by the bag's GNSS fixes
+(:class:`GnssSegments`), unless ``T_frame_map`` is given.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.mapping.odometry import MIN_POINTS
 from slam_pr.mapping.outputs import OUTPUTS, STALE, peak_memory_mb, write_outputs
-from slam_pr.mapping.segment_source import FileSegments, load_segments_file
+from slam_pr.mapping.segment_source import FileSegments, GnssSegments, load_segments_file
 from slam_pr.segments import Segments
 
 GROUND_TRUTH_TOPIC = "/ground_truth"
@@ -66,14 +67,21 @@ def map_bag(
     with _open_input(bag, topic, skip_bad) as reader:
         _check_out_dir(out_dir, reader.paths, overwrite)
         scan_topic = reader.pointcloud_topic
-        segments = None
+        segments, gnss_for, datum = None, [], None
+        if config.graph.gnss:
+            gnss_for.append("graph.gnss is on")
         if segments_file is not None:
             data = load_segments_file(segments_file)
-            if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
-                T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
-            segments = FileSegments(data, T_frame_map)
+            if isinstance(data, Segments) and T_frame_map is None and data.frame == "enu":
+                datum = enu_datum(data, segments_file)
+                segments = GnssSegments(data)
+                gnss_for.append(f"the segments of {segments_file} are placed by GNSS")
+            else:
+                if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
+                    T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
+                segments = FileSegments(data, T_frame_map)
         lc = LoopClosure(config, segments, describer)
-        fixes = _gnss_fixes(reader, gnss_topic) if config.graph.gnss else []
+        fixes = _gnss_fixes(reader, gnss_topic, " and ".join(gnss_for), datum) if gnss_for else []
         total = len(reader)
         for i, scan in enumerate(reader):
             while fixes and fixes[-1][0] <= scan.stamp_ns:
@@ -115,17 +123,25 @@ def map_bag(
 NO_ALTITUDE_SIGMA_M = 1000.0
 
 
-def _gnss_fixes(reader, topic: str) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """The fixes of ``topic`` in a local ENU frame at the first fix, latest first (to pop)."""
+def enu_datum(segments: Segments, path):
+    """The datum of ``enu`` segments, which placing them by GNSS needs."""
+    if segments.datum is None:
+        raise ConfigError(f"{path}: segments in frame 'enu' need meta.datum (lat, lon, alt) to be placed by GNSS")
+    return segments.datum
+
+
+def _gnss_fixes(reader, topic: str, why: str = "graph.gnss is on", datum=None) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """The fixes of ``topic`` in a local ENU frame at ``datum`` (default: the first fix), latest
+    first (to pop). ``why`` they are needed, for the errors."""
     from slam_pr.io.gnss import navsatfix_covariance_enu
     from slam_pr.io.reference import read_navsatfix
 
     if topic not in reader.topics:
-        raise ConfigError(f"{reader.name}: graph.gnss is on but the bag has no {topic} topic")
+        raise ConfigError(f"{reader.name}: {why}, but the bag has no {topic} topic")
     rec = read_navsatfix(reader, topic)
     fixes = []
     if len(rec):
-        enu, _ = rec.enu()
+        enu, _ = rec.enu(datum)
         for k in range(len(rec)):
             cov = navsatfix_covariance_enu(rec.covariance[k], int(rec.covariance_type[k]))
             if cov is None:
@@ -138,7 +154,7 @@ def _gnss_fixes(reader, topic: str) -> list[tuple[int, np.ndarray, np.ndarray]]:
                 cov[2, 2] = NO_ALTITUDE_SIGMA_M**2
             fixes.append((int(rec.stamps_ns[k]), position, cov))
     if not fixes:
-        raise InputError(f"graph.gnss is on but none of its {reader.counts.get(topic, 0)} messages is a fix with "
+        raise InputError(f"{why}, but none of its {reader.counts.get(topic, 0)} messages is a fix with "
                          f"a known covariance ({rec.dropped} without a fix)", file=reader.name, topic=topic)
     return fixes[::-1]
 

@@ -1,9 +1,13 @@
 """Where each keypose's segment (row or headland) comes from: a file, or the trajectory.
 
-A file is ``segments.json`` (:class:`slam_pr.segments.Segments`, polygons) or HORTO-3DLM row
-boxes (``row_boxes.json``, :class:`pr_model.row_boxes.RowBoxes`). Polygons are in their own
-frame; ``T_frame_map`` (4x4) takes map-frame (odometry) positions into it: identity for polygons
-drawn in the map frame, the first ground-truth pose for a simulated sequence's ``world`` frame.
+A file is ``segments.json`` (:class:`slam_pr.segments.Segments`, polygons), GeoJSON polygons in
+WGS84, or HORTO-3DLM row boxes (``row_boxes.json``, :class:`pr_model.row_boxes.RowBoxes`).
+Polygons are in their own frame; ``T_frame_map`` (4x4) takes map-frame (odometry) positions into
+it: identity for polygons drawn in the map frame, the first ground-truth pose for a simulated
+sequence's ``world`` frame. Polygons in ``enu`` (and GeoJSON) are placed by GNSS instead
+(:class:`GnssSegments`): a keypose takes the segment its own fix lies in, so odometry drift does
+not move it into the next row; one without a fix (an outage) is placed by a fit of the odometry
+onto the fixes so far.
 Row boxes apply to map-frame positions as HORTO-3DLM applies them to its ``positions.txt``
 (rotated by the boxes' angle, first position at the origin), so they fit boxes made for this map.
 Without a file, :class:`slam_pr.mapping.row_segmenter.RowSegmenter` derives rows and headlands
@@ -50,15 +54,20 @@ class FileSegments:
         """The segments in the map frame, for plots and ``segments.json`` (None for row boxes)."""
         if isinstance(self.segments, RowBoxes):
             return None
-        inv = np.linalg.inv(self.T_frame_map)
-        from slam_pr.segments import Segment
+        return _moved(self.segments, np.linalg.inv(self.T_frame_map))
 
-        moved = [
-            Segment(s.id, s.name, s.kind, s.polygon @ inv[:2, :2].T + inv[:2, 3],
-                    None if s.heading is None else s.heading + float(np.arctan2(inv[1, 0], inv[0, 0])))
-            for s in self.segments
-        ]
-        return Segments(moved, frame="map", meta=self.segments.meta)
+
+def _moved(segments: Segments, T_map_frame: np.ndarray) -> Segments:
+    """``segments`` in the map frame: their polygons and headings moved by ``T_map_frame``."""
+    from slam_pr.segments import Segment
+
+    yaw = float(np.arctan2(T_map_frame[1, 0], T_map_frame[0, 0]))
+    moved = [
+        Segment(s.id, s.name, s.kind, s.polygon @ T_map_frame[:2, :2].T + T_map_frame[:2, 3],
+                None if s.heading is None else s.heading + yaw)
+        for s in segments
+    ]
+    return Segments(moved, frame="map", meta=segments.meta)
 
 
 class TrajectorySegments:
@@ -80,9 +89,96 @@ class TrajectorySegments:
         return self.segmenter.segments()
 
 
+class GnssSegments:
+    """Labels from polygons in an ENU frame, placed by the GNSS fixes in that frame.
+
+    A keypose with a fix (:meth:`add_fix`) takes the label of the fix's position. One without (an
+    outage) takes that of its odometry position moved into ENU by a yaw-plus-translation fit of
+    the keyposes with fixes nearest to it along the path (within ``window_m``, more until they
+    spread ``min_spread_m``), so the fit follows the odometry's drift. It is settled when a later
+    keypose has its fix (fixes come in time order), or at the end; with too few fixes to fit, it
+    is ``OUTSIDE``."""
+
+    needs_gnss = True
+
+    def __init__(self, segments: Segments, window_m: float = 30.0, min_spread_m: float = 10.0) -> None:
+        self.segments = segments
+        self.window_m = window_m
+        self.min_spread_m = min_spread_m
+        self._positions: list[np.ndarray] = []
+        self._path: list[float] = []  # odometry path length at each keypose
+        self._fixes: dict[int, np.ndarray] = {}  # keypose -> ENU xy of its fix
+        self._settled: dict[int, int] = {}
+
+    def add(self, pose: np.ndarray) -> None:
+        step = np.linalg.norm(pose[:3, 3] - self._positions[-1]) if self._positions else 0.0
+        self._path.append((self._path[-1] if self._path else 0.0) + float(step))
+        self._positions.append(pose[:3, 3].copy())
+
+    def add_fix(self, k: int, enu: np.ndarray) -> None:
+        """Keypose ``k``'s GNSS fix, ``enu`` (3,) in the polygons' frame."""
+        if k not in self._fixes:
+            self._fixes[k] = np.asarray(enu, dtype=np.float64)[:2].copy()
+            self._settled[k] = int(self.segments.label(self._fixes[k][None])[0])
+
+    def fit(self, k: int | None = None) -> np.ndarray | None:
+        """T_frame_map (4x4) from the fixes nearest keypose ``k`` along the path (all fixes for
+        None), or None where they are fewer than 3 or spread less than ``min_spread_m``."""
+        keys = np.array(sorted(self._fixes), dtype=np.int64)
+        if len(keys) < 3:
+            return None
+        if k is not None:
+            along = np.abs(np.array(self._path)[keys] - self._path[k])
+            keys = keys[np.argsort(along, kind="stable")]
+            dst = np.array([self._fixes[j] for j in keys])
+            spread = np.maximum.accumulate(np.linalg.norm(dst - dst[0], axis=1))
+            enough = np.flatnonzero(spread >= self.min_spread_m)
+            n = max(3, int(np.count_nonzero(np.sort(along) <= self.window_m)), int(enough[0]) + 1 if len(enough) else 0)
+            keys = keys[:n]
+        dst = np.array([self._fixes[j] for j in keys])
+        if np.linalg.norm(dst - dst[0], axis=1).max() < self.min_spread_m:
+            return None
+        src = np.array([self._positions[j][:2] for j in keys])
+        sc, dc = src - src.mean(0), dst - dst.mean(0)
+        yaw = np.arctan2(np.sum(sc[:, 0] * dc[:, 1] - sc[:, 1] * dc[:, 0]), np.sum(sc * dc))
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+        T[:2, 3] = dst.mean(0) - T[:2, :2] @ src.mean(0)
+        return T
+
+    def _placed(self, k: int) -> int:
+        T = self.fit(k)
+        if T is None:
+            return OUTSIDE
+        return int(self.segments.label((T[:2, :2] @ self._positions[k][:2] + T[:2, 3])[None])[0])
+
+    def labels(self) -> np.ndarray:
+        return np.array([self._settled[k] if k in self._settled else self._placed(k)
+                         for k in range(len(self._positions))], dtype=np.int64)
+
+    def is_settled(self, k: int) -> bool:
+        if k not in self._settled and self._fixes and max(self._fixes) > k and self.fit(k) is not None:
+            self._settled[k] = self._placed(k)  # no fix of its own will come
+        return k in self._settled
+
+    def placement_counts(self) -> dict[str, int]:
+        """Keyposes placed by their own fix, by a fit, and by neither (so in no segment)."""
+        rest = [k for k in range(len(self._positions)) if k not in self._fixes]
+        fitted = sum(self.fit(k) is not None for k in rest)
+        return {"keyposes_placed_by_fix": len(self._fixes), "keyposes_placed_by_fit": fitted,
+                "keyposes_unplaced": len(rest) - fitted}
+
+    def polygons(self) -> Segments | None:
+        """The polygons in the map frame by a fit of all fixes, for plots and ``segments.json``."""
+        T = self.fit()
+        return None if T is None else _moved(self.segments, np.linalg.inv(T))
+
+
 def load_segments_file(path: str | Path) -> Segments | RowBoxes:
     """``segments.json`` (polygons) or HORTO-3DLM row boxes (``{"angle_deg", "boxes"}``)."""
     data = read_json(path)
+    if isinstance(data, dict) and data.get("type") == "FeatureCollection":
+        return Segments.from_geojson(data, path)
     if isinstance(data, dict) and "segments" in data:
         return Segments.from_dict(data, path)
     if isinstance(data, dict) and ("boxes" in data or "rows" in data):
@@ -95,4 +191,4 @@ def load_segments_file(path: str | Path) -> Segments | RowBoxes:
     raise InputError("neither segments.json (a 'segments' list) nor row boxes ('angle_deg' and 'boxes')", file=path)
 
 
-__all__ = ["OUTSIDE", "FileSegments", "TrajectorySegments", "load_segments_file"]
+__all__ = ["OUTSIDE", "FileSegments", "GnssSegments", "TrajectorySegments", "load_segments_file"]

@@ -1,7 +1,8 @@
 """Simulate a whole sequence and write it as a user's robot would have recorded it.
 
 Into ``out_dir``: the bag (``/points``, ``/gnss`` where there is GNSS, ``/ground_truth``),
-``ground_truth.tum``, ``segments.json``, ``simulation.yaml`` (every setting, resolved, plus what
+``ground_truth.tum``, ``segments.json`` (and ``segments.geojson``: the same in WGS84, as a GIS
+draws them), ``simulation.yaml`` (every setting, resolved, plus what
 was derived from them) and, with ``horto=True``, the sequence in HORTO-3DLM layout under
 ``horto/``. Every file is written atomically.
 """
@@ -225,6 +226,7 @@ def _simulate_into(config: SimConfig, out_dir: Path, final_bag: Path, horto: boo
                 pass
     write_tum(out_dir / "ground_truth.tum", sim.stamps_ns, sim.poses)
     sim.world.segments.save(out_dir / "segments.json")
+    atomic_write_text(out_dir / "segments.geojson", json.dumps(sim.world.segments.to_geojson(sim.datum)) + "\n")
     result = SimResult(
         out_dir=final_bag.parent,
         bag=final_bag,
