@@ -69,6 +69,8 @@ def train(
         base = {}
     elif not isinstance(base, dict):
         raise _error(f"{config}: expected a mapping of settings, got {type(base).__name__}")
+    elif isinstance(base.get("init_backbone"), str):  # relative to the YAML's folder, as in cv.yaml
+        base["init_backbone"] = str((config.parent / base["init_backbone"]).resolve())
     if model is not None:
         base["model"] = model
     base = apply_assignments(base, list(assignments))

@@ -103,6 +103,31 @@ def test_relative_paths_in_a_cross_validation_config_are_read_from_its_folder(tm
     assert models["absolute"].init_backbone == stage1
 
 
+def test_a_relative_init_backbone_in_a_training_config_is_read_from_its_folder(tmp_path, monkeypatch, run, seq):
+    """As in cv.yaml: ``pr-model train --config configs/t.yaml`` finds the backbone beside the
+    YAML from any working directory, and keeps it absolute for ``--resume``."""
+    import pr_model.train.trainer as trainer
+
+    folder = tmp_path / "configs"
+    folder.mkdir()
+    write_yaml(folder / "t.yaml", "model: scancontext\ninit_backbone: w/stage1.pt\n")
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    seen = []
+
+    class Done(Exception):
+        pass
+
+    def capture(cfg, *args, **kwargs):
+        seen.append(cfg)
+        raise Done
+
+    monkeypatch.setattr(trainer, "train", capture)
+    with pytest.raises(Done):
+        run("train", seq, "--out", tmp_path / "run", "--config", "../configs/t.yaml")
+    assert seen[0].init_backbone == (folder / "w" / "stage1.pt").resolve()
+
+
 def test_a_model_setting_of_the_wrong_type_is_named_once():
     with pytest.raises(PRModelError) as e:
         TrainConfig.parse({"model_config": {"cr": "abc"}}, "t.yaml")
