@@ -149,6 +149,7 @@ def map_(
     segments: Optional[Path] = typer.Option(
         None, "--segments", help="segments.json, GeoJSON (WGS84, placed by GNSS) or HORTO row boxes; default: derived from the trajectory."
     ),
+    gnss_topic: str = typer.Option("/gnss", "--gnss-topic", help="NavSatFix topic (graph.gnss, GNSS-placed segments)."),
     descriptor: Optional[str] = typer.Option(None, "--descriptor", "-d", help="pr_model model name (overrides the config)."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint of the descriptor model."),
     no_segment_constraint: bool = typer.Option(
@@ -193,8 +194,8 @@ def map_(
         check_export_dir(export_horto, overwrite=overwrite, protect=[out, *bag])
     describer = Describer(cfg.descriptor)  # a bad model or checkpoint fails here, before the bag is read
     with progress_bar("map", enabled=not quiet) as update:
-        run = map_bag(bag, out, cfg, topic=topic, segments_file=segments, skip_bad=skip_bad, overwrite=overwrite,
-                      describer=describer, progress=update)
+        run = map_bag(bag, out, cfg, topic=topic, gnss_topic=gnss_topic, segments_file=segments, skip_bad=skip_bad,
+                      overwrite=overwrite, describer=describer, progress=update)
     counts = run.run["counts"]
     notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
@@ -207,9 +208,10 @@ def map_(
         damaged = f"; {counts['damaged_files']} file(s) read only up to damage" if counts["damaged_files"] else ""
         notes["skipped (--skip-bad)"] = f"{counts['skipped_messages']} bad messages{damaged}: run.json lists them"
     if "keyposes_placed_by_fix" in counts:
-        notes["segments placed by GNSS"] = (f"{counts['keyposes_placed_by_fix']} keyposes by their fix, "
-                                            f"{counts['keyposes_placed_by_fit']} by the fit, "
-                                            f"{counts['keyposes_unplaced']} in no segment (too few fixes)")
+        notes["segments placed by GNSS"] = (f"keyposes: {counts['keyposes_placed_by_fix']} by their fix, "
+                                            f"{counts['keyposes_placed_by_fit']} by a fit, "
+                                            f"{counts['keyposes_unplaced']} by neither (no fix within 0.1 s, "
+                                            f"too few to fit); {counts['keyposes_outside']} outside every segment")
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))
@@ -223,7 +225,8 @@ def map_(
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
     if export_horto is not None:
-        _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, skip_bad=skip_bad,
+        _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, gnss_topic=gnss_topic,
+                skip_bad=skip_bad,
                 overwrite=overwrite, quiet=quiet)
 
 
@@ -281,6 +284,7 @@ def export(
     merge_distance: Optional[float] = typer.Option(
         None, "--merge-distance", min=0.0, help="m of path either side merged into a cloud (--cloud merged)."
     ),
+    gnss_topic: str = typer.Option("/gnss", "--gnss-topic", help="NavSatFix topic (gps.txt, GNSS-placed segments)."),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Skip bad messages and bag scans the map lacks."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
@@ -288,18 +292,18 @@ def export(
     """Export a mapped bag as a HORTO-3DLM sequence: clouds deskewed with the loop-closed trajectory,
     its poses as ground truth, segment labels, triplets and loop ground truth."""
     _export(bag, map_dir, out, cloud.value, topic=topic, segments=segments, merge_distance=merge_distance,
-            skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
+            gnss_topic=gnss_topic, skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
 
 
 def _export(bag, map_dir: Path, out: Path, cloud: str, *, topic: Optional[str], segments: Optional[Path],
-            merge_distance: Optional[float] = None, skip_bad: bool = False, overwrite: bool = False,
-            quiet: bool = False) -> None:
+            merge_distance: Optional[float] = None, gnss_topic: str = "/gnss", skip_bad: bool = False,
+            overwrite: bool = False, quiet: bool = False) -> None:
     from slam_pr.horto_export import MERGE_DISTANCE, export_horto, read_export_info
     from slam_pr.progress import progress_bar
 
     with progress_bar(f"export {cloud}", enabled=not quiet) as update:
         seq = export_horto(
-            bag, map_dir, out, cloud=cloud, topic=topic, segments_file=segments, skip_bad=skip_bad,
+            bag, map_dir, out, cloud=cloud, topic=topic, segments_file=segments, gnss_topic=gnss_topic, skip_bad=skip_bad,
             merge_distance=MERGE_DISTANCE if merge_distance is None else merge_distance, progress=update,
             overwrite=overwrite,
         )

@@ -205,10 +205,12 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
 def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: Path, topic: str) -> np.ndarray:
     """Labels of ``enu`` segments placed as ``slam-pr map`` places them (:class:`GnssSegments`),
     with every scan a keypose: the fix within 0.1 s of a scan places it, a fit the others."""
-    from slam_pr.mapping.map_bag import _gnss_fixes, enu_datum
+    from slam_pr.mapping.map_bag import _gnss_fixes, check_fixes_near, enu_datum
     from slam_pr.mapping.segment_source import GnssSegments
 
-    fixes = _gnss_fixes(reader, topic, f"the segments of {path} are placed by GNSS", enu_datum(segments, path))[::-1]
+    fixes = _gnss_fixes(reader, topic, f"the segments of {path} are placed by GNSS", enu_datum(segments, path),
+                        placing=True, covariance=False)[::-1]
+    check_fixes_near(segments, fixes, path, reader, topic)
     fix_stamps = np.array([f[0] for f in fixes], dtype=np.int64)
     source = GnssSegments(segments)
     for k, pose in enumerate(poses):

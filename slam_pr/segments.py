@@ -157,6 +157,8 @@ class Segments:
                 kind = s.get("kind", "row")
                 if kind not in ("row", "headland"):
                     raise ValueError(f"segment {i} kind must be 'row' or 'headland', not {kind!r}")
+                if isinstance(s["id"], bool) or not isinstance(s["id"], (int, np.integer)):
+                    raise ValueError(f"segment {i} id must be an integer, not {s['id']!r}")
                 segments.append(
                     Segment(
                         id=int(s["id"]),
@@ -168,12 +170,18 @@ class Segments:
                 )
             ids = [s.id for s in segments]
             if len(set(ids)) != len(ids):
-                raise ValueError("segment ids are not unique")
+                raise ValueError(f"segment ids are not unique: {sorted({i for i in ids if ids.count(i) > 1})}")
             if any(i < 0 for i in ids):
                 raise ValueError("segment ids must be >= 0 (-1 means outside every segment)")
+            frame = data.get("frame", "world")
+            if frame not in FRAMES:
+                raise ValueError(f"frame {frame!r} is not one of {', '.join(FRAMES)} (GeoJSON is read as WGS84)")
+            meta = dict(data.get("meta") or {})
+            if "datum" in meta:
+                meta["datum"] = _checked_datum(meta["datum"])
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"malformed segments file: {e}", file=path) from e
-        return cls(segments, frame=str(data.get("frame", "world")), meta=dict(data.get("meta", {})))
+        return cls(segments, frame=frame, meta=meta)
 
     @property
     def datum(self):
@@ -181,7 +189,7 @@ class Segments:
         from slam_pr.io.gnss import GeodeticDatum
 
         d = self.meta.get("datum")
-        return None if d is None else GeodeticDatum(float(d["lat"]), float(d["lon"]), float(d.get("alt", 0.0)))
+        return None if d is None else GeodeticDatum(d["lat"], d["lon"], d["alt"])
 
     @classmethod
     def from_geojson(cls, data: dict, path: str | Path | None = None) -> "Segments":
@@ -192,17 +200,25 @@ class Segments:
         from slam_pr.io.gnss import GeodeticDatum, geodetic_to_enu
 
         try:
+            crs = data.get("crs")
+            if crs is not None and "CRS84" not in json.dumps(crs) and "4326" not in json.dumps(crs):
+                raise ValueError(f"its crs {json.dumps(crs)} is not WGS84 longitude/latitude (RFC 7946: no crs member)")
             features = data["features"]
             if not isinstance(features, list) or not features:
                 raise ValueError("'features' must be a non-empty list of Polygon features")
             rings = []
             for i, f in enumerate(features):
+                if not isinstance(f, dict):
+                    raise ValueError(f"feature {i} is {f!r}, not a Feature")
                 geometry = f.get("geometry") or {}
                 if geometry.get("type") != "Polygon":
                     raise ValueError(f"feature {i} is a {geometry.get('type')!r}, not a 'Polygon'")
+                if len(geometry["coordinates"]) != 1:
+                    raise ValueError(f"feature {i}: a polygon with holes cannot be a segment (draw the parts "
+                                     "as polygons of their own)")
                 ring = np.asarray(geometry["coordinates"][0], dtype=np.float64)
-                if ring.ndim != 2 or ring.shape[1] < 2 or len(ring) < 4:
-                    raise ValueError(f"feature {i}: a polygon's ring must be at least 4 [lon, lat] positions")
+                if ring.ndim != 2 or ring.shape[1] < 2 or len(ring) < 4 or not np.isfinite(ring).all():
+                    raise ValueError(f"feature {i}: a polygon's ring must be at least 4 finite [lon, lat] positions")
                 if np.any(np.abs(ring[:, 1]) > 90) or np.any(np.abs(ring[:, 0]) > 180):
                     raise ValueError(f"feature {i}: coordinates must be [longitude, latitude] in degrees")
                 rings.append(ring[:-1, :2] if np.array_equal(ring[0], ring[-1]) else ring[:, :2])
@@ -210,15 +226,31 @@ class Segments:
             segments = []
             for i, (f, ring) in enumerate(zip(features, rings)):
                 props = f.get("properties") or {}
+                given = props.get("id") if props.get("id") is not None else f.get("id")
+                numbered = isinstance(given, int) and not isinstance(given, bool)
                 heading = props.get("heading_deg")
-                segments.append({
-                    "id": props.get("id", f.get("id", i)), "name": props.get("name", f"S{i}"),
-                    "kind": props.get("kind", "row"), "heading": None if heading is None else np.radians(float(heading)),
+                segments.append({  # a GIS's string ids become names; the segments are then numbered
+                    "id": given if numbered else i,
+                    "name": props.get("name") or (str(given) if given is not None and not numbered else f"S{i}"),
+                    "kind": props.get("kind") or "row", "heading": None if heading is None else np.radians(float(heading)),
                     "polygon": geodetic_to_enu(ring[:, 1], ring[:, 0], 0.0, datum)[:, :2].tolist(),
                 })
         except (KeyError, IndexError, TypeError, ValueError, AttributeError) as e:
             raise InputError(f"malformed GeoJSON segments file: {e}", file=path) from e
         return cls.from_dict({"frame": "enu", "meta": {"datum": datum.to_dict()}, "segments": segments}, path)
+
+
+FRAMES = ("world", "map", "enu")
+
+
+def _checked_datum(d) -> dict:
+    """``meta.datum`` as ``{"lat", "lon", "alt"}`` floats in range; ValueError otherwise."""
+    if not isinstance(d, dict) or not {"lat", "lon"} <= set(d):
+        raise ValueError(f"meta.datum must be a mapping with lat and lon (degrees) and alt (m), got {d!r}")
+    lat, lon, alt = float(d["lat"]), float(d["lon"]), float(d.get("alt", 0.0))
+    if not (abs(lat) <= 90 and abs(lon) <= 180 and np.isfinite(alt)):
+        raise ValueError(f"meta.datum lat {lat} / lon {lon} out of range (|lat| <= 90, |lon| <= 180 degrees)")
+    return {"lat": lat, "lon": lon, "alt": alt}
 
 
 def read_json(path: str | Path):

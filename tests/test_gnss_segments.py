@@ -49,8 +49,10 @@ def test_gnss_places_each_keypose_in_its_segment_where_the_drifting_odometry_wou
     assert not wrong[[k for k in range(len(truth)) if k not in outage]].any()
     assert wrong.sum() <= 1  # an outage keypose within the fit's error of a boundary
     assert (by_first_pose.labels() != truth).sum() >= 10
-    assert by_gnss.placement_counts() == {"keyposes_placed_by_fix": len(truth) - 15, "keyposes_placed_by_fit": 15,
-                                          "keyposes_unplaced": 0}
+    counts = by_gnss.placement_counts()
+    assert {k: counts[k] for k in ("keyposes_placed_by_fix", "keyposes_placed_by_fit", "keyposes_unplaced")} == {
+        "keyposes_placed_by_fix": len(truth) - 15, "keyposes_placed_by_fit": 15, "keyposes_unplaced": 0}
+    assert abs(counts["keyposes_outside"] - int(np.sum(truth == -1))) <= 1  # outside every polygon
 
 
 def test_a_keypose_without_a_fix_waits_for_a_later_fix_and_a_fit(site) -> None:
@@ -94,12 +96,78 @@ def test_geojson_segments_label_like_the_world_frame_ones(site, tmp_path) -> Non
     ([{"type": "Feature", "geometry": {"type": "Point", "coordinates": [5.0, 52.0]}}], "feature 0 is a 'Point'"),
     ([{"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [[[0, 100], [1, 100], [1, 101], [0, 100]]]}}],
      r"feature 0: coordinates must be \[longitude, latitude\] in degrees"),
+    ([{"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [1, 0], [1, 1], [0, 0]],
+                                                                          [[0.1, 0.1], [0.2, 0.1], [0.2, 0.2], [0.1, 0.1]]]}}],
+     "feature 0: a polygon with holes cannot be a segment"),
+    ([{"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [[[0, 0], [1, None], [1, 1], [0, 0]]]}}],
+     "feature 0: a polygon's ring must be at least 4 finite"),
+    ([None], "feature 0 is None, not a Feature"),
 ])
 def test_malformed_geojson_says_what_is_wrong_and_where(tmp_path, features, message) -> None:
     path = tmp_path / "rows.geojson"
     path.write_text(json.dumps({"type": "FeatureCollection", "features": features}))
     with pytest.raises(InputError, match=f"rows.geojson: malformed GeoJSON segments file: {message}"):
         load_segments_file(path)
+
+
+def test_a_gis_s_string_ids_become_names_and_a_projected_crs_is_refused(tmp_path) -> None:
+    ring = [[5.0, 52.0], [5.001, 52.0], [5.001, 52.0001], [5.0, 52.0001], [5.0, 52.0]]
+    feature = {"type": "Feature", "id": "row_1", "properties": {"kind": None, "name": None},
+               "geometry": {"type": "Polygon", "coordinates": [ring]}}
+    path = tmp_path / "rows.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [feature, {**feature, "id": "row_2"}]}))
+    loaded = load_segments_file(path)
+    assert [(s.id, s.name, s.kind) for s in loaded] == [(0, "row_1", "row"), (1, "row_2", "row")]
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [feature],
+                                "crs": {"type": "name", "properties": {"name": "urn:ogc:def:crs:EPSG::3857"}}}))
+    with pytest.raises(InputError, match="is not WGS84 longitude/latitude"):
+        load_segments_file(path)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"frame": "ENU"}, "frame 'ENU' is not one of world, map, enu"),
+    ({"frame": "enu", "meta": {"datum": {"lon": 5.0}}}, "meta.datum must be a mapping with lat and lon"),
+    ({"frame": "enu", "meta": {"datum": {"lat": 123.0, "lon": 5.0}}}, "meta.datum lat 123.0 / lon 5.0 out of range"),
+    ({"frame": "enu", "meta": {"datum": [52, 5]}}, "meta.datum must be a mapping"),
+])
+def test_a_bad_frame_or_datum_is_an_error_when_the_file_is_read(small_bag, tmp_path, change, message) -> None:
+    data = json.loads((small_bag.out_dir / "segments.json").read_text())
+    path = tmp_path / "segments.json"
+    path.write_text(json.dumps({**data, **change}))
+    with pytest.raises(InputError, match=f"segments.json: malformed segments file: {message}"):
+        load_segments_file(path)
+
+
+def test_segments_far_from_every_fix_are_refused_not_silently_empty(small_bag, tmp_path) -> None:
+    """[lon, lat] swapped: thousands of km from the bag's fixes, every keypose would be outside."""
+    from slam_pr.mapping.map_bag import map_bag
+
+    data = json.loads((small_bag.out_dir / "segments.geojson").read_text())
+    for f in data["features"]:
+        f["geometry"]["coordinates"] = [[[lat, lon] for lon, lat in f["geometry"]["coordinates"][0]]]
+    path = tmp_path / "swapped.geojson"
+    path.write_text(json.dumps(data))
+    with pytest.raises(InputError, match=r"no fix comes within \d+\.\d km of the segments of .*swapped.geojson: "
+                                         r"\[lon, lat\] swapped"):
+        map_bag(small_bag.bag, tmp_path / "map", segments_file=path)
+
+
+def test_a_fix_without_a_covariance_places_its_keypose_but_adds_no_factor(site) -> None:
+    """Placing needs only the position; the pose graph needs the covariance."""
+    from slam_pr.mapping.config import MapConfig
+    from slam_pr.mapping.loop_closure import LoopClosure
+
+    sim, world, odometry = site
+    cfg = MapConfig()
+    cfg.graph.gnss = True
+    lc = LoopClosure(cfg, GnssSegments(sim.world.segments))
+    cloud = np.random.default_rng(0).uniform(-10, 10, size=(2000, 4))
+    for k in range(12):
+        stamp = 10**18 + k * 10**9
+        lc.add_gnss(stamp, world[k, :3, 3], None)
+        lc.add_pose(odometry[k], cloud, stamp)
+    result = lc.finish()
+    assert result.counts["keyposes_placed_by_fix"] >= 3 and result.counts.get("gnss_factors", 0) == 0
 
 
 def test_map_bag_places_geojson_segments_by_the_bags_gnss(small_bag, tmp_path) -> None:
@@ -130,7 +198,8 @@ def test_the_cli_refuses_gnss_placed_segments_for_a_bag_without_gnss(small_bag, 
                           "--segments", str(small_bag.out_dir / "segments.geojson")],
                          capture_output=True, text=True, env={**os.environ, "COLUMNS": "1000"})
     assert res.returncode == 1 and "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
-    assert "no_gnss.bag: the segments of" in res.stderr and "placed by GNSS, but the bag has no /gnss topic" in res.stderr
+    assert "no_gnss.bag: the segments of" in res.stderr
+    assert "placed by GNSS, but the bag has no /gnss topic (nor any NavSatFix topic)" in res.stderr
 
 
 def test_enu_segments_without_a_datum_are_a_clear_error(small_bag, tmp_path) -> None:

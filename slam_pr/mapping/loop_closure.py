@@ -188,15 +188,17 @@ class LoopClosure:
             points = np.column_stack([points, np.zeros(len(points))])
         self._add(pose, points, stamp_ns, self._step(stamp_ns).gap_s)
 
-    def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray) -> None:
-        """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance).
-        With ``graph.gnss`` it becomes a factor on the keypose within 0.1 s of it; with
-        :class:`GnssSegments` (``enu`` polygons, in the same ENU frame) it places that keypose in
-        its segment. Otherwise it is unused. Fixes may come before or after the scans around them."""
+    def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray | None) -> None:
+        """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance, or
+        None where unknown). With ``graph.gnss`` a fix with a covariance becomes a factor on the
+        keypose within 0.1 s of it; with :class:`GnssSegments` (``enu`` polygons, in the same ENU
+        frame) any fix places that keypose in its segment. Otherwise it is unused. Fixes may come
+        before or after the scans around them."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
         if self.config.graph.gnss or self._gnss_segments:
-            self._fixes.append((int(stamp_ns), np.asarray(enu, np.float64), np.asarray(covariance, np.float64)))
+            cov = None if covariance is None else np.asarray(covariance, np.float64)
+            self._fixes.append((int(stamp_ns), np.asarray(enu, np.float64), cov))
             self._attach_fixes()
 
     def _attach_fixes(self) -> None:
@@ -210,7 +212,7 @@ class LoopClosure:
             if abs(int(stamps[k]) - stamp) <= self.gnss_max_gap_ns:
                 if self._gnss_segments:
                     self.segments.add_fix(k, enu)
-                if self.config.graph.gnss:
+                if self.config.graph.gnss and cov is not None:
                     self.graph.add_gnss(k, enu, cov)
                     self.counts["gnss_factors"] += 1
             elif stamp > stamps[-1]:

@@ -81,7 +81,11 @@ def map_bag(
                     T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
                 segments = FileSegments(data, T_frame_map)
         lc = LoopClosure(config, segments, describer)
-        fixes = _gnss_fixes(reader, gnss_topic, " and ".join(gnss_for), datum) if gnss_for else []
+        placing = isinstance(segments, GnssSegments)
+        fixes = (_gnss_fixes(reader, gnss_topic, " and ".join(gnss_for), datum, placing=placing,
+                             covariance=config.graph.gnss) if gnss_for else [])
+        if placing:
+            check_fixes_near(segments.segments, fixes, segments_file, reader, gnss_topic)
         total = len(reader)
         for i, scan in enumerate(reader):
             while fixes and fixes[-1][0] <= scan.stamp_ns:
@@ -130,33 +134,55 @@ def enu_datum(segments: Segments, path):
     return segments.datum
 
 
-def _gnss_fixes(reader, topic: str, why: str = "graph.gnss is on", datum=None) -> list[tuple[int, np.ndarray, np.ndarray]]:
+def _gnss_fixes(reader, topic: str, why: str = "graph.gnss is on", datum=None, *, placing: bool = False,
+                covariance: bool = True) -> list[tuple[int, np.ndarray, np.ndarray | None]]:
     """The fixes of ``topic`` in a local ENU frame at ``datum`` (default: the first fix), latest
-    first (to pop). ``why`` they are needed, for the errors."""
+    first (to pop). ``why`` they are needed, for the errors. ``covariance``: fixes without a
+    known covariance are an error if no fix has one; ``placing`` (segments): they are kept, with
+    covariance None, since placing a keypose needs only the position."""
     from slam_pr.io.gnss import navsatfix_covariance_enu
     from slam_pr.io.reference import read_navsatfix
 
     if topic not in reader.topics:
-        raise ConfigError(f"{reader.name}: {why}, but the bag has no {topic} topic")
+        others = [n for n, t in reader.topics.items() if t.endswith("NavSatFix")]
+        hint = f" (NavSatFix topics: {', '.join(others)}; pass --gnss-topic)" if others else " (nor any NavSatFix topic)"
+        raise ConfigError(f"{reader.name}: {why}, but the bag has no {topic} topic{hint}")
     rec = read_navsatfix(reader, topic)
     fixes = []
     if len(rec):
         enu, _ = rec.enu(datum)
         for k in range(len(rec)):
             cov = navsatfix_covariance_enu(rec.covariance[k], int(rec.covariance_type[k]))
-            if cov is None:
+            if cov is None and not placing:
                 continue
             position = enu[k].copy()
             if not rec.has_altitude[k]:
                 position[2] = 0.0
+            if cov is not None and not rec.has_altitude[k]:
                 cov = cov.copy()
                 cov[2, :2] = cov[:2, 2] = 0.0
                 cov[2, 2] = NO_ALTITUDE_SIGMA_M**2
             fixes.append((int(rec.stamps_ns[k]), position, cov))
-    if not fixes:
-        raise InputError(f"{why}, but none of its {reader.counts.get(topic, 0)} messages is a fix with "
-                         f"a known covariance ({rec.dropped} without a fix)", file=reader.name, topic=topic)
+    if not fixes or (covariance and all(f[2] is None for f in fixes)):
+        known = " with a known covariance" if covariance else ""
+        raise InputError(f"{why}, but none of its {reader.counts.get(topic, 0)} messages is a fix{known} "
+                         f"({rec.dropped} without a fix)", file=reader.name, topic=topic)
     return fixes[::-1]
+
+
+FAR_M = 1000.0  # fixes this far from every segment: the segments are not of this bag's site
+
+
+def check_fixes_near(segments: Segments, fixes, path, reader, topic: str) -> None:
+    """Refuse segments that no fix comes within ``FAR_M`` of (longitude and latitude swapped, a
+    wrong datum, another site's file): every keypose would lie outside them, silently."""
+    xy = np.array([f[1][:2] for f in fixes])
+    lo = np.min([s.polygon.min(axis=0) for s in segments], axis=0)
+    hi = np.max([s.polygon.max(axis=0) for s in segments], axis=0)
+    gap = float(np.min(np.linalg.norm(np.maximum(0.0, np.maximum(lo - xy, xy - hi)), axis=1)))
+    if gap > FAR_M:
+        raise InputError(f"no fix comes within {gap / 1000:.1f} km of the segments of {path}: [lon, lat] swapped, "
+                         "the wrong datum, or another site's segments?", file=reader.name, topic=topic)
 
 
 def _open_input(bag: PathsLike, topic: str | None, skip_bad: bool):

@@ -57,6 +57,11 @@ class FileSegments:
         return _moved(self.segments, np.linalg.inv(self.T_frame_map))
 
 
+def _spread(xy: np.ndarray) -> float:
+    """How far the (M, 2) points reach from the first, metres."""
+    return float(np.linalg.norm(xy - xy[0], axis=1).max())
+
+
 def _moved(segments: Segments, T_map_frame: np.ndarray) -> Segments:
     """``segments`` in the map frame: their polygons and headings moved by ``T_map_frame``."""
     from slam_pr.segments import Segment
@@ -109,8 +114,10 @@ class GnssSegments:
         self._path: list[float] = []  # odometry path length at each keypose
         self._fixes: dict[int, np.ndarray] = {}  # keypose -> ENU xy of its fix
         self._settled: dict[int, int] = {}
+        self._arrays: tuple[np.ndarray, np.ndarray] | None = None
 
     def add(self, pose: np.ndarray) -> None:
+        self._arrays = None
         step = np.linalg.norm(pose[:3, 3] - self._positions[-1]) if self._positions else 0.0
         self._path.append((self._path[-1] if self._path else 0.0) + float(step))
         self._positions.append(pose[:3, 3].copy())
@@ -118,27 +125,38 @@ class GnssSegments:
     def add_fix(self, k: int, enu: np.ndarray) -> None:
         """Keypose ``k``'s GNSS fix, ``enu`` (3,) in the polygons' frame."""
         if k not in self._fixes:
+            self._arrays = None
             self._fixes[k] = np.asarray(enu, dtype=np.float64)[:2].copy()
             self._settled[k] = int(self.segments.label(self._fixes[k][None])[0])
 
     def fit(self, k: int | None = None) -> np.ndarray | None:
         """T_frame_map (4x4) from the fixes nearest keypose ``k`` along the path (all fixes for
         None), or None where they are fewer than 3 or spread less than ``min_spread_m``."""
-        keys = np.array(sorted(self._fixes), dtype=np.int64)
-        if len(keys) < 3:
+        if self._arrays is None:  # cached until the next keypose or fix
+            keys = np.array(sorted(self._fixes), dtype=np.int64)
+            self._arrays = (np.array(self._path)[keys], np.array([self._fixes[j] for j in keys]).reshape(-1, 2),
+                            np.array([self._positions[j][:2] for j in keys]).reshape(-1, 2))
+        along_path, dst, src = self._arrays
+        if len(dst) < 3:
             return None
-        if k is not None:
-            along = np.abs(np.array(self._path)[keys] - self._path[k])
-            keys = keys[np.argsort(along, kind="stable")]
-            dst = np.array([self._fixes[j] for j in keys])
-            spread = np.maximum.accumulate(np.linalg.norm(dst - dst[0], axis=1))
+        if k is None:
+            return self._rigid(dst, src)
+        # Fixes in path order (the path grows with k): those within window_m of k are one slice.
+        at = self._path[k]
+        lo, hi = np.searchsorted(along_path, at - self.window_m, "left"), np.searchsorted(along_path, at + self.window_m, "right")
+        order = lo + np.argsort(np.abs(along_path[lo:hi] - at), kind="stable")
+        if len(order) < 3 or _spread(dst[order]) < self.min_spread_m:  # too few near: widen to enough
+            order = np.argsort(np.abs(along_path - at), kind="stable")
+            spread = np.maximum.accumulate(np.linalg.norm(dst[order] - dst[order[0]], axis=1))
             enough = np.flatnonzero(spread >= self.min_spread_m)
-            n = max(3, int(np.count_nonzero(np.sort(along) <= self.window_m)), int(enough[0]) + 1 if len(enough) else 0)
-            keys = keys[:n]
-        dst = np.array([self._fixes[j] for j in keys])
-        if np.linalg.norm(dst - dst[0], axis=1).max() < self.min_spread_m:
+            order = order[:max(3, int(enough[0]) + 1 if len(enough) else len(order))]
+        return self._rigid(dst[order], src[order])
+
+    def _rigid(self, dst: np.ndarray, src: np.ndarray) -> np.ndarray | None:
+        """The yaw-plus-translation fit of keypose positions ``src`` onto their fixes ``dst``
+        ((M, 2) each), or None where the fixes spread less than ``min_spread_m``."""
+        if _spread(dst) < self.min_spread_m:
             return None
-        src = np.array([self._positions[j][:2] for j in keys])
         sc, dc = src - src.mean(0), dst - dst.mean(0)
         yaw = np.arctan2(np.sum(sc[:, 0] * dc[:, 1] - sc[:, 1] * dc[:, 0]), np.sum(sc * dc))
         T = np.eye(4)
@@ -147,14 +165,25 @@ class GnssSegments:
         return T
 
     def _placed(self, k: int) -> int:
-        T = self.fit(k)
-        if T is None:
-            return OUTSIDE
-        return int(self.segments.label((T[:2, :2] @ self._positions[k][:2] + T[:2, 3])[None])[0])
+        return int(self._place([k])[0])
+
+    def _place(self, ks: list[int]) -> np.ndarray:
+        """Labels of keyposes ``ks`` by the fit nearest each (OUTSIDE where there is none), the
+        polygon test done once for all."""
+        labels = np.full(len(ks), OUTSIDE, dtype=np.int64)
+        fits = [self.fit(k) for k in ks]
+        placed = [i for i, T in enumerate(fits) if T is not None]
+        if placed:
+            xy = np.array([fits[i][:2, :2] @ self._positions[ks[i]][:2] + fits[i][:2, 3] for i in placed])
+            labels[placed] = self.segments.label(xy)
+        return labels
 
     def labels(self) -> np.ndarray:
-        return np.array([self._settled[k] if k in self._settled else self._placed(k)
-                         for k in range(len(self._positions))], dtype=np.int64)
+        labels = np.array([self._settled.get(k, OUTSIDE) for k in range(len(self._positions))], dtype=np.int64)
+        rest = [k for k in range(len(self._positions)) if k not in self._settled]
+        if rest:
+            labels[rest] = self._place(rest)
+        return labels
 
     def is_settled(self, k: int) -> bool:
         if k not in self._settled and self._fixes and max(self._fixes) > k and self.fit(k) is not None:
@@ -162,11 +191,13 @@ class GnssSegments:
         return k in self._settled
 
     def placement_counts(self) -> dict[str, int]:
-        """Keyposes placed by their own fix, by a fit, and by neither (so in no segment)."""
+        """Keyposes placed by their own fix, by a fit, by neither (so in no segment), and those
+        outside every segment (placed or not)."""
         rest = [k for k in range(len(self._positions)) if k not in self._fixes]
         fitted = sum(self.fit(k) is not None for k in rest)
         return {"keyposes_placed_by_fix": len(self._fixes), "keyposes_placed_by_fit": fitted,
-                "keyposes_unplaced": len(rest) - fitted}
+                "keyposes_unplaced": len(rest) - fitted,
+                "keyposes_outside": int(np.count_nonzero(self.labels() == OUTSIDE))}
 
     def polygons(self) -> Segments | None:
         """The polygons in the map frame by a fit of all fixes, for plots and ``segments.json``."""
