@@ -86,6 +86,7 @@ def map_bag(
                              covariance=config.graph.gnss) if gnss_for else [])
         if placing:
             check_fixes_near(segments.segments, fixes, segments_file, reader, gnss_topic)
+        fix_span = (len(fixes), fixes[-1][0], fixes[0][0]) if fixes else None
         total = len(reader)
         for i, scan in enumerate(reader):
             while fixes and fixes[-1][0] <= scan.stamp_ns:
@@ -103,6 +104,12 @@ def map_bag(
         raise InputError(f"no scan has the {MIN_POINTS} points within range that registering one takes "
                          f"(odometry.min_range / max_range); nothing to map", file=reader.name, topic=scan_topic)
     result = lc.finish()
+    if placing and result.counts["keyposes_placed_by_fix"] == 0:
+        n, first, last = fix_span
+        raise InputError(f"none of its {n} fixes ({first / 1e9:.1f}-{last / 1e9:.1f} s) is within 0.1 s of a keypose "
+                         f"(scans {lc.stamps_ns[0] / 1e9:.1f}-{lc.stamps_ns[-1] / 1e9:.1f} s), so no keypose can be "
+                         "placed in the segments: are the GNSS and LiDAR stamps on different clocks?",
+                         file=reader.name, topic=gnss_topic)
     if progress is not None:  # loops found by the final queries
         progress(total, total, f"{lc.num_accepted} loops")
     t = time.perf_counter()
