@@ -9,7 +9,8 @@ truth (as GTJ23 took its ground truth from a GTSAM-optimised SLAM trajectory).
 - ``tf_poses.txt`` / ``positions.txt``: the optimised poses (map frame: the first scan's odometry
   frame), ``point_cloud_timestamp.txt``: the scans' ``header.stamp`` to the nanosecond;
 - ``gps.txt`` when the bag has ``/gnss``: the fix nearest in time to each scan, ENU metres at the
-  bag's first fix (the datum is in ``export.json``; not UTM, see :mod:`slam_pr.io.gnss`);
+  bag's first fix (the datum is in ``export.json``; not UTM, see :mod:`slam_pr.io.gnss`); NaN
+  for a scan with no fix within ``FIX_GAP_NS`` (0.5 s: an outage), not a stale one;
 - ``point_row_labels.pkl``: segment ids from a segments file (``segments_file``, else
   ``map_dir/segments.json``), else rows and headlands derived from the trajectory;
 - ``triplet/`` and ``eval/``: training tuples and loop ground truth with the paper's three
@@ -223,6 +224,9 @@ def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: 
     return source.labels()
 
 
+FIX_GAP_NS = 500_000_000  # a scan's fix in gps.txt is at most this far from it in time
+
+
 def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, dict | None]:
     """ENU (m, datum = first fix) of the fix nearest in time to each stamp; None without fixes."""
     if topic not in reader.topics:
@@ -233,11 +237,15 @@ def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, 
     if len(rec) == 0:
         return None, None
     enu, datum = rec.enu()  # up is NaN for a fix without altitude
+    idx = np.searchsorted(rec.stamps_ns, stamps_ns).clip(1, max(1, len(rec) - 1))
     if len(rec) == 1:
-        return np.repeat(enu, len(stamps_ns), axis=0), datum.to_dict()
-    idx = np.searchsorted(rec.stamps_ns, stamps_ns).clip(1, len(rec) - 1)
-    before = np.abs(rec.stamps_ns[idx - 1] - stamps_ns) <= np.abs(rec.stamps_ns[idx] - stamps_ns)
-    return enu[idx - before.astype(int)], datum.to_dict()
+        idx[:] = 0
+    else:
+        before = np.abs(rec.stamps_ns[idx - 1] - stamps_ns) <= np.abs(rec.stamps_ns[idx] - stamps_ns)
+        idx -= before.astype(int)
+    gps = enu[idx].copy()
+    gps[np.abs(rec.stamps_ns[idx] - stamps_ns) > FIX_GAP_NS] = np.nan  # an outage: no stale fix
+    return gps, datum.to_dict()
 
 
 # --- clouds ---------------------------------------------------------------------------------------
@@ -464,7 +472,8 @@ def export_horto(
             **({"merge": {"distance_m": merge_distance, **asdict(merge)}} if cloud == "merged" else {}),
             "labels": label_source,
             "gps": None if datum is None else {"frame": "ENU at datum (the bag's first fix)", "topic": gnss_topic,
-                                                "datum": datum},
+                                                "datum": datum, "scans_without_fix": int(np.isnan(gps[:, 0]).sum()),
+                                                "max_fix_gap_s": FIX_GAP_NS / 1e9},
             "tuples": {**asdict(tuples), "file": tuples.file_name()},
             "eval": {"loop_range_m": loop_range, "revisit_gap": tuples.revisit_gap, "file": eval_name(loop_range)},
             "counts": {"scans": int(len(stamps)), "triplet_anchors": int(len(triplets.anchors)),

@@ -267,3 +267,24 @@ def test_the_export_command_derives_segments_from_the_trajectory_without_a_file(
     far = np.bincount(truth[(truth != row) & (truth >= 0)]).argmax()
     turn = np.bincount(seq.labels[(truth == far) & (seq.labels >= 0)]).argmax()
     assert in_row >= 0 and turn != in_row
+
+
+def test_gps_txt_has_no_stale_fix_for_a_scan_in_an_outage(monkeypatch) -> None:
+    """A scan more than 0.5 s from every fix gets NaN, not the last fix before the outage."""
+    import slam_pr.io.reference as reference
+    from slam_pr.horto_export import _gps
+
+    stamps = np.array([0, 1, 2, 10, 11], dtype=np.int64) * 10**9  # fixes at 1 Hz, none for 8 s
+    n = len(stamps)
+    records = reference.GnssRecords(stamps, 52.0 + 1e-5 * np.arange(n), np.full(n, 5.0), np.zeros(n),
+                                    np.zeros((n, 3, 3)), np.zeros(n, np.uint8), np.zeros(n, np.int8))
+    monkeypatch.setattr(reference, "read_navsatfix", lambda reader, topic: records)
+
+    class Reader:
+        topics = {"/gnss": "sensor_msgs/msg/NavSatFix"}
+
+    scans = np.array([0.1, 2.4, 5.0, 9.6, 11.2]) * 1e9
+    gps, datum = _gps(Reader(), "/gnss", scans.astype(np.int64))
+    assert np.isnan(gps[2]).all() and not np.isnan(gps[[0, 1, 3, 4], :2]).any()
+    assert gps[3, 1] > gps[1, 1]  # 9.6 s takes the fix at 10 s (further north), not the one at 2 s
+    assert datum["lat"] == 52.0
