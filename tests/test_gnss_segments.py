@@ -232,3 +232,21 @@ def test_fixes_on_another_clock_than_the_scans_are_an_error_not_unplaced_keypose
     with pytest.raises(InputError, match=r"shifted.bag: topic /gnss: none of its \d+ fixes .* is within 0.1 s of a "
                                          "keypose .* different clocks"):
         map_bag(shifted, tmp_path / "map", segments_file=small_bag.out_dir / "segments.geojson")
+
+
+def test_imprecise_fixes_place_keyposes_through_a_fit_not_one_by_one(site) -> None:
+    """Standalone GNSS (1.5 m): one fix alone often lies in the next row (3.5 m apart); a fit
+    of the fixes along 30 m of path averages their noise (measured: 15 of 84 keyposes wrong one
+    by one, none through the fit; the noise here is white, a real receiver's wanders)."""
+    sim, world, odometry = site
+    segments, truth = sim.world.segments, sim.world.segments.label(world[:, :2, 3])
+    noisy = world[:, :3, 3] + np.random.default_rng(0).normal(0.0, 1.5, size=(len(world), 3))
+    wrong = {}
+    for sigma in (None, 1.5):  # the covariance left out, or reported
+        source = GnssSegments(segments)
+        for k, pose in enumerate(odometry):
+            source.add(pose)
+            source.add_fix(k, noisy[k], sigma)
+        wrong[sigma] = int(np.sum(source.labels() != truth))
+        assert source.placement_counts()["keyposes_placed_by_fix"] == (len(truth) if sigma is None else 0)
+    assert wrong[1.5] < 0.5 * wrong[None], wrong

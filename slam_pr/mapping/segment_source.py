@@ -106,13 +106,16 @@ class GnssSegments:
 
     needs_gnss = True
 
-    def __init__(self, segments: Segments, window_m: float = 30.0, min_spread_m: float = 10.0) -> None:
+    def __init__(self, segments: Segments, window_m: float = 30.0, min_spread_m: float = 10.0,
+                 max_fix_sigma_m: float = 0.25) -> None:
         self.segments = segments
         self.window_m = window_m
         self.min_spread_m = min_spread_m
         self._positions: list[np.ndarray] = []
         self._path: list[float] = []  # odometry path length at each keypose
+        self.max_fix_sigma_m = max_fix_sigma_m
         self._fixes: dict[int, np.ndarray] = {}  # keypose -> ENU xy of its fix
+        self._by_fix: set[int] = set()  # keyposes whose fix is precise enough to place them alone
         self._settled: dict[int, int] = {}
         self._arrays: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -122,12 +125,17 @@ class GnssSegments:
         self._path.append((self._path[-1] if self._path else 0.0) + float(step))
         self._positions.append(pose[:3, 3].copy())
 
-    def add_fix(self, k: int, enu: np.ndarray) -> None:
-        """Keypose ``k``'s GNSS fix, ``enu`` (3,) in the polygons' frame."""
+    def add_fix(self, k: int, enu: np.ndarray, sigma_m: float | None = None) -> None:
+        """Keypose ``k``'s GNSS fix, ``enu`` (3,) in the polygons' frame, with its horizontal
+        standard deviation (m; None: unknown, taken as precise). A fix less precise than
+        ``max_fix_sigma_m`` (standalone GNSS, an RTK float episode) enters the fits only, and its
+        keypose is placed by one, which averages the noise of many fixes."""
         if k not in self._fixes:
             self._arrays = None
             self._fixes[k] = np.asarray(enu, dtype=np.float64)[:2].copy()
-            self._settled[k] = int(self.segments.label(self._fixes[k][None])[0])
+            if sigma_m is None or sigma_m <= self.max_fix_sigma_m:
+                self._by_fix.add(k)
+                self._settled[k] = int(self.segments.label(self._fixes[k][None])[0])
 
     def fit(self, k: int | None = None) -> np.ndarray | None:
         """T_frame_map (4x4) from the fixes nearest keypose ``k`` along the path (all fixes for
@@ -186,16 +194,16 @@ class GnssSegments:
         return labels
 
     def is_settled(self, k: int) -> bool:
-        if k not in self._settled and self._fixes and max(self._fixes) > k and self.fit(k) is not None:
-            self._settled[k] = self._placed(k)  # no fix of its own will come
+        if k not in self._settled and self._fixes and max(self._fixes) >= k and self.fit(k) is not None:
+            self._settled[k] = self._placed(k)  # no precise fix of its own will come
         return k in self._settled
 
     def placement_counts(self) -> dict[str, int]:
         """Keyposes placed by their own fix, by a fit, by neither (so in no segment), and those
         outside every segment (placed or not)."""
-        rest = [k for k in range(len(self._positions)) if k not in self._fixes]
+        rest = [k for k in range(len(self._positions)) if k not in self._by_fix]
         fitted = sum(self.fit(k) is not None for k in rest)
-        return {"keyposes_placed_by_fix": len(self._fixes), "keyposes_placed_by_fit": fitted,
+        return {"keyposes_placed_by_fix": len(self._by_fix), "keyposes_placed_by_fit": fitted,
                 "keyposes_unplaced": len(rest) - fitted,
                 "keyposes_outside": int(np.count_nonzero(self.labels() == OUTSIDE))}
 
