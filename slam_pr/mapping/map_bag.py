@@ -104,7 +104,7 @@ def map_bag(
         raise InputError(f"no scan has the {MIN_POINTS} points within range that registering one takes "
                          f"(odometry.min_range / max_range); nothing to map", file=reader.name, topic=scan_topic)
     result = lc.finish()
-    if placing and result.counts["keyposes_placed_by_fix"] == 0:
+    if placing and segments.keyposes_with_a_fix == 0:
         n, first, last = fix_span
         raise InputError(f"none of its {n} fixes ({first / 1e9:.1f}-{last / 1e9:.1f} s) is within 0.1 s of a keypose "
                          f"(scans {lc.stamps_ns[0] / 1e9:.1f}-{lc.stamps_ns[-1] / 1e9:.1f} s), so no keypose can be "

@@ -198,6 +198,11 @@ class GnssSegments:
             self._settled[k] = self._placed(k)  # no precise fix of its own will come
         return k in self._settled
 
+    @property
+    def keyposes_with_a_fix(self) -> int:
+        """Keyposes that got a fix within 0.1 s (precise or not)."""
+        return len(self._fixes)
+
     def placement_counts(self) -> dict[str, int]:
         """Keyposes placed by their own fix, by a fit, by neither (so in no segment), and those
         outside every segment (placed or not)."""
