@@ -102,22 +102,20 @@ class GnssSegments:
     the keyposes with fixes nearest to it along the path (within ``window_m``, more until they
     spread ``min_spread_m``), so the fit follows the odometry's drift. It is settled when a later
     keypose has its fix (fixes come in time order), or at the end; with too few fixes to fit, it
-    is ``OUTSIDE``."""
-
-    needs_gnss = True
+    is ``OUTSIDE``. A fix less precise than ``max_fix_sigma_m`` only enters the fits."""
 
     def __init__(self, segments: Segments, window_m: float = 30.0, min_spread_m: float = 10.0,
                  max_fix_sigma_m: float = 0.25) -> None:
         self.segments = segments
         self.window_m = window_m
         self.min_spread_m = min_spread_m
+        self.max_fix_sigma_m = max_fix_sigma_m
         self._positions: list[np.ndarray] = []
         self._path: list[float] = []  # odometry path length at each keypose
-        self.max_fix_sigma_m = max_fix_sigma_m
         self._fixes: dict[int, np.ndarray] = {}  # keypose -> ENU xy of its fix
         self._by_fix: set[int] = set()  # keyposes whose fix is precise enough to place them alone
         self._settled: dict[int, int] = {}
-        self._arrays: tuple[np.ndarray, np.ndarray] | None = None
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # path, fix, keypose of each fix
 
     def add(self, pose: np.ndarray) -> None:
         self._arrays = None
@@ -219,7 +217,8 @@ class GnssSegments:
 
 
 def load_segments_file(path: str | Path) -> Segments | RowBoxes:
-    """``segments.json`` (polygons) or HORTO-3DLM row boxes (``{"angle_deg", "boxes"}``)."""
+    """``segments.json`` (polygons), GeoJSON polygons (a ``FeatureCollection``) or HORTO-3DLM
+    row boxes (``{"angle_deg", "boxes"}``)."""
     data = read_json(path)
     if isinstance(data, dict) and data.get("type") == "FeatureCollection":
         return Segments.from_geojson(data, path)
@@ -232,7 +231,8 @@ def load_segments_file(path: str | Path) -> Segments | RowBoxes:
             return RowBoxes.from_dict(data)
         except DatasetError as e:
             raise InputError(str(e), file=path) from e
-    raise InputError("neither segments.json (a 'segments' list) nor row boxes ('angle_deg' and 'boxes')", file=path)
+    raise InputError("neither segments.json (a 'segments' list), GeoJSON (a FeatureCollection) nor row boxes "
+                     "('angle_deg' and 'boxes')", file=path)
 
 
 __all__ = ["OUTSIDE", "FileSegments", "GnssSegments", "TrajectorySegments", "load_segments_file"]
