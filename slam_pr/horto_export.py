@@ -220,8 +220,7 @@ def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: 
     before = (after - 1).clip(0)
     nearest = np.where(np.abs(fix_stamps[before] - stamps) < np.abs(fix_stamps[after] - stamps), before, after)
     for k in np.flatnonzero(np.abs(fix_stamps[nearest] - stamps) <= 100_000_000):
-        _, enu, cov = fixes[nearest[k]]
-        source.add_fix(int(k), enu, None if cov is None else float(np.sqrt(np.linalg.eigvalsh(cov[:2, :2])[-1])))
+        source.add_fix(int(k), *fixes[nearest[k]][1:])
     return source.labels()
 
 

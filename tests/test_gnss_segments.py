@@ -246,7 +246,7 @@ def test_imprecise_fixes_place_keyposes_through_a_fit_not_one_by_one(site) -> No
         source = GnssSegments(segments)
         for k, pose in enumerate(odometry):
             source.add(pose)
-            source.add_fix(k, noisy[k], sigma)
+            source.add_fix(k, noisy[k], None if sigma is None else np.eye(3) * sigma**2)
         wrong[sigma] = int(np.sum(source.labels() != truth))
         assert source.placement_counts()["keyposes_placed_by_fix"] == (len(truth) if sigma is None else 0)
         assert source.keyposes_with_a_fix == len(truth)  # what map_bag's clock check counts

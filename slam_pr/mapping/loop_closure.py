@@ -211,8 +211,7 @@ class LoopClosure:
             k = int(np.argmin(np.abs(stamps - stamp)))
             if abs(int(stamps[k]) - stamp) <= self.gnss_max_gap_ns:
                 if self._gnss_segments:
-                    sigma = None if cov is None else float(np.sqrt(np.linalg.eigvalsh(cov[:2, :2])[-1]))
-                    self.segments.add_fix(k, enu, sigma)
+                    self.segments.add_fix(k, enu, cov)
                 if self.config.graph.gnss and cov is not None:
                     self.graph.add_gnss(k, enu, cov)
                     self.counts["gnss_factors"] += 1

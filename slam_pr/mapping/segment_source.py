@@ -123,15 +123,16 @@ class GnssSegments:
         self._path.append((self._path[-1] if self._path else 0.0) + float(step))
         self._positions.append(pose[:3, 3].copy())
 
-    def add_fix(self, k: int, enu: np.ndarray, sigma_m: float | None = None) -> None:
-        """Keypose ``k``'s GNSS fix, ``enu`` (3,) in the polygons' frame, with its horizontal
-        standard deviation (m; None: unknown, taken as precise). A fix less precise than
-        ``max_fix_sigma_m`` (standalone GNSS, an RTK float episode) enters the fits only, and its
-        keypose is placed by one, which averages the noise of many fixes."""
+    def add_fix(self, k: int, enu: np.ndarray, covariance: np.ndarray | None = None) -> None:
+        """Keypose ``k``'s GNSS fix, ``enu`` (3,) in the polygons' frame, with its 3x3 ENU
+        covariance (m^2; None: unknown, taken as precise). A fix whose horizontal standard
+        deviation exceeds ``max_fix_sigma_m`` (standalone GNSS, an RTK float episode) enters the
+        fits only, and its keypose is placed by one, which averages the noise of many fixes."""
         if k not in self._fixes:
             self._arrays = None
             self._fixes[k] = np.asarray(enu, dtype=np.float64)[:2].copy()
-            if sigma_m is None or sigma_m <= self.max_fix_sigma_m:
+            horizontal = None if covariance is None else np.linalg.eigvalsh(np.asarray(covariance)[:2, :2])[-1]
+            if horizontal is None or horizontal <= self.max_fix_sigma_m**2:
                 self._by_fix.add(k)
                 self._settled[k] = int(self.segments.label(self._fixes[k][None])[0])
 
