@@ -226,8 +226,7 @@ def map_(
     })
     if export_horto is not None:
         _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, gnss_topic=gnss_topic,
-                skip_bad=skip_bad,
-                overwrite=overwrite, quiet=quiet)
+                skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
 
 
 @app.command()

@@ -216,12 +216,18 @@ def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: 
     source = GnssSegments(segments)
     for k, pose in enumerate(poses):
         source.add(pose)
-    after = np.searchsorted(fix_stamps, stamps).clip(0, len(fix_stamps) - 1)
-    before = (after - 1).clip(0)
-    nearest = np.where(np.abs(fix_stamps[before] - stamps) < np.abs(fix_stamps[after] - stamps), before, after)
+    nearest = _nearest(fix_stamps, stamps)
     for k in np.flatnonzero(np.abs(fix_stamps[nearest] - stamps) <= 100_000_000):
         source.add_fix(int(k), *fixes[nearest[k]][1:])
     return source.labels()
+
+
+def _nearest(sorted_ns: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
+    """Index into ``sorted_ns`` (ascending, not empty) of the stamp nearest each of
+    ``stamps_ns``; of two equally near, the earlier."""
+    after = np.searchsorted(sorted_ns, stamps_ns).clip(0, len(sorted_ns) - 1)
+    before = (after - 1).clip(0)
+    return np.where(np.abs(sorted_ns[before] - stamps_ns) <= np.abs(sorted_ns[after] - stamps_ns), before, after)
 
 
 FIX_GAP_NS = 500_000_000  # a scan's fix in gps.txt is at most this far from it in time
@@ -237,12 +243,7 @@ def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, 
     if len(rec) == 0:
         return None, None
     enu, datum = rec.enu()  # up is NaN for a fix without altitude
-    idx = np.searchsorted(rec.stamps_ns, stamps_ns).clip(1, max(1, len(rec) - 1))
-    if len(rec) == 1:
-        idx[:] = 0
-    else:
-        before = np.abs(rec.stamps_ns[idx - 1] - stamps_ns) <= np.abs(rec.stamps_ns[idx] - stamps_ns)
-        idx -= before.astype(int)
+    idx = _nearest(rec.stamps_ns, stamps_ns)
     gps = enu[idx].copy()
     gps[np.abs(rec.stamps_ns[idx] - stamps_ns) > FIX_GAP_NS] = np.nan  # an outage: no stale fix
     return gps, datum.to_dict()
