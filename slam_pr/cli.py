@@ -224,6 +224,7 @@ def map_(
         "loops accepted": counts["accepted"], "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
+    _print_warnings(run.run["warnings"])
     if export_horto is not None:
         _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, gnss_topic=gnss_topic,
                 skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
@@ -256,6 +257,7 @@ def evaluate(
     ev = evaluate_run(map_dir, reference, topic=reference_topic, tf_frames=reference_tf, tolerance_s=tolerance,
                       out_dir=out)
     _print_summary("evaluated", ev.summary())
+    _print_warnings(ev.warnings)
 
 
 @app.command("dump-config")
@@ -325,6 +327,15 @@ def _print_summary(title: str, values: dict) -> None:
     for k, v in values.items():
         table.add_row(k.replace("_", " "), str(v))
     Console().print(table)
+
+
+def _print_warnings(warnings: list[str]) -> None:
+    """Each on stderr, after the summary: the outputs are written, but something looks wrong."""
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    for w in warnings:
+        console.print(f"[bold yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
 
 
 def main() -> None:

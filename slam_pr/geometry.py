@@ -103,3 +103,16 @@ def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
 def rotation_angle_deg(r: np.ndarray) -> float:
     """Angle in degrees of the 3x3 rotation ``r`` (0 to 180)."""
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def fit_yaw_translation(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The planar rigid fit (a turn about z and a shift) of points ``src`` onto ``dst``, both
+    (..., M, 2): rotations (..., 2, 2) and translations (..., 2) minimising
+    ``sum |R src + t - dst|^2`` over the M points, batched over the leading axes."""
+    src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
+    src_mean, dst_mean = src.mean(axis=-2), dst.mean(axis=-2)
+    sc, dc = src - src_mean[..., None, :], dst - dst_mean[..., None, :]
+    yaw = np.arctan2(np.sum(sc[..., 0] * dc[..., 1] - sc[..., 1] * dc[..., 0], axis=-1), np.sum(sc * dc, axis=(-1, -2)))
+    c, s = np.cos(yaw), np.sin(yaw)
+    r = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
+    return r, dst_mean - (r @ src_mean[..., None])[..., 0]

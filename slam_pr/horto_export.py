@@ -8,8 +8,8 @@ truth (as GTJ23 took its ground truth from a GTSAM-optimised SLAM trajectory).
   sensor frame at the scan's ``header.stamp``, deskewed with the trajectory (below);
 - ``tf_poses.txt`` / ``positions.txt``: the optimised poses (map frame: the first scan's odometry
   frame), ``point_cloud_timestamp.txt``: the scans' ``header.stamp`` to the nanosecond;
-- ``gps.txt`` when the bag has ``/gnss``: the fix nearest in time to each scan, ENU metres at the
-  bag's first fix (the datum is in ``export.json``; not UTM, see :mod:`slam_pr.io.gnss`); NaN
+- ``gps.txt`` when the bag has ``/gnss``: the fix nearest in time to each scan (stamps shifted by
+  the map's ``gnss.time_offset_s``), ENU metres at the bag's first fix (the datum is in ``export.json``; not UTM, see :mod:`slam_pr.io.gnss`); NaN
   for a scan with no fix within ``FIX_GAP_NS`` (0.5 s: an outage), not a stale one;
 - ``point_row_labels.pkl``: segment ids from a segments file (``segments_file``, else
   ``map_dir/segments.json``), else rows and headlands derived from the trajectory;
@@ -184,7 +184,8 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
         if not isinstance(data, Segments):  # HORTO row boxes: applied to the map-frame positions
             return data.label(positions), str(path)
         if data.frame == "enu":
-            return _gnss_labels(reader, stamps, poses, data, path, gnss_topic), f"{path}, placed by {gnss_topic}"
+            labels = _gnss_labels(reader, stamps, poses, data, path, gnss_topic, _map_config(map_dir).gnss)
+            return labels, f"{path}, placed by {gnss_topic}"
         T_frame_map = np.eye(4)
         if data.frame != "map":
             from slam_pr.mapping.map_bag import _first_ground_truth
@@ -203,21 +204,23 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
     return segmenter.segments().label(positions[:, :2]), "derived from the trajectory"
 
 
-def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: Path, topic: str) -> np.ndarray:
-    """Labels of ``enu`` segments placed as ``slam-pr map`` places them (:class:`GnssSegments`),
-    with every scan a keypose: the fix within 0.1 s of a scan places it, a fit the others."""
+def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: Path, topic: str,
+                 params) -> np.ndarray:
+    """Labels of ``enu`` segments placed as ``slam-pr map`` places them (:class:`GnssSegments`,
+    with the map's ``gnss`` settings), with every scan a keypose: the fix within
+    ``max_fix_gap_s`` of a scan places it, a fit the others."""
     from slam_pr.mapping.map_bag import _gnss_fixes, check_fixes_near, enu_datum
     from slam_pr.mapping.segment_source import GnssSegments
 
     fixes = _gnss_fixes(reader, topic, f"the segments of {path} are placed by GNSS", enu_datum(segments, path),
                         placing=True, covariance=False)[::-1]
     check_fixes_near(segments, fixes, path, reader, topic)
-    fix_stamps = np.array([f[0] for f in fixes], dtype=np.int64)
-    source = GnssSegments(segments)
+    fix_stamps = np.array([f[0] for f in fixes], dtype=np.int64) - round(params.time_offset_s * 1e9)
+    source = GnssSegments(segments, params)
     for k, pose in enumerate(poses):
         source.add(pose)
     nearest = _nearest(fix_stamps, stamps)
-    for k in np.flatnonzero(np.abs(fix_stamps[nearest] - stamps) <= 100_000_000):
+    for k in np.flatnonzero(np.abs(fix_stamps[nearest] - stamps) <= round(params.max_fix_gap_s * 1e9)):
         source.add_fix(int(k), *fixes[nearest[k]][1:])
     return source.labels()
 
@@ -233,8 +236,9 @@ def _nearest(sorted_ns: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
 FIX_GAP_NS = 500_000_000  # a scan's fix in gps.txt is at most this far from it in time
 
 
-def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, dict | None]:
-    """ENU (m, datum = first fix) of the fix nearest in time to each stamp; None without fixes."""
+def _gps(reader, topic: str, stamps_ns: np.ndarray, time_offset_s: float = 0.0) -> tuple[np.ndarray | None, dict | None]:
+    """ENU (m, datum = first fix) of the fix nearest in time to each stamp, the fixes' stamps
+    taken to the scans' clock by ``time_offset_s`` (``gnss.time_offset_s``); None without fixes."""
     if topic not in reader.topics:
         return None, None
     from slam_pr.io.reference import read_navsatfix
@@ -243,9 +247,10 @@ def _gps(reader, topic: str, stamps_ns: np.ndarray) -> tuple[np.ndarray | None, 
     if len(rec) == 0:
         return None, None
     enu, datum = rec.enu()  # up is NaN for a fix without altitude
-    idx = _nearest(rec.stamps_ns, stamps_ns)
+    fix_ns = rec.stamps_ns - round(time_offset_s * 1e9)
+    idx = _nearest(fix_ns, stamps_ns)
     gps = enu[idx].copy()
-    gps[np.abs(rec.stamps_ns[idx] - stamps_ns) > FIX_GAP_NS] = np.nan  # an outage: no stale fix
+    gps[np.abs(fix_ns[idx] - stamps_ns) > FIX_GAP_NS] = np.nan  # an outage: no stale fix
     return gps, datum.to_dict()
 
 
@@ -446,7 +451,7 @@ def export_horto(
 
     with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
         labels, label_source = _labels(reader, stamps, poses, map_dir, segments_file, gnss_topic)
-        gps, datum = _gps(reader, gnss_topic, stamps)
+        gps, datum = _gps(reader, gnss_topic, stamps, _map_config(map_dir).gnss.time_offset_s)
         triplets = build_triplets(positions, labels, tuples)
         loops = loop_ground_truth(positions, labels, loop_range, tuples.revisit_gap)
 

@@ -466,3 +466,38 @@ def test_the_cli_reports_and_fails_in_one_line(mapped, tmp_path):
         assert res.returncode == 1, res.stderr
         lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.stderr, res.stderr
+
+
+def test_a_gnss_reference_is_taken_as_the_map_took_its_fixes(mapped, tmp_path):
+    """Fixes stamped 2 s ahead of the scans: evaluated as stamped the figures are metres off,
+    and a warning names the shift; with the map's ``gnss.time_offset_s`` they are the truth's.
+    An antenna 1 m ahead of the LiDAR: the trajectories are compared at the antenna; left out,
+    its lever arm looks like a shift along the rows, and the warning names both causes."""
+    import shutil
+
+    import yaml
+
+    from slam_pr.config_io import load_model
+    from slam_pr.evaluation.reference import GNSS_SOURCE, Reference
+    from slam_pr.mapping.config import MapConfig
+
+    lever = np.array([1.0, 0.0, 0.0])
+    truth = evaluate_run(mapped.dir, mapped.gt, write_report=False)
+    antenna = mapped.world[:, :3, :3] @ lever + mapped.world[:, :3, 3]
+    fixes = Reference(mapped.stamps + 2 * 10**9, antenna, None, "fixes.bag", "/gnss", GNSS_SOURCE, "ENU")
+    run = shutil.copytree(mapped.dir, tmp_path / "map")
+    for offset, arm in ((0.0, lever), (2.0, (0.0, 0.0, 0.0)), (2.0, lever)):
+        cfg = load_model(MapConfig, run / "config.yaml")
+        cfg.gnss.time_offset_s, cfg.gnss.lever_arm_m = offset, tuple(arm)
+        (run / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+        ev = evaluate_run(run, fixes, write_report=False)
+        if offset == 0.0:
+            assert len(ev.warnings) == 1 and ev.gnss_clock.disagrees and abs(ev.gnss_clock.estimated_s - 2.0) < 0.1
+            assert f"look {ev.gnss_clock.estimated_s:+.2f} s off" in ev.warnings[0]
+            assert ev.ate_after > 5 * truth.ate_after
+        elif not any(arm):  # 1 m off, turned with the robot; along the rows it looks like 1 s at 1 m/s
+            assert ev.ate_after > truth.ate_after + 0.2
+            assert len(ev.warnings) == 1 and "gnss.lever_arm_m (an antenna ahead of or behind" in ev.warnings[0]
+        else:
+            assert ev.warnings == [] and ev.ate_after == pytest.approx(truth.ate_after, abs=0.01)
+            assert ev.ate_before == pytest.approx(truth.ate_before, abs=0.01)

@@ -16,14 +16,17 @@ the definitions.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+
+import numpy as np
 
 from slam_pr.errors import InputError
 from slam_pr.geometry import invert
 from slam_pr.evaluation import loops as loops_mod
 from slam_pr.evaluation import metrics
-from slam_pr.evaluation.reference import Reference, load_reference
+from slam_pr.evaluation.reference import GNSS_SOURCE, Reference, load_reference
+from slam_pr.mapping.gnss_clock import ClockCheck, check_clock
 
 DEFINITIONS = {
     "association": "each pose of the sparser trajectory paired with the nearest-stamped pose of the other, "
@@ -65,6 +68,8 @@ class Evaluation:
     files: dict[str, str] = field(default_factory=dict)
     loop_rows: list[dict] = field(default_factory=list, repr=False)
     segments: object | None = field(default=None, repr=False)  # Segments in the map frame, or None
+    gnss_clock: ClockCheck | None = None  # a GNSS reference's clock against the scans' (odometry.tum)
+    warnings: list[str] = field(default_factory=list)  # what makes the figures doubtful
 
     @property
     def ate_after(self) -> float:
@@ -97,6 +102,8 @@ class Evaluation:
             "loops": None if self.loops is None else self.loops.to_dict(),
             "settings": self.settings,
             "definitions": DEFINITIONS,
+            **({"gnss_clock": self.gnss_clock.to_dict()} if self.gnss_clock is not None else {}),
+            "warnings": self.warnings,
             "notes": self.notes,
             "files": self.files,
         }
@@ -166,9 +173,15 @@ def evaluate_run(
     ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames)
     notes: list[str] = []
     cfg = _map_config(map_dir, notes)
+    fixes, lever = ref, np.zeros(3)
+    if ref.source == GNSS_SOURCE:  # fixes on the GNSS clock, of the antenna: as the map took them
+        ref, lever = _as_mapped(ref, cfg.gnss, notes), np.array(cfg.gnss.lever_arm_m)
 
     def measure(name: str, path: Path) -> metrics.TrajectoryMetrics:
         stamps, poses = read_tum(path)
+        if lever.any():  # the antenna's path, which the fixes measure
+            poses = poses.copy()
+            poses[:, :3, 3] += poses[:, :3, :3] @ lever
         try:
             return metrics.evaluate_trajectory(
                 name, ref.stamps_ns, ref.positions, ref.poses, stamps, poses, tolerance_s=tolerance_s,
@@ -185,6 +198,13 @@ def evaluate_run(
     else:
         odom_stamps, odom_poses = read_tum(odometry_file)
         odom_positions = odom_poses[:, :3, 3]
+    clock, warnings = None, []
+    if ref.source == GNSS_SOURCE and odometry is not None and len(odom_stamps) > 1:
+        antenna = odom_poses[:, :3, :3] @ lever + odom_positions
+        clock = check_clock(odom_stamps, antenna[:, :2], fixes.stamps_ns, fixes.positions, cfg.gnss.time_offset_s)
+        if clock is not None and clock.disagrees:
+            warnings.append(f"{fixes.path}: topic {fixes.topic}: "
+                            f"{clock.warning('These figures compare each pose with a fix from elsewhere')}")
 
     segments = None
     if (map_dir / "segments.json").is_file():
@@ -224,13 +244,25 @@ def evaluate_run(
                   "drift_step_m": drift_step_m, "revisit_radius_m": revisit_radius_m,
                   "loop_true_within": {"translation_m": loops_mod.FALSE_TRANSLATION_M,
                                        "yaw_deg": loops_mod.FALSE_YAW_DEG}},
-        notes=notes, loop_rows=loop_rows, segments=segments,
+        notes=notes, loop_rows=loop_rows, segments=segments, gnss_clock=clock,
+        warnings=warnings,
     )
     if write_report:
         from slam_pr.evaluation.report import write_report as write
 
         ev.files = write(ev, Path(out_dir) if out_dir is not None else map_dir)
     return ev
+
+
+def _as_mapped(ref: Reference, gnss, notes: list[str]) -> Reference:
+    """A GNSS reference's fixes on the scans' clock, by the map's ``gnss.time_offset_s``; the
+    trajectories are then compared at the antenna (``gnss.lever_arm_m``)."""
+    if gnss.time_offset_s:
+        notes.append(f"GNSS stamps taken to the scans' clock by the map's gnss.time_offset_s = {gnss.time_offset_s:g} s")
+    if any(gnss.lever_arm_m):
+        notes.append(f"trajectories compared at the GNSS antenna, gnss.lever_arm_m = {list(gnss.lever_arm_m)} m in the "
+                     "LiDAR frame")
+    return replace(ref, stamps_ns=ref.stamps_ns - round(gnss.time_offset_s * 1e9))
 
 
 def _map_config(map_dir: Path, notes: list[str]):

@@ -31,6 +31,7 @@ DEFAULT_ODOMETRY_TOPIC = "/ground_truth"
 DEFAULT_GNSS_TOPIC = "/gnss"
 DEFAULT_TF_TOPIC = "/tf"
 MIN_RECORDS = 3  # an alignment needs three positions
+GNSS_SOURCE = "sensor_msgs/NavSatFix"  # Reference.source of GNSS fixes
 
 
 @dataclass
@@ -118,7 +119,7 @@ def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None) 
         _enough(int(usable.sum()), f"fixes ({fixes.dropped} without a fix, {int((~usable).sum())} without an "
                 "altitude left out)", reader.name, topic)
     enu, datum = fixes.enu()
-    return Reference(fixes.stamps_ns[usable], enu[usable], None, str(path), topic, "sensor_msgs/NavSatFix",
+    return Reference(fixes.stamps_ns[usable], enu[usable], None, str(path), topic, GNSS_SOURCE,
                      "ENU at the first fix", datum=datum.to_dict())
 
 

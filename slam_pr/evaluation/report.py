@@ -144,6 +144,7 @@ def markdown(ev) -> str:
         f"{len(ev.optimised.association)} of {ev.optimised.association.estimate_records} "
         f"optimised poses.",
         "",
+        *[f"**Warning:** {w}\n" for w in ev.warnings],
         "| metric | odometry | optimised |",
         "|---|---|---|",
     ]

@@ -12,6 +12,7 @@ from slam_pr.mapping.descriptors import DescriptorParams
 from slam_pr.mapping.odometry import OdometryParams
 from slam_pr.mapping.pose_graph import GraphParams
 from slam_pr.mapping.row_segmenter import RowSegmenterParams
+from slam_pr.mapping.segment_source import GnssParams
 from slam_pr.mapping.submaps import SubmapParams
 from slam_pr.mapping.verification import VerificationParams
 
@@ -28,5 +29,6 @@ class MapConfig(StrictModel):
     candidates: CandidateParams = CandidateParams()
     verification: VerificationParams = VerificationParams()
     graph: GraphParams = GraphParams()
+    gnss: GnssParams = GnssParams()
     output: OutputParams = OutputParams()
     query_delay: int = Field(2, ge=0, le=100, description="sub-maps to wait before querying one (its segment settles)")

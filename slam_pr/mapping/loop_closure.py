@@ -26,17 +26,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from slam_pr.errors import ConfigError
 from slam_pr.geometry import invert
 from slam_pr.io.pointcloud2 import MAX_SWEEP_S
 from slam_pr.mapping.candidates import CandidateIndex
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
+from slam_pr.mapping.gnss_clock import ClockCheck, check_clock
 from slam_pr.mapping.odometry import Odometry
 from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
 from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
 from slam_pr.mapping.verification import verify
+from slam_pr.segments import Segments
 
 
 @dataclass
@@ -69,6 +72,8 @@ class MapResult:
     keyposes: np.ndarray  # (K, 4, 4) optimised
     timings: dict[str, float]
     counts: dict[str, int]
+    gnss_clock: ClockCheck | None = None  # the fixes' clock against the scans', where fixes were used
+    warnings: list[str] = field(default_factory=list)  # what looks wrong, though the result is complete
 
 
 @dataclass
@@ -95,8 +100,10 @@ class LoopClosure:
 
     Args:
         config: every setting (:class:`MapConfig`).
-        segments: a :class:`FileSegments` or :class:`GnssSegments` (from a segments file);
-            None derives rows and headlands from the trajectory.
+        segments: :class:`Segments` in the ``map`` frame, or in ``enu`` (placed by the fixes given
+            to :meth:`add_gnss`, with the config's ``gnss`` section); a :class:`FileSegments`
+            (another frame, moved into the map) or :class:`GnssSegments`; None derives rows and
+            headlands from the trajectory.
         describer: a ready :class:`Describer` (to share one model between runs); None builds
             the one the config names.
     """
@@ -104,15 +111,15 @@ class LoopClosure:
     def __init__(
         self,
         config: MapConfig | None = None,
-        segments: FileSegments | GnssSegments | None = None,
+        segments: Segments | FileSegments | GnssSegments | None = None,
         describer: Describer | None = None,
     ) -> None:
         self.config = config or MapConfig()
         cfg = self.config
         self.describer = describer or Describer(cfg.descriptor)
-        self.segments = segments or TrajectorySegments(cfg.segments)
+        self.segments = _segment_source(segments, cfg)
         self._gnss_segments = isinstance(self.segments, GnssSegments)
-        self.graph = PoseGraph(cfg.graph)
+        self.graph = PoseGraph(cfg.graph, cfg.gnss.lever_arm_m)
         self.index = CandidateIndex()
         # faiss searches Euclidean descriptors only; other models use their own distance.
         self._candidate_params = (
@@ -131,7 +138,7 @@ class LoopClosure:
         self._finished = False
         self._input: str | None = None  # "process_scan" or "add_pose": one odometry per run
         self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS not yet given a keypose
-        self.gnss_max_gap_ns = 100_000_000  # a fix within 0.1 s of a keypose's stamp is its fix
+        self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -190,15 +197,18 @@ class LoopClosure:
 
     def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray | None) -> None:
         """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance, or
-        None where unknown). With ``graph.gnss`` a fix with a covariance becomes a factor on the
-        keypose within 0.1 s of it; with :class:`GnssSegments` (``enu`` polygons, in the same ENU
-        frame) any fix places that keypose in its segment. Otherwise it is unused. Fixes may come
-        before or after the scans around them."""
+        None where unknown), ``stamp_ns`` on the GNSS clock (``gnss.time_offset_s`` takes it to
+        the scans'). With ``graph.gnss`` a fix with a covariance becomes a factor on the keypose
+        within ``gnss.max_fix_gap_s`` of it; with :class:`GnssSegments` (``enu`` polygons, in the
+        same ENU frame) any fix places that keypose in its segment. Otherwise it is unused. Fixes
+        may come before or after the scans around them."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
         if self.config.graph.gnss or self._gnss_segments:
             cov = None if covariance is None else np.asarray(covariance, np.float64)
-            self._fixes.append((int(stamp_ns), np.asarray(enu, np.float64), cov))
+            self._fix_log.append((int(stamp_ns), np.asarray(enu, np.float64)[:2].copy()))
+            stamp = int(stamp_ns) - round(self.config.gnss.time_offset_s * 1e9)
+            self._fixes.append((stamp, np.asarray(enu, np.float64), cov))
             self._attach_fixes()
 
     def _attach_fixes(self) -> None:
@@ -206,10 +216,11 @@ class LoopClosure:
         if not keyposes or not self._fixes:
             return
         stamps = np.array(keyposes, dtype=np.int64)
+        max_gap_ns = round(self.config.gnss.max_fix_gap_s * 1e9)
         left = []
         for stamp, enu, cov in self._fixes:
             k = int(np.argmin(np.abs(stamps - stamp)))
-            if abs(int(stamps[k]) - stamp) <= self.gnss_max_gap_ns:
+            if abs(int(stamps[k]) - stamp) <= max_gap_ns:
                 if self._gnss_segments:
                     self.segments.add_fix(k, enu, cov)
                 if self.config.graph.gnss and cov is not None:
@@ -376,7 +387,38 @@ class LoopClosure:
         }
         if self._gnss_segments:
             counts |= self.segments.placement_counts()
+        stamps, odometry = np.array(self.stamps_ns, dtype=np.int64), np.array(self.scan_poses).reshape(-1, 4, 4)
+        clock = self._check_gnss_clock(stamps, odometry)
         return MapResult(
-            stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=np.array(self.scan_poses).reshape(-1, 4, 4),
-            poses=poses, keyposes=self.graph.poses(), timings=dict(self.timer.seconds), counts=counts,
+            stamps_ns=stamps, odometry=odometry, poses=poses, keyposes=self.graph.poses(),
+            timings=dict(self.timer.seconds), counts=counts, gnss_clock=clock,
+            warnings=[clock.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong places, "
+                                    "so map again once they are right")] if clock is not None and clock.disagrees else [],
         )
+
+    def _check_gnss_clock(self, stamps: np.ndarray, odometry: np.ndarray) -> ClockCheck | None:
+        """The fixes' clock against the scans' (:func:`check_clock`), on the odometry alone,
+        which neither the fixes nor the loops moved."""
+        if not self._fix_log or len(stamps) < 2:
+            return None
+        antenna = odometry[:, :3, :3] @ np.array(self.config.gnss.lever_arm_m) + odometry[:, :3, 3]
+        fix_ns, fix_xy = zip(*self._fix_log)
+        return check_clock(stamps, antenna[:, :2], np.array(fix_ns, dtype=np.int64), np.array(fix_xy),
+                           self.config.gnss.time_offset_s)
+
+
+def _segment_source(segments, config: MapConfig):
+    """The labelling of keyposes that ``segments`` gives (see :class:`LoopClosure`)."""
+    if segments is None:
+        return TrajectorySegments(config.segments)
+    if isinstance(segments, Segments):
+        if segments.frame == "enu":
+            return GnssSegments(segments, config.gnss)
+        if segments.frame != "map":
+            raise ConfigError(f"segments in frame {segments.frame!r}: pass FileSegments(segments, T_frame_map) to "
+                              "place them in the map frame")
+        return FileSegments(segments)
+    if isinstance(segments, GnssSegments) and segments.params != config.gnss:
+        raise ConfigError("GnssSegments.params differ from the config's gnss section: build it with "
+                          "GnssSegments(segments, config.gnss), or pass the Segments themselves")
+    return segments

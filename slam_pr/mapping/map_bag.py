@@ -74,7 +74,7 @@ def map_bag(
             data = load_segments_file(segments_file)
             if isinstance(data, Segments) and T_frame_map is None and data.frame == "enu":
                 datum = enu_datum(data, segments_file)
-                segments = GnssSegments(data)
+                segments = GnssSegments(data, config.gnss)
                 gnss_for.append(f"the segments of {segments_file} are placed by GNSS")
             else:
                 if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
@@ -87,9 +87,10 @@ def map_bag(
         if placing:
             check_fixes_near(segments.segments, fixes, segments_file, reader, gnss_topic)
         fix_span = (len(fixes), fixes[-1][0], fixes[0][0]) if fixes else None
+        offset_ns = round(config.gnss.time_offset_s * 1e9)
         total = len(reader)
         for i, scan in enumerate(reader):
-            while fixes and fixes[-1][0] <= scan.stamp_ns:
+            while fixes and fixes[-1][0] - offset_ns <= scan.stamp_ns:
                 lc.add_gnss(*fixes.pop())
             lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
             if progress is not None:
@@ -106,7 +107,8 @@ def map_bag(
     result = lc.finish()
     if placing and segments.keyposes_with_a_fix == 0:
         n, first, last = fix_span
-        raise InputError(f"none of its {n} fixes ({first / 1e9:.1f}-{last / 1e9:.1f} s) is within 0.1 s of a keypose "
+        raise InputError(f"none of its {n} fixes ({first / 1e9:.1f}-{last / 1e9:.1f} s, gnss.time_offset_s "
+                         f"{config.gnss.time_offset_s:g}) is within {config.gnss.max_fix_gap_s:g} s of a keypose "
                          f"(scans {lc.stamps_ns[0] / 1e9:.1f}-{lc.stamps_ns[-1] / 1e9:.1f} s), so no keypose can be "
                          "placed in the segments: are the GNSS and LiDAR stamps on different clocks?",
                          file=reader.name, topic=gnss_topic)
@@ -121,6 +123,8 @@ def map_bag(
         "skipped": [m._asdict() for m in skipped.messages],
         "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),
+        **({"gnss_clock": result.gnss_clock.to_dict()} if result.gnss_clock else {}),
+        "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings],
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
         "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),

@@ -51,7 +51,8 @@ Factors
   matrix has a whitened residual near ``sqrt(6) ~ 2.4``; :meth:`PoseGraph.loop_residuals` and
   :meth:`PoseGraph.loop_weights` expose what the final pass made of each loop.
 * GNSS: :func:`gnss_position_factor`, a Python ``CustomFactor`` on ``(T_enu_map, x_i)`` with error
-  ``T_enu_map @ x_i @ lever_arm - enu`` (3-vector, metres) and analytic Jacobians, Gaussian noise
+  ``T_enu_map @ x_i @ lever_arm - enu`` (3-vector, metres; the lever arm is ``gnss.lever_arm_m``
+  of the map config) and analytic Jacobians, Gaussian noise
   from the fix's covariance (eigenvalues floored at ``gnss_min_sigma_m``) in a robust kernel
   (Huber by default: fixes are mostly good, multipath outliers are bounded).
 
@@ -86,7 +87,7 @@ from __future__ import annotations
 
 import operator
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Literal
 
 import gtsam
 import numpy as np
@@ -94,11 +95,9 @@ from pydantic import Field
 
 from pr_model.atomic import atomic_write_text
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert, matrix_to_quat
+from slam_pr.geometry import fit_yaw_translation, invert, matrix_to_quat
 
 Kernel = Literal["cauchy", "huber", "none"]
-LeverComponent = Annotated[float, Field(ge=-10.0, le=10.0)]
-
 #: GTSAM key of the ENU alignment ``T_enu_map``; keyposes use the integer keys 0..K-1.
 ALIGN_KEY = gtsam.symbol("a", 0)
 
@@ -148,9 +147,6 @@ class GraphParams(StrictModel):
     )
     gnss_kernel: Kernel = Field("huber", description="robust M-estimator on the whitened GNSS error")
     gnss_kernel_width: float = Field(1.345, gt=0.0, le=100.0, description="GNSS kernel width, whitened units")
-    gnss_lever_arm_m: tuple[LeverComponent, LeverComponent, LeverComponent] = Field(
-        (0.0, 0.0, 0.0), description="GNSS antenna position in the keypose (LiDAR) frame, m, each within +-10"
-    )
     gnss_init_min_fixes: int = Field(
         3, ge=2, le=1000, description="fixes needed before the ENU alignment is initialised"
     )
@@ -255,8 +251,10 @@ class PoseGraph:
     Loops are numbered in the order of :meth:`add_loop` calls, for :meth:`loop_weights`.
     """
 
-    def __init__(self, params: GraphParams | None = None) -> None:
+    def __init__(self, params: GraphParams | None = None, lever_arm: np.ndarray | tuple = (0.0, 0.0, 0.0)) -> None:
+        """``lever_arm``: the GNSS antenna's position in the keypose (LiDAR) frame, m."""
         self.params = params if params is not None else GraphParams()
+        self.lever_arm = np.asarray(lever_arm, dtype=np.float64).reshape(3).copy()
         self._graph = gtsam.NonlinearFactorGraph()  # every factor, loops with the online kernel
         self._fixed = gtsam.NonlinearFactorGraph()  # every factor but the loops
         self._estimate = gtsam.Values()  # current estimate of every variable
@@ -379,7 +377,7 @@ class PoseGraph:
     def _add_gnss_factor(self, i: int, enu: np.ndarray, cov: np.ndarray) -> None:
         p = self.params
         noise = _robust(p.gnss_kernel, p.gnss_kernel_width, gtsam.noiseModel.Gaussian.Covariance(cov))
-        self._add(gnss_position_factor(ALIGN_KEY, i, enu, np.array(p.gnss_lever_arm_m), noise), corrections=True)
+        self._add(gnss_position_factor(ALIGN_KEY, i, enu, self.lever_arm, noise), corrections=True)
         self._num_gnss += 1
 
     def _try_align(self) -> None:
@@ -390,12 +388,9 @@ class PoseGraph:
             return
         if np.linalg.norm(enu[:, :2] - enu[0, :2], axis=1).max() < p.gnss_init_min_spread_m:
             return
-        lever = np.array(p.gnss_lever_arm_m)
-        src = np.array([self._estimate.atPose3(f[0]).transformFrom(lever) for f in self._gnss_buffer])
-        sc, dc = src - src.mean(0), enu - enu.mean(0)
-        cross = np.sum(sc[:, 0] * dc[:, 1] - sc[:, 1] * dc[:, 0])
-        yaw = np.arctan2(cross, np.sum(sc[:, :2] * dc[:, :2]))
-        rot = gtsam.Rot3.Yaw(yaw)
+        src = np.array([self._estimate.atPose3(f[0]).transformFrom(self.lever_arm) for f in self._gnss_buffer])
+        r, _ = fit_yaw_translation(src[:, :2], enu[:, :2])
+        rot = gtsam.Rot3.Yaw(float(np.arctan2(r[1, 0], r[0, 0])))
         align = gtsam.Pose3(rot, enu.mean(0) - rot.matrix() @ src.mean(0))
         tilt = np.radians(p.gnss_tilt_sigma_deg)
         sigmas = np.array([tilt, tilt, 1e3, 1e6, 1e6, 1e6])  # roll, pitch; yaw and translation free
