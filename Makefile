@@ -12,7 +12,7 @@ $(VENV)/.installed: pyproject.toml scripts/setup.sh
 
 demo: setup
 	$(VENV)/bin/slam-pr simulate --world orchard --sensor vlp32 --laps 2 --out $(OUT)
-	$(VENV)/bin/slam-pr map $(OUT)/orchard_vlp32.bag --segments $(OUT)/segments.json --out $(OUT)/map
+	$(VENV)/bin/slam-pr map $(OUT)/orchard_vlp32.bag --segments $(OUT)/segments.geojson --out $(OUT)/map  # rows drawn in WGS84, placed by the bag's GNSS
 	$(VENV)/bin/slam-pr evaluate $(OUT)/map --reference $(OUT)/ground_truth.tum
 
 # Test workers: one per core, at most 4 (each loads torch and builds its own simulated worlds).

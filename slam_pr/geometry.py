@@ -105,14 +105,19 @@ def rotation_angle_deg(r: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def fit_yaw_translation(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def fit_yaw_translation(src: np.ndarray, dst: np.ndarray,
+                        weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The planar rigid fit (a turn about z and a shift) of points ``src`` onto ``dst``, both
     (..., M, 2): rotations (..., 2, 2) and translations (..., 2) minimising
-    ``sum |R src + t - dst|^2`` over the M points, batched over the leading axes."""
+    ``sum w |R src + t - dst|^2`` over the M points (``weights`` (..., M), default 1), batched
+    over the leading axes."""
     src, dst = np.asarray(src, dtype=np.float64), np.asarray(dst, dtype=np.float64)
-    src_mean, dst_mean = src.mean(axis=-2), dst.mean(axis=-2)
+    w = np.ones(src.shape[:-1]) if weights is None else np.broadcast_to(np.asarray(weights, np.float64), src.shape[:-1])
+    total = np.maximum(w.sum(axis=-1, keepdims=True), 1e-300)
+    src_mean, dst_mean = (np.sum(w[..., None] * p, axis=-2) / total for p in (src, dst))
     sc, dc = src - src_mean[..., None, :], dst - dst_mean[..., None, :]
-    yaw = np.arctan2(np.sum(sc[..., 0] * dc[..., 1] - sc[..., 1] * dc[..., 0], axis=-1), np.sum(sc * dc, axis=(-1, -2)))
+    cross = np.sum(w * (sc[..., 0] * dc[..., 1] - sc[..., 1] * dc[..., 0]), axis=-1)
+    yaw = np.arctan2(cross, np.sum(w[..., None] * sc * dc, axis=(-1, -2)))
     c, s = np.cos(yaw), np.sin(yaw)
     r = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
     return r, dst_mean - (r @ src_mean[..., None])[..., 0]

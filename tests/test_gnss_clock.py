@@ -32,15 +32,15 @@ def _fix_stamps(sim: Simulation, offset_s: float) -> np.ndarray:
     return sim.fixes.stamps_ns + START_NS + round(offset_s * 1e9)
 
 
-@pytest.mark.parametrize("offset_s", [-2.0, 0.3, 3.0])
+@pytest.mark.parametrize("offset_s", [-2.0, 0.3, 3.0, 18.0])
 def test_an_offset_gnss_clock_is_found_to_hundredths_of_a_second_and_reported(drive, offset_s) -> None:
     sim, odometry = drive
     stamps = _fix_stamps(sim, offset_s)
     check = check_clock(sim.stamps_ns, odometry[:, :2, 3], stamps, sim.fixes.enu)
-    assert abs(check.estimated_s - offset_s) < 0.06, check
+    assert abs(check.estimated_s - offset_s) < 0.03, check
     assert check.disagrees and f"{check.estimated_s:+.2f} s off" in check.warning("Keyposes were placed wrong")
     told = check_clock(sim.stamps_ns, odometry[:, :2, 3], stamps, sim.fixes.enu, applied_s=offset_s)
-    assert not told.disagrees and told.warning("-") is None and abs(told.estimated_s - offset_s) < 0.06
+    assert not told.disagrees and told.warning("-") is None and abs(told.estimated_s - offset_s) < 0.03
     assert told.rms_applied_m < 1.05 * told.rms_estimated_m < 0.6 * check.rms_applied_m  # shifted as told, they fit
 
 
@@ -57,7 +57,7 @@ def test_clocks_that_agree_are_not_reported_even_with_wandering_standalone_fixes
 def test_a_path_that_cannot_show_an_offset_reports_none() -> None:
     """Straight at constant speed, a clock offset only slides the fixes along the path, which the
     fit's translation takes up: no shift fits better, so none is reported, whatever the offset.
-    A run shorter than the shifts tried has no fix every shift can use: no check."""
+    Fixes that no shift tried brings into the run (an hour off) give no check at all."""
     t = np.arange(0.0, 100.0, 0.1)
     xy = np.column_stack([t, np.zeros_like(t)])  # 1 m/s along x
     scan_ns = START_NS + np.round(t * 1e9).astype(np.int64)
@@ -65,8 +65,8 @@ def test_a_path_that_cannot_show_an_offset_reports_none() -> None:
     fix_xy = np.column_stack([fix_t, np.zeros_like(fix_t)]) + np.random.default_rng(0).normal(0, 0.02, (len(fix_t), 2))
     check = check_clock(scan_ns, xy, scan_ns[::2] + 2 * 10**9, fix_xy)
     assert not check.disagrees and abs(check.rms_applied_m - check.rms_estimated_m) < 0.01
-    short = int(2 * SEARCH_S * 10) - 10
-    assert check_clock(scan_ns[:short], xy[:short], scan_ns[:short:2], fix_xy[: short // 2]) is None
+    assert check_clock(scan_ns, xy, scan_ns[::2] + 3600 * 10**9, fix_xy) is None
+    assert SEARCH_S >= 18.0  # GPS time runs 18 s ahead of UTC: a receiver stamping in it is in reach
 
 
 def test_loop_closure_warns_of_an_offset_clock_and_places_right_once_told(drive) -> None:
@@ -93,7 +93,7 @@ def test_loop_closure_warns_of_an_offset_clock_and_places_right_once_told(drive)
         wrong[told] = int(np.sum(lc.segments.labels() != truth))
         warnings[told] = result.warnings
         assert abs(result.gnss_clock.estimated_s - 3.0) < 0.1
-    assert len(warnings[0.0]) == 1 and "gnss.time_offset_s: 2.9" in warnings[0.0][0] and warnings[3.0] == []
+    assert len(warnings[0.0]) == 1 and "gnss.time_offset_s: 3.0" in warnings[0.0][0] and warnings[3.0] == []
     assert wrong[0.0] >= 10 and wrong[3.0] <= 1, wrong  # measured: 24 of 82, and 0
 
 

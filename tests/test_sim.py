@@ -144,6 +144,22 @@ def test_gnss_quality_matches_its_mode_and_covariance():
         assert 0.3 < np.median(reported) / np.sqrt(np.mean(err**2)) < 4.0, mode
 
 
+def test_gnss_measures_the_antenna_on_the_receivers_clock():
+    """An antenna 1 m left of the LiDAR and 0.5 m above, stamped 2 s ahead: each fix is the
+    antenna's position at its stamp less 2 s, to RTK noise, and metres from the LiDAR's at its stamp."""
+    from slam_pr.sim import gnss
+
+    world = build_world(small_config().resolved().world)
+    tr = plan(world, small_config().trajectory, np.random.default_rng(0))
+    lever = np.array([0.0, 1.0, 0.5])
+    fixes = gnss.simulate(tr, "rtk", 5.0, np.random.default_rng(1), tuple(lever), 2.0)
+    taken = tr.poses(fixes.stamps_ns * 1e-9 - 2.0)
+    antenna = taken[:, :3, :3] @ lever + taken[:, :3, 3]
+    assert np.median(np.linalg.norm(fixes.enu - antenna, axis=1)) < 0.05
+    at_stamp = tr.poses(fixes.stamps_ns * 1e-9)[:, :3, 3]
+    assert np.median(np.linalg.norm((fixes.enu - at_stamp)[:, :2], axis=1)) > 1.5
+
+
 def test_greenhouse_has_no_gnss():
     cfg = SimConfig(world=WorldParams(kind="greenhouse")).resolved()
     assert cfg.gnss.mode == "none"

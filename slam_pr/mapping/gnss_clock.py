@@ -25,7 +25,7 @@ import numpy as np
 
 from slam_pr.geometry import fit_yaw_translation
 
-SEARCH_S = 10.0  # shifts tried, either side of the one applied
+SEARCH_S = 30.0  # shifts tried, either side of the one applied (GPS time runs 18 s ahead of UTC)
 STEP_S = 0.05
 WINDOW_S = 60.0  # each window of fixes gets its own fit, so drift over the run does not count
 MIN_WINDOW_FIXES = 10
@@ -77,49 +77,71 @@ def check_clock(scan_ns: np.ndarray, antenna_xy: np.ndarray, fix_ns: np.ndarray,
                 applied_s: float = 0.0) -> ClockCheck | None:
     """Compare the GNSS clock with the scans': ``antenna_xy`` (N, 2) is the odometry's antenna
     position at each scan stamp ``scan_ns`` (N,, ascending), ``fix_xy`` (M, 2) the fixes (ENU)
-    stamped ``fix_ns`` (M,) on the GNSS clock, used shifted by ``applied_s``. None where no
-    window of fixes spreads enough to tell (a short run, an outage, no turn in view)."""
+    stamped ``fix_ns`` (M,) on the GNSS clock, used shifted by ``applied_s``.
+
+    Each shift is scored on the fixes it finds odometry for (not past either end, nor across a
+    gap in the scans); the best is then compared with the one applied on the fixes both find it
+    for. None where no window of fixes has enough that spread enough to tell (a short run, an
+    outage), at the applied shift."""
     t = (np.asarray(scan_ns, dtype=np.int64) - scan_ns[0]) / 1e9
     tf = (np.asarray(fix_ns, dtype=np.int64) - scan_ns[0]) / 1e9 - applied_s
     fix_xy = np.asarray(fix_xy, dtype=np.float64)[:, :2]
-    lo, hi = tf - SEARCH_S, tf + SEARCH_S  # every shift tried must find odometry around the fix
-    ok = (lo >= t[0]) & (hi <= t[-1]) & np.isfinite(fix_xy).all(axis=1)
-    for g in np.flatnonzero(np.diff(t) > MAX_SCAN_GAP_S):
-        ok &= (hi <= t[g]) | (lo >= t[g + 1])
-    windows = _windows(tf, fix_xy, ok)
-    if not windows:
+    finite = np.isfinite(fix_xy).all(axis=1)
+    if not finite.any():
         return None
+    tf, fix_xy = tf[finite], fix_xy[finite]
+    windows = [w for w in _windows(tf) if _spread(fix_xy[w]) >= MIN_WINDOW_SPREAD_M]
+    gaps = np.flatnonzero(np.diff(t) > MAX_SCAN_GAP_S)
     shifts = np.arange(-SEARCH_S, SEARCH_S + STEP_S / 2, STEP_S)
-    squared = np.zeros(len(shifts))
-    for idx in windows:
-        q = tf[idx][None, :] - shifts[:, None]  # (shifts, fixes): when each fix was taken, per shift
-        src = np.stack([np.interp(q, t, antenna_xy[:, 0]), np.interp(q, t, antenna_xy[:, 1])], axis=-1)
-        r, trans = fit_yaw_translation(src, np.broadcast_to(fix_xy[idx], src.shape))
-        moved = (src @ np.swapaxes(r, -1, -2)) + trans[:, None, :]
-        squared += np.sum((moved - fix_xy[idx]) ** 2, axis=(-1, -2))
-    n = sum(len(idx) for idx in windows)
-    rms = np.sqrt(squared / n)
+    zero = int(np.argmin(np.abs(shifts)))
+    squared, used = _residuals(shifts, tf, fix_xy, windows, t, antenna_xy, gaps)
+    if used[zero] == 0:
+        return None
+    rms = np.where(used >= 0.5 * used[zero], np.sqrt(squared / np.maximum(used, 1)), np.inf)
     best = int(np.argmin(rms))
     shift = shifts[best]
-    if 0 < best < len(shifts) - 1:  # the parabola through the best and its neighbours
-        a, b, c = squared[best - 1:best + 2]
+    if 0 < best < len(shifts) - 1 and np.isfinite(rms[best - 1:best + 2]).all():  # parabola through 3
+        a, b, c = rms[best - 1:best + 2] ** 2
         if a - 2 * b + c > 0:
             shift += STEP_S * 0.5 * (a - c) / (a - 2 * b + c)
-    zero = int(np.argmin(np.abs(shifts)))
-    return ClockCheck(applied_s=float(applied_s), estimated_s=float(applied_s + shift), rms_applied_m=float(rms[zero]),
-                      rms_estimated_m=float(rms[best]), fixes=int(n), at_search_edge=best in (0, len(shifts) - 1))
+    # The two shifts compared on the fixes both find odometry for.
+    pair = np.array([0.0, shifts[best]])
+    squared, used = _residuals(pair, tf, fix_xy, windows, t, antenna_xy, gaps, common=True)
+    rms_pair = np.sqrt(squared / np.maximum(used, 1))
+    return ClockCheck(applied_s=float(applied_s), estimated_s=float(applied_s + shift),
+                      rms_applied_m=float(rms_pair[0]), rms_estimated_m=float(rms_pair[1]), fixes=int(used[0]),
+                      at_search_edge=best in (0, len(shifts) - 1))
 
 
-def _windows(tf: np.ndarray, xy: np.ndarray, ok: np.ndarray) -> list[np.ndarray]:
-    """Indices of the usable fixes in consecutive windows of ``WINDOW_S``, those with enough
-    fixes that spread enough."""
-    idx = np.flatnonzero(ok)
-    if not len(idx):
-        return []
-    which = np.floor((tf[idx] - tf[idx[0]]) / WINDOW_S).astype(np.int64)
-    out = []
-    for w in np.unique(which):
-        sel = idx[which == w]
-        if len(sel) >= MIN_WINDOW_FIXES and np.linalg.norm(xy[sel] - xy[sel[0]], axis=1).max() >= MIN_WINDOW_SPREAD_M:
-            out.append(sel)
-    return out
+def _residuals(shifts: np.ndarray, tf: np.ndarray, fix_xy: np.ndarray, windows: list[np.ndarray], t: np.ndarray,
+               antenna_xy: np.ndarray, gaps: np.ndarray, common: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Per shift, the summed squared residual of the windows' planar fits of the odometry at
+    each fix's time (its stamp less the shift) onto the fixes, and the fixes used: those with
+    odometry around them (all shifts' at once with ``common``), in windows keeping enough."""
+    squared, used = np.zeros(len(shifts)), np.zeros(len(shifts), dtype=np.int64)
+    for idx in windows:
+        q = tf[idx][None, :] - shifts[:, None]  # (shifts, fixes): when each fix was taken, per shift
+        ok = (q >= t[0]) & (q <= t[-1])
+        for g in gaps:
+            ok &= (q <= t[g]) | (q >= t[g + 1])
+        if common:
+            ok &= ok.all(axis=0)
+        ok &= ok.sum(axis=1, keepdims=True) >= MIN_WINDOW_FIXES
+        src = np.stack([np.interp(q, t, antenna_xy[:, 0]), np.interp(q, t, antenna_xy[:, 1])], axis=-1)
+        dst = np.broadcast_to(fix_xy[idx], src.shape)
+        r, trans = fit_yaw_translation(src, dst, ok)
+        moved = (src @ np.swapaxes(r, -1, -2)) + trans[:, None, :]
+        squared += np.sum(ok * np.sum((moved - dst) ** 2, axis=-1), axis=-1)
+        used += ok.sum(axis=1)
+    return squared, used
+
+
+def _spread(xy: np.ndarray) -> float:
+    return float(np.linalg.norm(xy - xy[0], axis=1).max()) if len(xy) else 0.0
+
+
+def _windows(tf: np.ndarray) -> list[np.ndarray]:
+    """Indices of the fixes in consecutive windows of ``WINDOW_S`` (by stamp), those with at
+    least ``MIN_WINDOW_FIXES``."""
+    which = np.floor((tf - tf.min()) / WINDOW_S).astype(np.int64)
+    return [sel for w in np.unique(which) if len(sel := np.flatnonzero(which == w)) >= MIN_WINDOW_FIXES]

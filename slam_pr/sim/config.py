@@ -78,6 +78,13 @@ class GnssParams(_Strict):
 
     mode: GnssMode = "auto"
     rate: float = Field(5.0, gt=0.0, le=50.0, description="Hz")
+    lever_arm_m: tuple[float, float, float] = Field(
+        (0.0, 0.0, 0.0), description="the antenna's position in the LiDAR frame, m (slam-pr map: gnss.lever_arm_m)"
+    )
+    clock_offset_s: float = Field(
+        0.0, ge=-60.0, le=60.0,
+        description="s the receiver's stamps run ahead of the LiDAR's (slam-pr map: gnss.time_offset_s)",
+    )
 
 
 class SimConfig(_Strict):

@@ -1,7 +1,10 @@
 """Simulated GNSS (sensor_msgs/NavSatFix): RTK-like (cm) or standalone (m) noise with a
 time-correlated error, honest diagonal covariances in ENU, and the fix status a receiver reports.
 
-The antenna is taken to sit at the LiDAR's origin, so a fix measures the sensor position.
+A fix measures the antenna, at ``lever_arm`` in the LiDAR frame (default its origin), and is
+stamped on a receiver clock ``clock_offset_s`` ahead of the LiDAR's (default 0): the two mounting
+and timing errors that ``slam-pr map`` must be told of (``gnss.lever_arm_m``,
+``gnss.time_offset_s``).
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ STATUS_FIX, STATUS_GBAS_FIX = 0, 2
 class GnssFixes:
     """Fixes at ``stamps_ns`` (relative to the sequence start) in the world (ENU) frame."""
 
-    stamps_ns: np.ndarray  # (M,) int64, relative to the sequence start
+    stamps_ns: np.ndarray  # (M,) int64, as the receiver stamps them, relative to the sequence start
     enu: np.ndarray  # (M, 3) measured antenna position, m
     covariance: np.ndarray  # (M, 3, 3) reported, ENU, m^2
     status: np.ndarray  # (M,) int8
@@ -37,7 +40,8 @@ def _gauss_markov(rng: np.random.Generator, n: int, dt: float, sigma: float, tau
     return out
 
 
-def simulate(trajectory: Trajectory, mode: str, rate_hz: float, rng: np.random.Generator) -> GnssFixes:
+def simulate(trajectory: Trajectory, mode: str, rate_hz: float, rng: np.random.Generator,
+             lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0), clock_offset_s: float = 0.0) -> GnssFixes:
     """Fixes at ``rate_hz`` over the trajectory. ``mode``: 'rtk' or 'standalone'.
 
     RTK: 1.5 cm horizontal / 3 cm vertical white noise plus a 1 cm slow error, and short
@@ -46,7 +50,8 @@ def simulate(trajectory: Trajectory, mode: str, rate_hz: float, rng: np.random.G
     """
     period_ns = int(round(1e9 / rate_hz))
     stamps = np.arange(0, int(trajectory.duration * 1e9), period_ns, dtype=np.int64)
-    truth = trajectory.poses(stamps * 1e-9)[:, :3, 3]
+    poses = trajectory.poses(stamps * 1e-9)
+    truth = poses[:, :3, :3] @ np.asarray(lever_arm, dtype=np.float64) + poses[:, :3, 3]
     n, dt = len(stamps), period_ns * 1e-9
     if mode == "rtk":
         white = np.array([0.015, 0.015, 0.03])
@@ -71,4 +76,5 @@ def simulate(trajectory: Trajectory, mode: str, rate_hz: float, rng: np.random.G
         raise ValueError(f"unknown GNSS mode {mode!r}")
     cov = np.zeros((n, 3, 3))
     cov[:, [0, 1, 2], [0, 1, 2]] = sigma**2
-    return GnssFixes(stamps_ns=stamps, enu=truth + error, covariance=cov, status=status)
+    reported = stamps + round(clock_offset_s * 1e9)
+    return GnssFixes(stamps_ns=reported, enu=truth + error, covariance=cov, status=status)

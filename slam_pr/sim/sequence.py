@@ -101,9 +101,9 @@ class Simulation:
         self.poses = self.trajectory.poses((self.stamps_ns - START_NS) * 1e-9)
         self.fixes: gnss_sim.GnssFixes | None = None
         if self.config.gnss.mode != "none":
-            fixes = gnss_sim.simulate(
-                self.trajectory, self.config.gnss.mode, self.config.gnss.rate, np.random.default_rng([self.config.seed, 2])
-            )
+            g = self.config.gnss
+            fixes = gnss_sim.simulate(self.trajectory, g.mode, g.rate, np.random.default_rng([self.config.seed, 2]),
+                                      g.lever_arm_m, g.clock_offset_s)
             keep = fixes.stamps_ns + START_NS <= self.stamps_ns[-1] if count else fixes.stamps_ns < 0
             self.fixes = gnss_sim.GnssFixes(fixes.stamps_ns[keep], fixes.enu[keep], fixes.covariance[keep], fixes.status[keep])
 
