@@ -83,3 +83,23 @@ def orchard_sweeps(small_sim):
     out = [(scan.stamp_ns, *raw_sweep(scan)) for scan, _ in zip(small_sim.sweeps(), range(200))]
     truth = invert(small_sim.poses[0]) @ small_sim.poses[: len(out)]
     return out, truth
+
+
+def shifted_gnss_bag(src, dst, seconds: float):
+    """A copy of the ROS 1 bag ``src`` at ``dst`` with its ``/gnss`` header stamps moved by
+    ``seconds`` (a receiver on another clock); returns ``dst``."""
+    from rosbags.rosbag1 import Reader, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    with Reader(src) as reader, Writer(dst) as writer:
+        out = {c.id: writer.add_connection(c.topic, c.msgtype, typestore=store) for c in reader.connections}
+        for c, t, raw in reader.messages():
+            if c.topic == "/gnss":
+                msg = store.deserialize_ros1(raw, c.msgtype)
+                ns = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec + round(seconds * 1e9)
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(ns, 10**9)
+                raw = store.serialize_ros1(msg, c.msgtype)
+            writer.write(out[c.id], t, raw)
+    return dst
+

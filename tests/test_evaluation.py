@@ -472,7 +472,7 @@ def test_a_gnss_reference_is_taken_as_the_map_took_its_fixes(mapped, tmp_path):
     """Fixes stamped 2 s ahead of the scans: evaluated as stamped the figures are metres off,
     and a warning names the shift; with the map's ``gnss.time_offset_s`` they are the truth's.
     An antenna 1 m ahead of the LiDAR: the trajectories are compared at the antenna; left out,
-    its lever arm looks like a shift along the rows, and the warning names both causes."""
+    the warning says where the antenna is."""
     import shutil
 
     import yaml
@@ -492,12 +492,13 @@ def test_a_gnss_reference_is_taken_as_the_map_took_its_fixes(mapped, tmp_path):
         (run / "config.yaml").write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
         ev = evaluate_run(run, fixes, write_report=False)
         if offset == 0.0:
-            assert len(ev.warnings) == 1 and ev.gnss_clock.disagrees and abs(ev.gnss_clock.estimated_s - 2.0) < 0.1
-            assert f"look {ev.gnss_clock.estimated_s:+.2f} s off" in ev.warnings[0]
+            assert len(ev.warnings) == 1 and ev.gnss_check.disagrees and abs(ev.gnss_check.estimated_s - 2.0) < 0.1
+            assert f"gnss.time_offset_s: {ev.gnss_check.estimated_s:.2f}" in ev.warnings[0]
             assert ev.ate_after > 5 * truth.ate_after
-        elif not any(arm):  # 1 m off, turned with the robot; along the rows it looks like 1 s at 1 m/s
+        elif not any(arm):  # 1 m off, turned with the robot: the fit finds where the antenna is
             assert ev.ate_after > truth.ate_after + 0.2
-            assert len(ev.warnings) == 1 and "gnss.lever_arm_m (an antenna ahead of or behind" in ev.warnings[0]
+            assert len(ev.warnings) == 1 and abs(ev.gnss_check.estimated_lever_m[0] - 1.0) < 0.1
+            assert "gnss.lever_arm_m: [1.0" in ev.warnings[0] or "gnss.lever_arm_m: [0.9" in ev.warnings[0]
         else:
             assert ev.warnings == [] and ev.ate_after == pytest.approx(truth.ate_after, abs=0.01)
             assert ev.ate_before == pytest.approx(truth.ate_before, abs=0.01)

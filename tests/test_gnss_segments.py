@@ -14,7 +14,7 @@ from slam_pr.errors import ConfigError, InputError
 from slam_pr.geometry import invert
 from slam_pr.io.gnss import enu_to_geodetic, geodetic_to_enu
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, load_segments_file
-from tests.conftest import small_config
+from tests.conftest import shifted_gnss_bag, small_config
 from tests.test_mapping import drifting_odometry
 
 STEP = 10  # a keypose every 10th scan (about 1 m)
@@ -215,20 +215,9 @@ def test_enu_segments_without_a_datum_are_a_clear_error(small_bag, tmp_path) -> 
 def test_fixes_on_another_clock_than_the_scans_are_an_error_not_unplaced_keyposes(small_bag, tmp_path) -> None:
     """GNSS stamps an hour off the LiDAR's (a receiver on GPS time, a LiDAR on the host's):
     no keypose has a fix within 0.1 s, which would leave every one in no segment."""
-    from rosbags.rosbag1 import Reader, Writer
-    from rosbags.typesys import Stores, get_typestore
-
     from slam_pr.mapping.map_bag import map_bag
 
-    store, shifted = get_typestore(Stores.ROS1_NOETIC), tmp_path / "shifted.bag"
-    with Reader(small_bag.bag) as src, Writer(shifted) as dst:
-        out = {c.id: dst.add_connection(c.topic, c.msgtype, typestore=store) for c in src.connections}
-        for c, t, raw in src.messages():
-            if c.topic == "/gnss":
-                msg = store.deserialize_ros1(raw, c.msgtype)
-                msg.header.stamp.sec += 3600
-                raw = store.serialize_ros1(msg, c.msgtype)
-            dst.write(out[c.id], t, raw)
+    shifted = shifted_gnss_bag(small_bag.bag, tmp_path / "shifted.bag", 3600.0)
     with pytest.raises(InputError, match=r"shifted.bag: topic /gnss: none of its \d+ fixes .* is within 0.1 s of a "
                                          "keypose .* different clocks"):
         map_bag(shifted, tmp_path / "map", segments_file=small_bag.out_dir / "segments.geojson")

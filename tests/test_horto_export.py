@@ -202,6 +202,33 @@ def test_geojson_segments_label_the_export_by_the_bags_gnss(exported, tmp_path) 
     assert len(np.unique(seq.labels)) == 3 and wrong <= 0.01 * len(seq) and wrong <= wrong_by_first_pose
 
 
+def test_the_export_takes_the_gnss_fixes_on_the_maps_clock(exported, tmp_path) -> None:
+    """Fixes stamped 2 s late: with the map's ``gnss.time_offset_s: 2`` the export labels the
+    scans and writes ``gps.txt`` as from the bag as recorded; without it the labels and fixes
+    come from 3 m of row away (1.5 m/s)."""
+    import shutil
+
+    import yaml
+
+    from slam_pr.horto_export import export_horto
+    from tests.conftest import shifted_gnss_bag
+
+    sim, map_dir, _ = exported
+    late = shifted_gnss_bag(sim.bag, tmp_path / "late.bag", 2.0)
+    geojson = sim.out_dir / "segments.geojson"
+    as_recorded = export_horto(sim.bag, map_dir, tmp_path / "as_recorded", segments_file=geojson)
+    told_map = shutil.copytree(map_dir, tmp_path / "map")
+    config = yaml.safe_load((told_map / "config.yaml").read_text())
+    config["gnss"]["time_offset_s"] = 2.0
+    (told_map / "config.yaml").write_text(yaml.safe_dump(config))
+    told = export_horto(late, told_map, tmp_path / "told", segments_file=geojson)
+    untold = export_horto(late, map_dir, tmp_path / "untold", segments_file=geojson)
+    assert np.array_equal(told.labels, as_recorded.labels)
+    assert np.allclose(told.gps, as_recorded.gps, equal_nan=True)
+    assert np.sum(untold.labels != as_recorded.labels) >= 5
+    assert np.nanmedian(np.linalg.norm((untold.gps - as_recorded.gps)[:, :2], axis=1)) > 1.0
+
+
 def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
     env = {**os.environ, "COLUMNS": "1000"}  # so that rich does not wrap the error line
     return subprocess.run([sys.executable, "-m", "slam_pr.cli", *args], capture_output=True, text=True, cwd=cwd,

@@ -26,7 +26,7 @@ from slam_pr.geometry import invert
 from slam_pr.evaluation import loops as loops_mod
 from slam_pr.evaluation import metrics
 from slam_pr.evaluation.reference import GNSS_SOURCE, Reference, load_reference
-from slam_pr.mapping.gnss_clock import ClockCheck, check_clock
+from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 
 DEFINITIONS = {
     "association": "each pose of the sparser trajectory paired with the nearest-stamped pose of the other, "
@@ -68,7 +68,7 @@ class Evaluation:
     files: dict[str, str] = field(default_factory=dict)
     loop_rows: list[dict] = field(default_factory=list, repr=False)
     segments: object | None = field(default=None, repr=False)  # Segments in the map frame, or None
-    gnss_clock: ClockCheck | None = None  # a GNSS reference's clock against the scans' (odometry.tum)
+    gnss_check: GnssCheck | None = None  # a GNSS reference against odometry.tum: clock offset, lever arm
     warnings: list[str] = field(default_factory=list)  # what makes the figures doubtful
 
     @property
@@ -102,7 +102,7 @@ class Evaluation:
             "loops": None if self.loops is None else self.loops.to_dict(),
             "settings": self.settings,
             "definitions": DEFINITIONS,
-            **({"gnss_clock": self.gnss_clock.to_dict()} if self.gnss_clock is not None else {}),
+            **({"gnss_check": self.gnss_check.to_dict()} if self.gnss_check is not None else {}),
             "warnings": self.warnings,
             "notes": self.notes,
             "files": self.files,
@@ -198,13 +198,13 @@ def evaluate_run(
     else:
         odom_stamps, odom_poses = read_tum(odometry_file)
         odom_positions = odom_poses[:, :3, 3]
-    clock, warnings = None, []
-    if ref.source == GNSS_SOURCE and odometry is not None and len(odom_stamps) > 1:
-        antenna = odom_poses[:, :3, :3] @ lever + odom_positions
-        clock = check_clock(odom_stamps, antenna[:, :2], fixes.stamps_ns, fixes.positions, cfg.gnss.time_offset_s)
-        if clock is not None and clock.disagrees:
+    check, warnings = None, []
+    if ref.source == GNSS_SOURCE and odometry is not None:
+        check = check_gnss(odom_stamps, odom_poses, fixes.stamps_ns, fixes.positions, cfg.gnss.time_offset_s,
+                           cfg.gnss.lever_arm_m)
+        if check is not None and check.disagrees:
             warnings.append(f"{fixes.path}: topic {fixes.topic}: "
-                            f"{clock.warning('These figures compare each pose with a fix from elsewhere')}")
+                            f"{check.warning('These figures compare each pose with a fix from elsewhere')}")
 
     segments = None
     if (map_dir / "segments.json").is_file():
@@ -244,7 +244,7 @@ def evaluate_run(
                   "drift_step_m": drift_step_m, "revisit_radius_m": revisit_radius_m,
                   "loop_true_within": {"translation_m": loops_mod.FALSE_TRANSLATION_M,
                                        "yaw_deg": loops_mod.FALSE_YAW_DEG}},
-        notes=notes, loop_rows=loop_rows, segments=segments, gnss_clock=clock,
+        notes=notes, loop_rows=loop_rows, segments=segments, gnss_check=check,
         warnings=warnings,
     )
     if write_report:

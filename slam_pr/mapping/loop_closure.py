@@ -32,7 +32,7 @@ from slam_pr.io.pointcloud2 import MAX_SWEEP_S
 from slam_pr.mapping.candidates import CandidateIndex
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
-from slam_pr.mapping.gnss_clock import ClockCheck, check_clock
+from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 from slam_pr.mapping.odometry import Odometry
 from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
 from slam_pr.mapping.scan_clock import ScanClock, Step
@@ -72,7 +72,7 @@ class MapResult:
     keyposes: np.ndarray  # (K, 4, 4) optimised
     timings: dict[str, float]
     counts: dict[str, int]
-    gnss_clock: ClockCheck | None = None  # the fixes' clock against the scans', where fixes were used
+    gnss_check: GnssCheck | None = None  # the fixes against the odometry (clock, lever arm), where fixes were used
     warnings: list[str] = field(default_factory=list)  # what looks wrong, though the result is complete
 
 
@@ -139,6 +139,7 @@ class LoopClosure:
         self._input: str | None = None  # "process_scan" or "add_pose": one odometry per run
         self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS not yet given a keypose
         self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
+        self._gnss_check: GnssCheck | None | bool = False  # False: not made yet (finish makes it)
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -388,23 +389,28 @@ class LoopClosure:
         if self._gnss_segments:
             counts |= self.segments.placement_counts()
         stamps, odometry = np.array(self.stamps_ns, dtype=np.int64), np.array(self.scan_poses).reshape(-1, 4, 4)
-        clock = self._check_gnss_clock(stamps, odometry)
+        if self._gnss_check is False:  # once, on the first finish()
+            t = time.perf_counter()
+            self._gnss_check = self._check_gnss(stamps, odometry)
+            if self._gnss_check is not None:
+                self.timer.add("gnss_check", t)
+        check = self._gnss_check
         return MapResult(
             stamps_ns=stamps, odometry=odometry, poses=poses, keyposes=self.graph.poses(),
-            timings=dict(self.timer.seconds), counts=counts, gnss_clock=clock,
-            warnings=[clock.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong places, "
-                                    "so map again once they are right")] if clock is not None and clock.disagrees else [],
+            timings=dict(self.timer.seconds), counts=counts, gnss_check=check,
+            warnings=[check.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong places, "
+                                    "so map again once they are right")] if check is not None and check.disagrees else [],
         )
 
-    def _check_gnss_clock(self, stamps: np.ndarray, odometry: np.ndarray) -> ClockCheck | None:
-        """The fixes' clock against the scans' (:func:`check_clock`), on the odometry alone,
-        which neither the fixes nor the loops moved."""
-        if not self._fix_log or len(stamps) < 2:
+    def _check_gnss(self, stamps: np.ndarray, odometry: np.ndarray) -> GnssCheck | None:
+        """The fixes against the odometry alone, which neither the fixes nor the loops moved:
+        the clock offset and lever arm that fit best (:func:`check_gnss`)."""
+        if not self._fix_log:
             return None
-        antenna = odometry[:, :3, :3] @ np.array(self.config.gnss.lever_arm_m) + odometry[:, :3, 3]
         fix_ns, fix_xy = zip(*self._fix_log)
-        return check_clock(stamps, antenna[:, :2], np.array(fix_ns, dtype=np.int64), np.array(fix_xy),
-                           self.config.gnss.time_offset_s)
+        g = self.config.gnss
+        return check_gnss(stamps, odometry, np.array(fix_ns, dtype=np.int64), np.array(fix_xy), g.time_offset_s,
+                          g.lever_arm_m)
 
 
 def _segment_source(segments, config: MapConfig):

@@ -123,7 +123,7 @@ def map_bag(
         "skipped": [m._asdict() for m in skipped.messages],
         "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),
-        **({"gnss_clock": result.gnss_clock.to_dict()} if result.gnss_clock else {}),
+        **({"gnss_check": result.gnss_check.to_dict()} if result.gnss_check else {}),
         "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings],
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
