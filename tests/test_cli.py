@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 import yaml
 
 
@@ -61,6 +62,22 @@ def test_unknown_config_key_is_an_error(tmp_path):
     assert res.returncode == 1
     assert "row_lenght" in res.stderr and "Traceback" not in res.stderr
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_a_map_config_of_before_the_gnss_section_still_reads(tmp_path):
+    """A map's config.yaml from before 2026-12-22 holds the lever arm as graph.gnss_lever_arm_m:
+    export and evaluate read such folders, so the old name is read as gnss.lever_arm_m."""
+    from slam_pr.config_io import load_model
+    from slam_pr.errors import ConfigError
+    from slam_pr.mapping.config import MapConfig
+
+    old = tmp_path / "config.yaml"
+    old.write_text("graph:\n  gnss: true\n  gnss_lever_arm_m: [0.5, 0.0, 0.3]\n")
+    cfg = load_model(MapConfig, old)
+    assert cfg.gnss.lever_arm_m == (0.5, 0.0, 0.3) and cfg.graph.gnss
+    old.write_text("graph:\n  gnss_lever_arm_m: [0.5, 0.0, 0.3]\ngnss:\n  lever_arm_m: [0.5, 0.0, 0.3]\n")
+    with pytest.raises(ConfigError, match="old name of gnss.lever_arm_m"):
+        load_model(MapConfig, old)
 
 
 def test_a_nan_or_infinite_setting_is_an_error(tmp_path):

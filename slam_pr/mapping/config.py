@@ -4,7 +4,7 @@ defaults."""
 
 from __future__ import annotations
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.mapping.candidates import CandidateParams
@@ -22,6 +22,9 @@ class OutputParams(StrictModel):
 
 
 class MapConfig(StrictModel):
+    """``graph.gnss_lever_arm_m`` of configs written before 2026-12-22 (a map's ``config.yaml``)
+    is read as ``gnss.lever_arm_m``, where the setting now lives."""
+
     odometry: OdometryParams = OdometryParams()
     submaps: SubmapParams = SubmapParams()
     descriptor: DescriptorParams = DescriptorParams()
@@ -32,3 +35,16 @@ class MapConfig(StrictModel):
     gnss: GnssParams = GnssParams()
     output: OutputParams = OutputParams()
     query_delay: int = Field(2, ge=0, le=100, description="sub-maps to wait before querying one (its segment settles)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _moved_settings(cls, data):
+        graph = data.get("graph") if isinstance(data, dict) else None
+        if isinstance(graph, dict) and "gnss_lever_arm_m" in graph:
+            graph = dict(graph)
+            lever = graph.pop("gnss_lever_arm_m")
+            gnss = dict(data.get("gnss") or {})
+            if "lever_arm_m" in gnss:
+                raise ValueError("graph.gnss_lever_arm_m is the old name of gnss.lever_arm_m: give only gnss.lever_arm_m")
+            data = {**data, "graph": graph, "gnss": {**gnss, "lever_arm_m": lever}}
+        return data
