@@ -200,7 +200,8 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     res = CliRunner().invoke(app, ["map", str(small_bag.bag), "--out", str(out), "--quiet",
                                    "--segments", str(small_bag.out_dir / "segments.json")])
     assert res.exit_code == 0, res.output
-    for name in ("odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "config.yaml", "run.json"):
+    for name in ("odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "map.png", "config.yaml",
+                 "run.json"):
         assert (out / name).is_file(), name
     stamps, _ = read_tum(out / "trajectory.tum")
     truth_stamps, _ = read_tum(small_bag.out_dir / "ground_truth.tum")
@@ -208,6 +209,7 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     with open(out / "loops.csv") as f:
         assert next(csv.reader(f))[:4] == ["query", "match", "query_scan", "match_scan"]
     assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
+    assert (out / "map.png").read_bytes().startswith(b"\x89PNG")
     run = json.loads((out / "run.json").read_text())
     assert run["odometry_jumps"] == [] and run["counts"]["odometry_jumps"] == 0
     assert "odometry jumps" not in res.output

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pr_model.atomic import atomic_path, atomic_write_json, atomic_write_text
-from slam_pr.plots import _pyplot, draw_segments
+from slam_pr.plots import _pyplot, draw_loops, draw_segments
 from slam_pr.segments import Segment, Segments
 
 TOP_VIEW = "top_view.png"
@@ -52,8 +52,6 @@ def transform_segments(segments: Segments, T: np.ndarray, frame: str) -> Segment
 
 
 def plot_top_view(path: Path, ev) -> None:
-    from matplotlib.collections import LineCollection
-
     plt = _pyplot()
     ref = ev.reference
     # Sized to the site: rows are long and narrow, and a fixed figure would be mostly margin.
@@ -87,14 +85,7 @@ def plot_top_view(path: Path, ev) -> None:
         else:
             verdict = judged.get((q, m))
             groups["unjudged" if verdict is None else ("false" if verdict else "true")].append(seg)
-    styles = {"rejected": ("0.55", 0.7, "rejected candidates"), "unjudged": ("tab:cyan", 2.0, "accepted loops"),
-              "true": ("tab:green", 2.2, "accepted loops, true"), "false": ("tab:red", 2.2, "accepted loops, FALSE")}
-    for key, (color, lw, label) in styles.items():
-        if groups[key]:
-            ax.add_collection(LineCollection(groups[key], colors=color, linewidths=lw, zorder=5,
-                                             label=f"{label} ({len(groups[key])})"))
-            for a, b in groups[key]:
-                ax.plot([a[0], b[0]], [a[1], b[1]], "o", color=color, ms=2.5 if key == "rejected" else 3.5, zorder=5)
+    draw_loops(ax, groups)
     ax.set_aspect("equal")
     ax.autoscale_view()
     ax.set_xlabel(f"x [m] ({ref.frame})")

@@ -9,6 +9,8 @@ the earlier run's as they were (see :func:`write_outputs`).
   and after loop closure).
 - ``loops.csv``: every verified candidate, accepted or not, and why.
 - ``graph.g2o``: the pose graph. ``map.ply``: the optimised map, voxel-downsampled.
+- ``map.png``: a top view of it: the map's points, the segments, the odometry and the
+  loop-closed trajectory, and the loops (accepted and rejected).
 - ``segments.json``: the segments used, in the map frame (when polygons exist).
 - ``config.yaml``: every setting. ``run.json``: timings per stage, counts, peak memory.
 """
@@ -31,6 +33,7 @@ import yaml
 from pr_model.atomic import atomic_write_bytes, atomic_write_text, replace_together
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.io.tum import write_tum
+from slam_pr.plots import plot_map
 
 LOOP_COLUMNS = [
     "query", "match", "query_scan", "match_scan", "query_stamp", "match_stamp", "rank", "descriptor_distance",
@@ -93,8 +96,8 @@ def global_map(lc: LoopClosure, keyposes: np.ndarray, voxel: float) -> np.ndarra
 # describe the trajectory of the run that was there, so a new run removes them.
 STALE = ("evaluation.json", "report.md", "top_view.png", "translation_error.png")
 #: every file a run writes; ``segments.json`` only when there are polygons
-OUTPUTS = ("odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "segments.json", "config.yaml",
-           "run.json")
+OUTPUTS = ("odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "map.png", "segments.json",
+           "config.yaml", "run.json")
 
 
 def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
@@ -125,13 +128,16 @@ def write_outputs(out_dir: str | Path, lc: LoopClosure, result: MapResult, run: 
 
 def _write(out: Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str, Path]:
     paths = {name: out / name for name in (
-        "odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "config.yaml", "run.json")}
+        "odometry.tum", "trajectory.tum", "loops.csv", "graph.g2o", "map.ply", "map.png", "config.yaml", "run.json")}
     write_tum(paths["odometry.tum"], result.stamps_ns, result.odometry)
     write_tum(paths["trajectory.tum"], result.stamps_ns, result.poses)
     atomic_write_text(paths["loops.csv"], loops_csv(lc))
     lc.graph.write_g2o(paths["graph.g2o"])
-    atomic_write_bytes(paths["map.ply"], ply_bytes(global_map(lc, result.keyposes, lc.config.output.map_voxel)))
+    points = global_map(lc, result.keyposes, lc.config.output.map_voxel)
+    atomic_write_bytes(paths["map.ply"], ply_bytes(points))
     segments = lc.segments.polygons()
+    plot_map(paths["map.png"], points, result.odometry[:, :2, 3], result.poses[:, :2, 3], _loop_lines(lc, result),
+             segments, f"{len(result.stamps_ns)} scans: {lc.num_accepted} loops accepted of {len(lc.loops)} verified")
     if segments is not None and len(segments):
         paths["segments.json"] = out / "segments.json"
         segments.save(paths["segments.json"])
@@ -139,3 +145,13 @@ def _write(out: Path, lc: LoopClosure, result: MapResult, run: dict) -> dict[str
     run["peak_memory_mb"] = round(peak_memory_mb(), 1)
     atomic_write_text(paths["run.json"], json.dumps(run, indent=1) + "\n")
     return paths
+
+
+def _loop_lines(lc: LoopClosure, result: MapResult) -> dict[str, list]:
+    """Each verified loop as the optimised positions of its two keypose scans, accepted or rejected."""
+    xy = result.poses[:, :2, 3]
+    groups: dict[str, list] = {"unjudged": [], "rejected": []}
+    for loop in lc.loops:
+        groups["unjudged" if loop.accepted else "rejected"].append([xy[loop.query_scan], xy[loop.match_scan]])
+    return groups
+
