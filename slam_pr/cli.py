@@ -212,6 +212,10 @@ def map_(
                                             f"{counts['keyposes_placed_by_fit']} by a fit, "
                                             f"{counts['keyposes_unplaced']} by neither (no fix within 0.1 s, "
                                             f"too few to fit); {counts['keyposes_outside']} outside every segment")
+    check = run.run.get("gnss_check")
+    if check:
+        notes["GNSS check"] = ("DISAGREES with gnss.time_offset_s / lever_arm_m: see the warning below" if check["disagrees"]
+                               else f"the fixes fit the odometry to {check['rms_applied_m']:.2f} m as configured")
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))
