@@ -76,8 +76,6 @@ def orchard_sweeps(small_sim):
     """The first 200 raw sweeps of the small orchard (the first row and the headland turn at its
     end): [(stamp, points (N, 3), per-point times (N,))], and the true poses in the first scan's
     frame."""
-    import numpy as np
-
     from slam_pr.geometry import invert
 
     out = [(scan.stamp_ns, *raw_sweep(scan)) for scan, _ in zip(small_sim.sweeps(), range(200))]

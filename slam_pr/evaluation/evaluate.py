@@ -22,10 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from slam_pr.errors import InputError
-from slam_pr.geometry import invert
 from slam_pr.evaluation import loops as loops_mod
 from slam_pr.evaluation import metrics
 from slam_pr.evaluation.reference import GNSS_SOURCE, Reference, load_reference
+from slam_pr.geometry import invert
 from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 
 DEFINITIONS = {

@@ -31,8 +31,8 @@ import numpy as np
 import yaml
 
 from pr_model.atomic import atomic_write_bytes, atomic_write_text, replace_together
-from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.io.tum import write_tum
+from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.plots import plot_map
 
 LOOP_COLUMNS = [
