@@ -210,7 +210,7 @@ def test_the_export_takes_the_gnss_fixes_on_the_maps_clock(exported, tmp_path) -
 
     import yaml
 
-    from slam_pr.horto_export import export_horto
+    from slam_pr.horto_export import export_horto, read_export_info
     from tests.conftest import shifted_gnss_bag
 
     sim, map_dir, _ = exported
@@ -226,6 +226,7 @@ def test_the_export_takes_the_gnss_fixes_on_the_maps_clock(exported, tmp_path) -
     assert np.array_equal(told.labels, as_recorded.labels)
     assert np.allclose(told.gps, as_recorded.gps, equal_nan=True)
     assert np.sum(untold.labels != as_recorded.labels) >= 5
+    assert read_export_info(told)["gps"]["time_offset_s"] == 2.0
     assert np.nanmedian(np.linalg.norm((untold.gps - as_recorded.gps)[:, :2], axis=1)) > 1.0
 
 
