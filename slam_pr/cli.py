@@ -150,6 +150,10 @@ def map_(
         None, "--segments", help="segments.json, GeoJSON (WGS84, placed by GNSS) or HORTO row boxes; default: derived from the trajectory."
     ),
     gnss_topic: str = typer.Option("/gnss", "--gnss-topic", help="NavSatFix topic (graph.gnss, GNSS-placed segments)."),
+    odometry: Optional[Path] = typer.Option(
+        None, "--odometry", help="Poses of another odometry (TUM: stamp x y z qx qy qz qw, the LiDAR's pose) instead "
+                                 "of KISS-ICP; scans are deskewed along them, those outside them left out."
+    ),
     descriptor: Optional[str] = typer.Option(None, "--descriptor", "-d", help="pr_model model name (overrides the config)."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint of the descriptor model."),
     no_segment_constraint: bool = typer.Option(
@@ -194,11 +198,13 @@ def map_(
         check_export_dir(export_horto, overwrite=overwrite, protect=[out, *bag])
     describer = Describer(cfg.descriptor)  # a bad model or checkpoint fails here, before the bag is read
     with progress_bar("map", enabled=not quiet) as update:
-        run = map_bag(bag, out, cfg, topic=topic, gnss_topic=gnss_topic, segments_file=segments, skip_bad=skip_bad,
-                      overwrite=overwrite, describer=describer, progress=update)
+        run = map_bag(bag, out, cfg, topic=topic, gnss_topic=gnss_topic, segments_file=segments, odometry_file=odometry,
+                      skip_bad=skip_bad, overwrite=overwrite, describer=describer, progress=update)
     counts = run.run["counts"]
     notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
+    if counts.get("scans_outside_odometry"):
+        notes["scans outside --odometry"] = f"{counts['scans_outside_odometry']} of the bag's, left out"
     if counts["scan_rate_changes"]:
         notes["scan rate changes"] = counts["scan_rate_changes"]
     if counts["unregistered_scans"]:

@@ -60,10 +60,11 @@ from pr_model.atomic import atomic_path, atomic_write_text
 from pr_model.data.tuples import TupleParams, build_triplets, loop_ground_truth
 from pr_model.horto import HortoSequence, eval_name, read_sequence, write_sequence
 from slam_pr.errors import ConfigError, InputError
-from slam_pr.geometry import invert, matrix_to_quat, quat_to_matrix
+from slam_pr.geometry import invert
 from slam_pr.io.bag import PathsLike, open_bag
 from slam_pr.io.tum import format_seconds_ns, read_tum
 from slam_pr.mapping.submaps import SubmapParams
+from slam_pr.trajectory import PoseInterpolator, deskew_scan
 
 TRAJECTORY = "trajectory.tum"
 SEGMENTS = "segments.json"
@@ -87,64 +88,6 @@ class MergeParams:
     radius: float = SubmapParams().radius  # m (horizontal) around the scan
     voxel: float = 0.05  # m; 0 keeps every point
     max_window: int = 50  # scans either side at most (a robot at rest)
-
-
-# --- poses along the trajectory -----------------------------------------------------------------
-
-
-class PoseInterpolator:
-    """Poses between the stamps of a trajectory: slerp of the rotation, lerp of the translation.
-
-    Times are float seconds relative to the first stamp (``stamps_ns[0]``); outside the stamps
-    the first or last pair is extrapolated at its own rate. A single pose is held constant.
-    """
-
-    def __init__(self, stamps_ns: np.ndarray, poses: np.ndarray) -> None:
-        self.stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
-        self.poses = np.asarray(poses, dtype=np.float64)
-        self.t = (self.stamps_ns - self.stamps_ns[0]) * 1e-9
-        self.quats = matrix_to_quat(self.poses[:, :3, :3])
-
-    def relative_time(self, stamp_ns: int, times: np.ndarray) -> np.ndarray:
-        """Seconds since the first stamp of points at ``times`` s relative to ``stamp_ns``."""
-        return (int(stamp_ns) - int(self.stamps_ns[0])) * 1e-9 + np.asarray(times, dtype=np.float64)
-
-    def at(self, t: np.ndarray) -> np.ndarray:
-        """(M, 4, 4) poses at the (M,) times ``t`` (seconds since the first stamp)."""
-        t = np.asarray(t, dtype=np.float64).reshape(-1)
-        if len(self.t) == 1:
-            return np.broadcast_to(self.poses[0], (len(t), 4, 4)).copy()
-        hi = np.searchsorted(self.t, t, side="right").clip(1, len(self.t) - 1)
-        lo = hi - 1
-        s = (t - self.t[lo]) / (self.t[hi] - self.t[lo])
-        q0, q1 = self.quats[lo], self.quats[hi].copy()
-        dot = np.sum(q0 * q1, axis=1)
-        q1[dot < 0] *= -1  # the shorter way round
-        theta = np.arccos(np.clip(np.abs(dot), -1.0, 1.0))
-        small = theta < 1e-6
-        sin = np.where(small, 1.0, np.sin(theta))
-        w0 = np.where(small, 1.0 - s, np.sin((1.0 - s) * theta) / sin)
-        w1 = np.where(small, s, np.sin(s * theta) / sin)
-        q = w0[:, None] * q0 + w1[:, None] * q1
-        out = np.zeros((len(t), 4, 4))
-        out[:, :3, :3] = quat_to_matrix(q)  # normalises
-        p0, p1 = self.poses[lo, :3, 3], self.poses[hi, :3, 3]
-        out[:, :3, 3] = p0 + s[:, None] * (p1 - p0)
-        out[:, 3, 3] = 1.0
-        return out
-
-
-def deskew(points: np.ndarray, times: np.ndarray | None, stamp_ns: int, pose: np.ndarray,
-           trajectory: PoseInterpolator) -> np.ndarray:
-    """(N, 3) ``points`` measured at ``times`` (s relative to ``stamp_ns``) moved into the sensor
-    frame at ``stamp_ns``, whose pose is ``pose``, along ``trajectory``. No times: unchanged."""
-    points = np.asarray(points, dtype=np.float64)
-    if times is None or len(points) == 0:
-        return points.copy()
-    unique, inverse = np.unique(np.asarray(times, dtype=np.float64), return_inverse=True)
-    rel = invert(pose) @ trajectory.at(trajectory.relative_time(stamp_ns, unique))  # (M, 4, 4)
-    r, t = rel[inverse, :3, :3], rel[inverse, :3, 3]
-    return np.einsum("nij,nj->ni", r, points) + t
 
 
 # --- labels, GNSS ---------------------------------------------------------------------------------
@@ -190,7 +133,9 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
         if data.frame != "map":
             from slam_pr.mapping.map_bag import _first_ground_truth
 
-            T_frame_map = _first_ground_truth(reader, data.frame, path)
+            stamp, T_frame_scan = _first_ground_truth(reader, data.frame, path)
+            mapped = PoseInterpolator(stamps, poses)  # the map frame: KISS-ICP's first scan, or a given odometry's
+            T_frame_map = T_frame_scan @ invert(mapped.at(mapped.relative_time(stamp, np.zeros(1)))[0])
         xy = (positions @ T_frame_map[:3, :3].T + T_frame_map[:3, 3])[:, :2]
         return data.label(xy), str(path)
     # As the mapping pipeline does without a file: rows and headlands from the keyposes (one per
@@ -293,13 +238,7 @@ def _matched_scans(reader, stamps_ns: np.ndarray, bag_name: str, trajectory_file
 def _deskewed(scans: Iterator, poses: np.ndarray, trajectory: PoseInterpolator) -> Iterator[np.ndarray]:
     """(N, 4) float32 x y z intensity per scan, deskewed into its stamp's frame."""
     for k, scan in enumerate(scans):
-        finite = np.isfinite(scan.points).all(axis=1)
-        times = None if scan.times is None else np.asarray(scan.times)[finite]
-        if times is not None and not np.isfinite(times).all():
-            times = np.where(np.isfinite(times), times, 0.0)
-        xyz = deskew(scan.points[finite], times, scan.stamp_ns, poses[k], trajectory)
-        intensity = np.zeros(len(xyz)) if scan.intensity is None else np.asarray(scan.intensity)[finite]
-        yield np.column_stack([xyz, intensity]).astype(np.float32)
+        yield deskew_scan(scan, poses[k], trajectory)
 
 
 def merge_windows(path: np.ndarray, distance: float, max_window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -509,5 +448,5 @@ def read_export_info(seq: HortoSequence | str | Path) -> dict:
     return json.loads(path.read_text(encoding="utf-8")) if path.is_file() else {}
 
 
-__all__ = ["MERGE_DISTANCE", "MergeParams", "PoseInterpolator", "check_export_dir", "deskew", "export_horto",
+__all__ = ["MERGE_DISTANCE", "MergeParams", "check_export_dir", "export_horto",
            "merge_windows", "read_export_info"]

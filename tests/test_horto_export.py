@@ -118,7 +118,7 @@ def test_deskewing_with_the_trajectory_matches_the_true_motion(exported) -> None
 
 
 def test_pose_interpolation_is_slerp_and_lerp() -> None:
-    from slam_pr.horto_export import PoseInterpolator, deskew
+    from slam_pr.trajectory import PoseInterpolator, deskew
 
     a = np.eye(4)
     b = pose_matrix(np.array([1.0, 2.0, 0.0]), rpy_to_matrix(0.0, 0.0, np.radians(40)))

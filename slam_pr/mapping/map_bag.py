@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from slam_pr.errors import ConfigError, InputError
+from slam_pr.geometry import invert
 from slam_pr.io.bag import PathsLike, open_bag
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
@@ -28,6 +29,7 @@ from slam_pr.mapping.odometry import MIN_POINTS
 from slam_pr.mapping.outputs import OUTPUTS, STALE, peak_memory_mb, write_outputs
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, load_segments_file
 from slam_pr.segments import Segments
+from slam_pr.trajectory import PoseInterpolator, deskew_scan
 
 GROUND_TRUTH_TOPIC = "/ground_truth"
 GNSS_TOPIC = "/gnss"
@@ -51,6 +53,7 @@ def map_bag(
     gnss_topic: str = GNSS_TOPIC,
     segments_file: str | Path | None = None,
     T_frame_map: np.ndarray | None = None,
+    odometry_file: str | Path | None = None,
     skip_bad: bool = False,
     overwrite: bool = False,
     describer: Describer | None = None,
@@ -61,9 +64,11 @@ def map_bag(
     ``out_dir`` may hold an earlier run (its ``run.json``), whose outputs are replaced; files
     under the outputs' names that no run wrote are an error unless ``overwrite``. ``describer``:
     a ready :class:`Describer` (the CLI builds it first, so a bad model or checkpoint fails
-    before the bag is read); None builds the one the config names."""
+    before the bag is read); None builds the one the config names. ``odometry_file``: the poses of
+    another odometry (:class:`GivenOdometry`) instead of KISS-ICP."""
     config = config or MapConfig()
     start = time.perf_counter()
+    given = GivenOdometry(odometry_file) if odometry_file is not None else None
     with _open_input(bag, topic, skip_bad) as reader:
         _check_out_dir(out_dir, reader.paths, overwrite)
         scan_topic = reader.pointcloud_topic
@@ -78,7 +83,9 @@ def map_bag(
                 gnss_for.append(f"the segments of {segments_file} are placed by GNSS")
             else:
                 if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
-                    T_frame_map = _first_ground_truth(reader, data.frame, segments_file)
+                    stamp, T_frame_scan = _first_ground_truth(reader, data.frame, segments_file)
+                    # the map frame is the first scan's for KISS-ICP, the given odometry's otherwise
+                    T_frame_map = T_frame_scan if given is None else T_frame_scan @ invert(given.pose(stamp))
                 segments = FileSegments(data, T_frame_map)
         lc = LoopClosure(config, segments, describer)
         placing = isinstance(segments, GnssSegments)
@@ -92,12 +99,19 @@ def map_bag(
         for i, scan in enumerate(reader):
             while fixes and fixes[-1][0] - offset_ns <= scan.stamp_ns:
                 lc.add_gnss(*fixes.pop())
-            lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
+            if given is None:
+                lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
+            elif given.covers(scan.stamp_ns):
+                pose = given.pose(scan.stamp_ns)
+                lc.add_pose(pose, deskew_scan(scan, pose, given.trajectory), scan.stamp_ns)
             if progress is not None:
                 progress(i + 1, total, f"{lc.num_accepted} loops")
         skipped = reader.skipped
     for fix in reversed(fixes):
         lc.add_gnss(*fix)
+    if given is not None and not lc.stamps_ns and total:
+        raise InputError(f"no scan of {scan_topic} ({reader.name}) lies within the poses' "
+                         f"{given.span()}: not this bag's odometry, or stamps on another clock?", file=given.path)
     if not lc.stamps_ns:
         why = f" ({skipped.count} bad messages skipped)" if skipped.count else ""
         raise ConfigError(f"{reader.name}: topic {scan_topic} holds no scans to map{why}")
@@ -118,8 +132,10 @@ def map_bag(
     run = {
         "bag": [str(p) for p in reader.paths],
         "topic": scan_topic,
+        "odometry": "KISS-ICP" if given is None else str(given.path),
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
-        "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged)},
+        "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged),
+                                   **({"scans_outside_odometry": given.outside} if given is not None else {})},
         "skipped": [m._asdict() for m in skipped.messages],
         "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),
@@ -132,6 +148,42 @@ def map_bag(
     }
     paths = write_outputs(out_dir, lc, result, run)
     return MapRun(Path(out_dir), result, lc, run, paths)
+
+
+class GivenOdometry:
+    """The poses of another odometry (a TUM file: ``stamp x y z qx qy qz qw``, the LiDAR's pose in
+    the odometry's frame, any rate) at the scans' stamps, slerped and lerped between its own
+    (:class:`slam_pr.trajectory.PoseInterpolator`); the scans are deskewed along them. Scans
+    more than ``REACH_S`` outside its first and last stamps are left out and counted."""
+
+    REACH_S = 0.2
+
+    def __init__(self, path: str | Path) -> None:
+        from slam_pr.io.tum import read_tum
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise InputError("no such odometry file (a TUM trajectory)", file=self.path)
+        stamps, poses = read_tum(self.path)
+        if len(stamps) < 2:
+            raise InputError(f"holds {len(stamps)} pose(s); an odometry needs at least 2", file=self.path)
+        self.trajectory = PoseInterpolator(stamps, poses)
+        reach = round(self.REACH_S * 1e9)
+        self.first, self.last = int(stamps[0]) - reach, int(stamps[-1]) + reach
+        self.outside = 0
+
+    def covers(self, stamp_ns: int) -> bool:
+        """Whether the odometry reaches the scan at ``stamp_ns`` (counted when it does not)."""
+        inside = self.first <= stamp_ns <= self.last
+        self.outside += not inside
+        return inside
+
+    def pose(self, stamp_ns: int) -> np.ndarray:
+        return self.trajectory.at(self.trajectory.relative_time(stamp_ns, np.zeros(1)))[0]
+
+    def span(self) -> str:
+        s = self.trajectory.stamps_ns
+        return f"{len(s)} poses, {s[0] / 1e9:.1f}-{s[-1] / 1e9:.1f} s"
 
 
 # A fix without altitude constrains the keypose horizontally only: its up gets this sigma.
@@ -235,8 +287,9 @@ def _holds_a_run(out: Path) -> bool:
     return isinstance(run, dict) and {"counts", "timings_s"} <= set(run)
 
 
-def _first_ground_truth(reader, frame: str, path) -> np.ndarray:
-    """T_frame_map from the first ``/ground_truth`` pose (the map frame is the first scan's)."""
+def _first_ground_truth(reader, frame: str, path) -> tuple[int, np.ndarray]:
+    """The first ``/ground_truth`` pose (the first scan's sensor in the segments' frame) and its
+    stamp; with KISS-ICP's map frame (the first scan's), it is T_frame_map."""
     from slam_pr.io.reference import read_odometry
 
     if GROUND_TRUTH_TOPIC not in reader.topics:
@@ -244,8 +297,8 @@ def _first_ground_truth(reader, frame: str, path) -> np.ndarray:
             f"{path}: segments are in frame {frame!r}; placing them in the map needs {GROUND_TRUTH_TOPIC} in the bag "
             "or segments in the map frame"
         )
-    _, poses = read_odometry(reader, GROUND_TRUTH_TOPIC)
+    stamps, poses = read_odometry(reader, GROUND_TRUTH_TOPIC)
     if not len(poses):
         raise InputError(f"no usable pose to place the segments of {path} (frame {frame!r}) in the map",
                          file=reader.name, topic=GROUND_TRUTH_TOPIC)
-    return poses[0]
+    return int(stamps[0]), poses[0]
