@@ -121,3 +121,10 @@ def fit_yaw_translation(src: np.ndarray, dst: np.ndarray,
     c, s = np.cos(yaw), np.sin(yaw)
     r = np.stack([np.stack([c, -s], axis=-1), np.stack([s, c], axis=-1)], axis=-2)
     return r, dst_mean - (r @ src_mean[..., None])[..., 0]
+
+
+def spread(xy: np.ndarray) -> float:
+    """How far the (M, D) points reach from the first, metres (0 for none)."""
+    xy = np.asarray(xy, dtype=np.float64)
+    return float(np.linalg.norm(xy - xy[0], axis=1).max()) if len(xy) else 0.0
+

@@ -131,11 +131,10 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
             return labels, f"{path}, placed by {gnss_topic}"
         T_frame_map = np.eye(4)
         if data.frame != "map":
-            from slam_pr.mapping.map_bag import _first_ground_truth
+            from slam_pr.mapping.map_bag import _ground_truth_T_frame_map
 
-            stamp, T_frame_scan = _first_ground_truth(reader, data.frame, path)
-            mapped = PoseInterpolator(stamps, poses)  # the map frame: KISS-ICP's first scan, or a given odometry's
-            T_frame_map = T_frame_scan @ invert(mapped.at(mapped.relative_time(stamp, np.zeros(1)))[0])
+            # the map frame: KISS-ICP's first scan's, or a given odometry's
+            T_frame_map = _ground_truth_T_frame_map(reader, data.frame, path, PoseInterpolator(stamps, poses))
         xy = (positions @ T_frame_map[:3, :3].T + T_frame_map[:3, 3])[:, :2]
         return data.label(xy), str(path)
     # As the mapping pipeline does without a file: rows and headlands from the keyposes (one per

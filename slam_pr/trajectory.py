@@ -25,6 +25,10 @@ class PoseInterpolator:
         """Seconds since the first stamp of points at ``times`` s relative to ``stamp_ns``."""
         return (int(stamp_ns) - int(self.stamps_ns[0])) * 1e-9 + np.asarray(times, dtype=np.float64)
 
+    def at_stamp(self, stamp_ns: int) -> np.ndarray:
+        """(4, 4) pose at ``stamp_ns`` (integer nanoseconds)."""
+        return self.at(self.relative_time(stamp_ns, np.zeros(1)))[0]
+
     def at(self, t: np.ndarray) -> np.ndarray:
         """(M, 4, 4) poses at the (M,) times ``t`` (seconds since the first stamp)."""
         t = np.asarray(t, dtype=np.float64).reshape(-1)

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slam_pr.geometry import fit_yaw_translation
+from slam_pr.geometry import fit_yaw_translation, spread
 
 SEARCH_S = 30.0  # shifts tried, either side of the one applied (GPS time runs 18 s ahead of UTC)
 LEVER_SEARCH_S = 5.0  # shifts tried with a free lever arm, either side of the best with the configured one
@@ -170,7 +170,7 @@ def check_gnss(scan_ns: np.ndarray, odometry: np.ndarray, fix_ns: np.ndarray, fi
     t = (scan_ns - scan_ns[0]) / 1e9
     tf = ((np.asarray(fix_ns, dtype=np.int64) - scan_ns[0]) / 1e9 - applied_s)[finite]
     fix_xy = fix_xy[finite]
-    windows = [w for w in _windows(tf) if _spread(fix_xy[w]) >= MIN_WINDOW_SPREAD_M]
+    windows = [w for w in _windows(tf) if spread(fix_xy[w]) >= MIN_WINDOW_SPREAD_M]
     odometry = np.asarray(odometry, dtype=np.float64)
     problem = _Problem(t, odometry[:, :2, 3], np.unwrap(np.arctan2(odometry[:, 1, 0], odometry[:, 0, 0])),
                        np.flatnonzero(np.diff(t) > MAX_SCAN_GAP_S), tf, fix_xy, windows)
@@ -212,10 +212,6 @@ def _refined(shifts: np.ndarray, mean_squared: np.ndarray, best: int) -> float:
         if np.isfinite([a, b, c]).all() and a - 2 * b + c > 0:
             return float(shifts[best] + STEP_S * 0.5 * (a - c) / (a - 2 * b + c))
     return float(shifts[best])
-
-
-def _spread(xy: np.ndarray) -> float:
-    return float(np.linalg.norm(xy - xy[0], axis=1).max()) if len(xy) else 0.0
 
 
 def _windows(tf: np.ndarray) -> list[np.ndarray]:

@@ -139,7 +139,7 @@ class LoopClosure:
         self._input: str | None = None  # "process_scan" or "add_pose": one odometry per run
         self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS not yet given a keypose
         self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
-        self._gnss_check: GnssCheck | None | bool = False  # False: not made yet (finish makes it)
+        self._gnss_check: GnssCheck | None = None  # made by the first finish()
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -371,7 +371,10 @@ class LoopClosure:
             accepted = [loop for loop in self.loops if loop.accepted]
             for loop, w in zip(accepted, weights):
                 loop.weight = float(w)
-            self.timer.add("graph", t)
+            t = self.timer.add("graph", t)
+            self._gnss_check = self._check_gnss()
+            if self._gnss_check is not None:
+                self.timer.add("gnss_check", t)
             self._finished = True
         poses = self.optimized_poses()
         counts = dict(self.counts) | {
@@ -388,29 +391,27 @@ class LoopClosure:
         }
         if self._gnss_segments:
             counts |= self.segments.placement_counts()
-        stamps, odometry = np.array(self.stamps_ns, dtype=np.int64), np.array(self.scan_poses).reshape(-1, 4, 4)
-        if self._gnss_check is False:  # once, on the first finish()
-            t = time.perf_counter()
-            self._gnss_check = self._check_gnss(stamps, odometry)
-            if self._gnss_check is not None:
-                self.timer.add("gnss_check", t)
         check = self._gnss_check
         return MapResult(
-            stamps_ns=stamps, odometry=odometry, poses=poses, keyposes=self.graph.poses(),
+            stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=self._odometry_poses(), poses=poses,
+            keyposes=self.graph.poses(),
             timings=dict(self.timer.seconds), counts=counts, gnss_check=check,
             warnings=[check.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong places, "
                                     "so map again once they are right")] if check is not None and check.disagrees else [],
         )
 
-    def _check_gnss(self, stamps: np.ndarray, odometry: np.ndarray) -> GnssCheck | None:
+    def _odometry_poses(self) -> np.ndarray:
+        return np.array(self.scan_poses).reshape(-1, 4, 4)
+
+    def _check_gnss(self) -> GnssCheck | None:
         """The fixes against the odometry alone, which neither the fixes nor the loops moved:
         the clock offset and lever arm that fit best (:func:`check_gnss`)."""
         if not self._fix_log:
             return None
         fix_ns, fix_xy = zip(*self._fix_log)
         g = self.config.gnss
-        return check_gnss(stamps, odometry, np.array(fix_ns, dtype=np.int64), np.array(fix_xy), g.time_offset_s,
-                          g.lever_arm_m)
+        return check_gnss(np.array(self.stamps_ns, dtype=np.int64), self._odometry_poses(),
+                          np.array(fix_ns, dtype=np.int64), np.array(fix_xy), g.time_offset_s, g.lever_arm_m)
 
 
 def _segment_source(segments, config: MapConfig):

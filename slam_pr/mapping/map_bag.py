@@ -83,9 +83,8 @@ def map_bag(
                 gnss_for.append(f"the segments of {segments_file} are placed by GNSS")
             else:
                 if isinstance(data, Segments) and T_frame_map is None and data.frame != "map":
-                    stamp, T_frame_scan = _first_ground_truth(reader, data.frame, segments_file)
-                    # the map frame is the first scan's for KISS-ICP, the given odometry's otherwise
-                    T_frame_map = T_frame_scan if given is None else T_frame_scan @ invert(given.pose(stamp))
+                    T_frame_map = _ground_truth_T_frame_map(reader, data.frame, segments_file,
+                                                            None if given is None else given.trajectory)
                 segments = FileSegments(data, T_frame_map)
         lc = LoopClosure(config, segments, describer)
         placing = isinstance(segments, GnssSegments)
@@ -102,7 +101,7 @@ def map_bag(
             if given is None:
                 lc.process_scan(scan.points, scan.times, scan.stamp_ns, scan.intensity)
             elif given.covers(scan.stamp_ns):
-                pose = given.pose(scan.stamp_ns)
+                pose = given.trajectory.at_stamp(scan.stamp_ns)
                 lc.add_pose(pose, deskew_scan(scan, pose, given.trajectory), scan.stamp_ns)
             if progress is not None:
                 progress(i + 1, total, f"{lc.num_accepted} loops")
@@ -177,9 +176,6 @@ class GivenOdometry:
         inside = self.first <= stamp_ns <= self.last
         self.outside += not inside
         return inside
-
-    def pose(self, stamp_ns: int) -> np.ndarray:
-        return self.trajectory.at(self.trajectory.relative_time(stamp_ns, np.zeros(1)))[0]
 
     def span(self) -> str:
         s = self.trajectory.stamps_ns
@@ -287,9 +283,11 @@ def _holds_a_run(out: Path) -> bool:
     return isinstance(run, dict) and {"counts", "timings_s"} <= set(run)
 
 
-def _first_ground_truth(reader, frame: str, path) -> tuple[int, np.ndarray]:
-    """The first ``/ground_truth`` pose (the first scan's sensor in the segments' frame) and its
-    stamp; with KISS-ICP's map frame (the first scan's), it is T_frame_map."""
+def _ground_truth_T_frame_map(reader, frame: str, path, trajectory: PoseInterpolator | None = None) -> np.ndarray:
+    """T_frame_map from the first ``/ground_truth`` pose (the first scan's sensor in the segments'
+    frame): that pose itself in KISS-ICP's map frame (the first scan's), composed with the
+    inverse of ``trajectory``'s pose at its stamp in the frame of another odometry or of a
+    mapped trajectory."""
     from slam_pr.io.reference import read_odometry
 
     if GROUND_TRUTH_TOPIC not in reader.topics:
@@ -301,4 +299,4 @@ def _first_ground_truth(reader, frame: str, path) -> tuple[int, np.ndarray]:
     if not len(poses):
         raise InputError(f"no usable pose to place the segments of {path} (frame {frame!r}) in the map",
                          file=reader.name, topic=GROUND_TRUTH_TOPIC)
-    return int(stamps[0]), poses[0]
+    return poses[0] if trajectory is None else poses[0] @ invert(trajectory.at_stamp(int(stamps[0])))

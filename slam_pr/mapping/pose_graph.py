@@ -95,7 +95,7 @@ from pydantic import Field
 
 from pr_model.atomic import atomic_write_text
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import fit_yaw_translation, invert, matrix_to_quat
+from slam_pr.geometry import fit_yaw_translation, invert, matrix_to_quat, spread
 
 Kernel = Literal["cauchy", "huber", "none"]
 #: GTSAM key of the ENU alignment ``T_enu_map``; keyposes use the integer keys 0..K-1.
@@ -386,7 +386,7 @@ class PoseGraph:
         enu = np.array([f[1] for f in self._gnss_buffer])
         if len(enu) < p.gnss_init_min_fixes:
             return
-        if np.linalg.norm(enu[:, :2] - enu[0, :2], axis=1).max() < p.gnss_init_min_spread_m:
+        if spread(enu[:, :2]) < p.gnss_init_min_spread_m:
             return
         src = np.array([self._estimate.atPose3(f[0]).transformFrom(self.lever_arm) for f in self._gnss_buffer])
         r, _ = fit_yaw_translation(src[:, :2], enu[:, :2])

@@ -26,7 +26,7 @@ from pr_model.horto import OUTSIDE
 from pr_model.row_boxes import RowBoxes
 from slam_pr.config_io import StrictModel
 from slam_pr.errors import InputError
-from slam_pr.geometry import fit_yaw_translation
+from slam_pr.geometry import fit_yaw_translation, spread
 from slam_pr.mapping.row_segmenter import RowSegmenter, RowSegmenterParams
 from slam_pr.segments import Segments, read_json
 
@@ -59,11 +59,6 @@ class FileSegments:
         if isinstance(self.segments, RowBoxes):
             return None
         return _moved(self.segments, np.linalg.inv(self.T_frame_map))
-
-
-def _spread(xy: np.ndarray) -> float:
-    """How far the (M, 2) points reach from the first, metres."""
-    return float(np.linalg.norm(xy - xy[0], axis=1).max())
 
 
 def _moved(segments: Segments, T_map_frame: np.ndarray) -> Segments:
@@ -203,17 +198,17 @@ class GnssSegments:
         lo = np.searchsorted(along_path, at - p.placement_window_m, "left")
         hi = np.searchsorted(along_path, at + p.placement_window_m, "right")
         order = lo + np.argsort(np.abs(along_path[lo:hi] - at), kind="stable")
-        if len(order) < 3 or _spread(dst[order]) < p.placement_min_spread_m:  # too few near: widen to enough
+        if len(order) < 3 or spread(dst[order]) < p.placement_min_spread_m:  # too few near: widen to enough
             order = np.argsort(np.abs(along_path - at), kind="stable")
-            spread = np.maximum.accumulate(np.linalg.norm(dst[order] - dst[order[0]], axis=1))
-            enough = np.flatnonzero(spread >= p.placement_min_spread_m)
+            reached = np.maximum.accumulate(np.linalg.norm(dst[order] - dst[order[0]], axis=1))
+            enough = np.flatnonzero(reached >= p.placement_min_spread_m)
             order = order[:max(3, int(enough[0]) + 1 if len(enough) else len(order))]
         return self._rigid(dst[order], src[order])
 
     def _rigid(self, dst: np.ndarray, src: np.ndarray) -> np.ndarray | None:
         """The yaw-plus-translation fit of antenna positions ``src`` onto their fixes ``dst``
         ((M, 2) each), or None where the fixes spread less than ``placement_min_spread_m``."""
-        if _spread(dst) < self.params.placement_min_spread_m:
+        if spread(dst) < self.params.placement_min_spread_m:
             return None
         T = np.eye(4)
         T[:2, :2], T[:2, 3] = fit_yaw_translation(src, dst)
