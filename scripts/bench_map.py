@@ -14,13 +14,17 @@ Sequences (simulated once into ``--work`` and reused while their settings do not
 - ``orchard-gaps``: the orchard with 12 gaps of 2 s in the recording (``recording.gaps``:
   sweeps a recorder dropped, about 8 % of them), not in the default run. ``kiss-icp`` there is
   plain KISS-ICP, as the other systems see it; slam-pr bridges the gaps (README, "Missing scans").
+- ``orchard-foliage``: the orchard with 60 % of the leaf returns mixed pixels
+  (``sensor.mixed_pixels``: blends of a leaf's edge with what lies behind it), not in the
+  default run. Plain KISS-ICP registers them; slam-pr here maps with ``odometry.mixed_pixels:
+  true`` (``SEQUENCE_MAP_SETTINGS``), which leaves them out of its odometry (README, "Mixed pixels").
 
 Systems, each in its own child process (its time and peak memory, ``VmHWM`` since its exec,
 are its own; ``wait4``'s ``ru_maxrss`` only for a child that died; one that crashes or runs past
 ``--timeout`` is reported as failed and the others still run):
 
 - ``kiss-icp``: plain KISS-ICP alone over the bag: slam-pr's :class:`Odometry` with KISS-ICP's
-  own motion model (``velocity_window=1``, ``redeskew_deg=0``: exactly ``KissICP.register_frame``)
+  own motion model and every return registered (``PLAIN_KISS_ICP``: exactly ``KissICP.register_frame``)
   and slam-pr's range and voxel settings. The reference for the time budget (slam-pr <= 1.5x).
   slam-pr's own odometry (averaged motion, re-deskewing) is in its ``odometry.tum``.
 - ``slam-pr``: ``map_bag`` with the default ``MapConfig()`` and the sequence's ``segments.json``.
@@ -77,8 +81,10 @@ from slam_pr.evaluation.loops import (
 )
 from slam_pr.geometry import rotation_angle_deg
 
-SEQUENCES = ("orchard", "greenhouse", "orchard-gaps")
+SEQUENCES = ("orchard", "greenhouse", "orchard-gaps", "orchard-foliage")
 DEFAULT_SEQUENCES = ("orchard", "greenhouse")
+# Settings the slam-pr systems map a sequence with, over MapConfig()'s defaults.
+SEQUENCE_MAP_SETTINGS = {"orchard-foliage": {"odometry": {"mixed_pixels": True}}}
 SYSTEMS = ("kiss-icp", "slam-pr", "slam-pr-derived", "slam-pr-global", "kiss-slam")
 DEFAULT_SYSTEMS = ("kiss-icp", "slam-pr", "kiss-slam")
 LABELS = {
@@ -141,6 +147,8 @@ def sequence_config(name: str, max_scans: int | None):
         cfg = SimConfig()
     elif name == "orchard-gaps":
         cfg = SimConfig(recording=RecordingParams(gaps=12, gap_length=2.0))
+    elif name == "orchard-foliage":
+        cfg = SimConfig(sensor=SensorParams(mixed_pixels=0.6))
     elif name == "greenhouse":
         cfg = SimConfig(world=WorldParams(kind="greenhouse"), sensor=SensorParams(name="vlp32"))
     else:
@@ -202,10 +210,10 @@ def run_kiss_icp(bag: str, out: Path) -> dict:
     from slam_pr.io.bag import open_bag
     from slam_pr.io.tum import write_tum
     from slam_pr.mapping.config import MapConfig
-    from slam_pr.mapping.odometry import KISS_ICP_MOTION, Odometry
+    from slam_pr.mapping.odometry import PLAIN_KISS_ICP, Odometry
 
     t0 = time.perf_counter()
-    odom = Odometry(MapConfig().odometry.model_copy(update=KISS_ICP_MOTION))
+    odom = Odometry(MapConfig().odometry.model_copy(update=PLAIN_KISS_ICP))
     stamps, poses = [], []
     with open_bag(bag) as reader:
         for scan in reader:
@@ -666,7 +674,7 @@ def main(argv=None) -> int:
         results: dict[str, dict] = {}
         for system in systems:
             print(f"[{name}] running {system} ...", flush=True)
-            r = run_child(system, seq, Path(seq["folder"]) / "runs" / system, args)
+            r = run_child(system, seq, Path(seq["folder"]) / "runs" / system, args, _map_settings(name, system, seq))
             if r["status"] == "ok":
                 try:
                     r["metrics"] = evaluate(system, r, gt_stamps, gt_poses)
@@ -693,6 +701,18 @@ def main(argv=None) -> int:
     _write(work, report, md)
     print(f"wrote {work / 'bench_map.json'} and {work / 'bench_map.md'}")
     return 0
+
+
+def _map_settings(sequence: str, system: str, seq: dict) -> list[str]:
+    """The child arguments giving a slam-pr system ``SEQUENCE_MAP_SETTINGS[sequence]``, if any."""
+    settings = SEQUENCE_MAP_SETTINGS.get(sequence)
+    if not settings or not system.startswith("slam-pr"):
+        return []
+    import yaml
+
+    path = Path(seq["folder"]) / "map_settings.yaml"
+    atomic_write_text(path, yaml.safe_dump(settings))
+    return ["--map-config", str(path)]
 
 
 def _versions() -> dict:

@@ -203,6 +203,9 @@ def map_(
     counts = run.run["counts"]
     notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
                                  f"{counts['bridged_scans']} bridged"} if counts["gaps"] else {}
+    if counts["mixed_pixels_pct"]:
+        notes["mixed pixels"] = (f"{counts['mixed_pixels_pct']:.1f} % of the returns within range, left out of "
+                                 "registration (odometry.mixed_pixels)")
     if counts.get("scans_outside_odometry"):
         notes["scans outside --odometry"] = f"{counts['scans_outside_odometry']} of the bag's, left out"
     if counts["scan_rate_changes"]:

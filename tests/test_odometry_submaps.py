@@ -8,7 +8,7 @@ import pytest
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 from slam_pr.io.bag import open_bag
 from slam_pr.io.tum import read_tum
-from slam_pr.mapping.odometry import KISS_ICP_MOTION, Odometry, OdometryParams
+from slam_pr.mapping.odometry import PLAIN_KISS_ICP, Odometry, OdometryParams
 from slam_pr.mapping.submaps import SubmapBuilder, SubmapParams
 
 
@@ -143,15 +143,19 @@ def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
     assert sum(s.jump_m for s in done) == pytest.approx(sum(j.translation_m for j in builder.jumps))
 
 
+def _all_within(frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return frame, np.ones(len(frame), dtype=bool)
+
+
 def _poses(params: OdometryParams, sweeps, register_frame: bool = False) -> np.ndarray:
     odo = Odometry(params)
     if register_frame:  # KISS-ICP's own registration step in place of slam-pr's
-        odo._register = lambda points, norm: odo._kiss.register_frame(points, norm)[0]
+        odo._register = lambda points, norm, keep: _all_within(odo._kiss.register_frame(points, norm)[0])
     return np.array([odo.register(points, times)[0] for _, points, times in sweeps])
 
 
 # One thread: KISS-ICP's parallel reductions are not bit-for-bit repeatable across thread counts.
-KISS_MOTION = OdometryParams(**KISS_ICP_MOTION, num_threads=1)
+KISS_MOTION = OdometryParams(**PLAIN_KISS_ICP, num_threads=1)
 
 
 def test_kiss_icps_motion_model_is_kiss_icp_exactly(orchard_sweeps) -> None:

@@ -8,7 +8,7 @@ import pytest
 
 from conftest import small_config
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
-from slam_pr.mapping.odometry import KISS_ICP_MOTION, Odometry, OdometryParams
+from slam_pr.mapping.odometry import PLAIN_KISS_ICP, Odometry, OdometryParams
 from slam_pr.mapping.pose_graph import GraphParams, PoseGraph
 from slam_pr.mapping.scan_clock import ScanClock
 from slam_pr.mapping.submaps import SubmapBuilder, SubmapParams
@@ -76,7 +76,7 @@ def test_loop_closure_counts_a_rate_change_and_keeps_its_submaps_whole() -> None
 def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
     scans, truth = sweeps
     # not bridged: plain KISS-ICP, with its own motion model too
-    params = OdometryParams() if bridge else OdometryParams(bridge_gaps=False, **KISS_ICP_MOTION)
+    params = OdometryParams() if bridge else OdometryParams(bridge_gaps=False, **PLAIN_KISS_ICP)
     odo, clock, err = Odometry(params), ScanClock(), []
     for i, (stamp, points, times) in enumerate(scans):
         if i not in lost:

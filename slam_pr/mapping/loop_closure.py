@@ -387,6 +387,8 @@ class LoopClosure:
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
             "scan_rate_changes": self.clock.rate_changes,
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
+            # of the returns within range, the share left out of registration as mixed pixels
+            "mixed_pixels_pct": 0.0 if self._odometry is None else self._odometry.mixed_pixel_pct(),
             "odometry_jumps": len(self.builder.jumps),
         }
         if self._gnss_segments:

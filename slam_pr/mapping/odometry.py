@@ -23,8 +23,15 @@ sequence holds: ATE 0.027 m, against 1.08 m with the last scan's motion. On the 
 of 2026-12-18 (VLP-32 orchard and greenhouse, full size; small VLP-32 polytunnel, OS-64
 greenhouse and OS-16 orchard) this lowers the odometry's ATE by 16-26 % (orchard 0.034 -> 0.026
 m, greenhouse 0.036 -> 0.027 m) and its scan-to-scan heading error by 20-43 %. 2-5 % of the
-scans are registered twice; the time is the same within the noise. ``KISS_ICP_MOTION``
-(``velocity_window=1``, ``redeskew_deg=0``) gives KISS-ICP's ``register_frame`` exactly (tested).
+scans are registered twice; the time is the same within the noise.
+
+Mixed pixels (``mixed_pixels``, see ``mixed_pixels.py``): returns isolated in range from their
+neighbours on the scan line, such as the blends of a leaf's edge with what lies behind it, are
+left out of registration and of KISS-ICP's local map; the deskewed frame returned, and so the
+sub-maps, keep them.
+
+``PLAIN_KISS_ICP`` (``velocity_window=1``, ``redeskew_deg=0``, ``mixed_pixels=False``) gives
+KISS-ICP's ``register_frame`` exactly (tested).
 
 Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
@@ -52,6 +59,7 @@ from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg, turn_z
+from slam_pr.mapping.mixed_pixels import mixed_pixels
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
 # After a gap of at least GAP_HYPOTHESES_FROM periods, ICP also starts from the bridged guess
@@ -65,9 +73,10 @@ GAP_HYPOTHESIS_MARGIN = 0.02
 GAP_HYPOTHESES_FROM = 4.0
 
 
-# KISS-ICP's own motion model (the last scan's motion, no re-deskewing): ``register_frame``, pose
-# for pose. ``OdometryParams(**KISS_ICP_MOTION)`` is plain KISS-ICP with slam-pr's other settings.
-KISS_ICP_MOTION = {"velocity_window": 1, "redeskew_deg": 0.0}
+# KISS-ICP's own motion model (the last scan's motion, no re-deskewing) and every return
+# registered: ``register_frame``, pose for pose. ``OdometryParams(**PLAIN_KISS_ICP)`` is plain
+# KISS-ICP with slam-pr's other settings.
+PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False}
 
 
 class OdometryParams(StrictModel):
@@ -87,6 +96,12 @@ class OdometryParams(StrictModel):
         description="deg; a sweep whose registered motion turns this far from the predicted one is deskewed with "
                     "the registered motion and registered again (0 = never)",
     )
+    mixed_pixels: bool = Field(
+        False, description="leave returns isolated in range from their scan-line neighbours (mixed pixels at leaf "
+                          "edges) out of registration and the local map; sub-maps keep them",
+    )
+    mixed_pixel_gap: float = Field(0.03, gt=0.0, le=1.0, description="fraction of its range a neighbour must differ by")
+    mixed_pixel_min_gap: float = Field(0.1, gt=0.0, le=5.0, description="m; the least range difference that counts")
 
     @model_validator(mode="after")
     def _range_is_an_interval(self) -> "OdometryParams":
@@ -102,6 +117,7 @@ class Odometry:
     def __init__(self, params: OdometryParams = OdometryParams()) -> None:
         from kiss_icp.config import load_config
         from kiss_icp.kiss_icp import KissICP
+        from kiss_icp.pybind import kiss_icp_pybind
 
         cfg = load_config(None)
         cfg.data.max_range = params.max_range
@@ -115,9 +131,16 @@ class Odometry:
         cfg.registration.max_num_threads = params.num_threads
         self.params = params
         self._kiss = KissICP(cfg)
+        # KISS-ICP's deskewing without its range filter, so that the deskewed points stay paired
+        # with the scan's (for the mixed-pixel mask and the intensities); the filter is applied
+        # after it, as KISS-ICP does (``_in_range``).
+        self._deskewer = kiss_icp_pybind._Preprocessor(np.inf, 0.0, params.deskew, params.num_threads)
+        self._vector = kiss_icp_pybind._Vector3dVector
         self.unregistered = 0  # scans with too few points, given the predicted pose
         self.bridged = 0  # scans registered from a guess bridging a gap
         self.redeskewed = 0  # scans deskewed again with their registered motion
+        self.returns = 0  # returns within range, over all scans
+        self.mixed_returns = 0  # of those, left out of registration as mixed pixels
         self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
         self._since_gap = 0  # scans registered since the last gap or unregistered scan (or the start)
 
@@ -138,10 +161,7 @@ class Odometry:
                 frame of ``pose``.
         """
         kiss = self._kiss
-        r = np.linalg.norm(points, axis=1)
-        # Strictly inside the range bounds, so that KISS-ICP's own range filter keeps every
-        # point and the intensities stay aligned with the deskewed points.
-        valid = (r < self.params.max_range - 1e-6) & (r > self.params.min_range + 1e-6)
+        valid = self._in_range(points)
         points = np.ascontiguousarray(points[valid], dtype=np.float64)
         values = np.zeros(len(points)) if intensity is None else np.asarray(intensity, np.float64)[valid]
         stamp_s, norm = sweep_times(None if times is None or not self.params.deskew else np.asarray(times)[valid])
@@ -152,27 +172,45 @@ class Odometry:
             self._recent, self._since_gap = [], 0
             kiss.last_pose = kiss.last_pose @ (_se3_power(kiss.last_delta, periods) if gap else kiss.last_delta)
             return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
+        keep = np.ones(len(points), dtype=bool)
+        if self.params.mixed_pixels:
+            keep = ~mixed_pixels(points, self.params.mixed_pixel_gap, self.params.mixed_pixel_min_gap)
+            self.mixed_returns += len(points) - int(np.count_nonzero(keep))
+        self.returns += len(points)
         if gap:
-            frame = self._register_across_gap(points, norm, periods)
+            frame, within = self._register_across_gap(points, norm, periods, keep)
             self._recent, self._since_gap = [kiss.last_pose], 0
         else:
-            frame = self._register(points, norm)
+            frame, within = self._register(points, norm, keep)
+        frame, values = frame[within], values[within]
         shift = stamp_shift(kiss.last_delta, stamp_s)
         pose = kiss.last_pose @ shift
         if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
             back = invert(shift)
             frame = frame @ back[:3, :3].T + back[:3, 3]
-        if len(frame) != len(values):  # not expected; never pair intensities with the wrong points
-            values = np.zeros(len(frame))
         return pose, np.column_stack([frame, values])
 
-    def _register(self, points: np.ndarray, norm: np.ndarray) -> np.ndarray:
-        """KISS-ICP's ``register_frame``, and once more when the sweep's motion was mispredicted
-        (see the module docstring); returns the deskewed frame."""
+    def _in_range(self, points: np.ndarray) -> np.ndarray:
+        """Which points KISS-ICP's range filter keeps (strictly between min and max range)."""
+        r = np.linalg.norm(points, axis=1)
+        return (r < self.params.max_range) & (r > self.params.min_range)
+
+    def _deskew(self, points: np.ndarray, norm: np.ndarray, delta: np.ndarray, keep: np.ndarray):
+        """KISS-ICP's preprocessing (deskew with ``delta``, then its range filter) of every point:
+        (the deskewed points in order, which of them are within range after deskewing), and
+        KISS-ICP's voxelised source and map points of those that ``keep`` selects as well."""
+        frame = np.asarray(self._deskewer._preprocess(self._vector(points), norm, delta))
+        within = self._in_range(frame)
+        source, downsampled = self._kiss.voxelize(frame[within & keep])
+        return frame, within, source, downsampled
+
+    def _register(self, points: np.ndarray, norm: np.ndarray, keep: np.ndarray):
+        """KISS-ICP's ``register_frame`` of the points ``keep`` selects, and once more when the
+        sweep's motion was mispredicted (see the module docstring); returns the deskewed frame of
+        every point, and which of them are within range (:meth:`_deskew`)."""
         kiss = self._kiss
         guess = kiss.last_pose @ kiss.last_delta
-        frame = kiss.preprocessor.preprocess(points, norm, kiss.last_delta)
-        source, downsampled = kiss.voxelize(frame)
+        frame, within, source, downsampled = self._deskew(points, norm, kiss.last_delta, keep)
         sigma = kiss.adaptive_threshold.get_threshold()
         pose = self._align(source, guess, sigma)
         w = self.params.velocity_window
@@ -180,8 +218,7 @@ class Odometry:
         if self._since_gap >= w and len(norm) and self.params.redeskew_deg > 0.0:
             delta = invert(kiss.last_pose) @ pose
             if rotation_angle_deg(kiss.last_delta[:3, :3].T @ delta[:3, :3]) > self.params.redeskew_deg:
-                frame = kiss.preprocessor.preprocess(points, norm, delta)
-                source, downsampled = kiss.voxelize(frame)
+                frame, within, source, downsampled = self._deskew(points, norm, delta, keep)
                 pose = self._align(source, pose, sigma)
                 self.redeskewed += 1
                 self._recent = [kiss.last_pose]  # the motion changed: average it afresh
@@ -195,7 +232,7 @@ class Odometry:
             kiss.last_delta = invert(kiss.last_pose) @ pose
         kiss.last_pose = pose
         self._since_gap += 1
-        return frame
+        return frame, within
 
     def _align(self, source: np.ndarray, start: np.ndarray, sigma: float) -> np.ndarray:
         """KISS-ICP's ICP of ``source`` to its local map from ``start``, with its adaptive threshold."""
@@ -205,12 +242,11 @@ class Odometry:
             kernel=sigma,
         )
 
-    def _register_across_gap(self, points: np.ndarray, norm: np.ndarray, periods: float) -> np.ndarray:
+    def _register_across_gap(self, points: np.ndarray, norm: np.ndarray, periods: float, keep: np.ndarray):
         """KISS-ICP's ``register_frame`` with the guess and the motion model of a gap (see the
-        module docstring); returns the deskewed frame."""
+        module docstring) of the points ``keep`` selects; returns as :meth:`_register` does."""
         kiss = self._kiss
-        frame = kiss.preprocessor.preprocess(points, norm, kiss.last_delta)
-        source, downsampled = kiss.voxelize(frame)
+        frame, within, source, downsampled = self._deskew(points, norm, kiss.last_delta, keep)
         sigma = kiss.adaptive_threshold.get_threshold()
         guess = kiss.last_pose @ _se3_power(kiss.last_delta, periods)
         yaws = GAP_YAW_HYPOTHESES_DEG if periods >= GAP_HYPOTHESES_FROM else (0.0,)
@@ -230,7 +266,11 @@ class Odometry:
         kiss.last_delta = _se3_power(invert(kiss.last_pose) @ pose, 1.0 / periods)
         kiss.last_pose = pose
         self.bridged += 1
-        return frame
+        return frame, within
+
+    def mixed_pixel_pct(self) -> float:
+        """Of all returns within range so far, the percentage left out as mixed pixels."""
+        return round(100.0 * self.mixed_returns / max(self.returns, 1), 2)
 
     @staticmethod
     def _at_stamp(pose_end: np.ndarray, delta: np.ndarray, stamp_s: float) -> np.ndarray:
