@@ -60,9 +60,12 @@ def hdl32_clouds():
     from conftest import SHARED
     from slam_pr.io.scan_folder import read_scan_file
 
+    pair = SHARED / "realdata" / "hdl32_pair"
+    if not pair.is_dir():
+        pytest.skip(f"no shared data at {pair}")
     clouds = []
     for name in ("source", "target"):
-        points = read_scan_file(SHARED / "realdata" / "hdl32_pair" / f"{name}.ply").points
+        points = read_scan_file(pair / f"{name}.ply").points
         clouds.append(points[np.linalg.norm(points, axis=1) > 0.5])  # no-returns at the origin
     return clouds
 
