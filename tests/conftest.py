@@ -101,3 +101,18 @@ def shifted_gnss_bag(src, dst, seconds: float):
             writer.write(out[c.id], t, raw)
     return dst
 
+
+@pytest.fixture(scope="session")
+def hdl32():
+    """The real HDL-32E pair of shared/realdata: (target, source) points without the no-returns at
+    the origin, and the reference transform taking source into target; skipped without the data."""
+    import numpy as np
+
+    from slam_pr.io.scan_folder import read_scan_file
+
+    pair = SHARED / "realdata" / "hdl32_pair"
+    if not pair.is_dir():
+        pytest.skip(f"no shared data at {pair}")
+    clouds = [read_scan_file(pair / f"{name}.ply").points for name in ("target", "source")]
+    clouds = [c[np.any(c != 0.0, axis=1)] for c in clouds]  # no-returns, should the reader keep them
+    return clouds[0], clouds[1], np.loadtxt(pair / "T_target_source.txt")

@@ -4,7 +4,6 @@ and kept out of the odometry, which then holds where plain KISS-ICP breaks down.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from slam_pr.mapping.mixed_pixels import mixed_pixels
 
@@ -47,27 +46,12 @@ def test_scan_lines_are_told_apart_without_a_ring_field() -> None:
     assert not mixed_pixels(points[:1], GAP, MIN_GAP).any() and len(mixed_pixels(points[:0], GAP, MIN_GAP)) == 0
 
 
-def test_real_scans_lose_few_returns(hdl32_clouds) -> None:
+def test_real_scans_lose_few_returns(hdl32) -> None:
     """On the real HDL-32E pair (foliage, a street: real range noise) 0.5 % of the returns are
     flagged; this fails if the filter starts eating surfaces."""
-    for cloud in hdl32_clouds:
+    for cloud in hdl32[:2]:
         share = mixed_pixels(cloud, GAP, MIN_GAP).mean()
         assert 0.0 < share < 0.02, share
-
-
-@pytest.fixture(scope="module")
-def hdl32_clouds():
-    from conftest import SHARED
-    from slam_pr.io.scan_folder import read_scan_file
-
-    pair = SHARED / "realdata" / "hdl32_pair"
-    if not pair.is_dir():
-        pytest.skip(f"no shared data at {pair}")
-    clouds = []
-    for name in ("source", "target"):
-        points = read_scan_file(pair / f"{name}.ply").points
-        clouds.append(points[np.linalg.norm(points, axis=1) > 0.5])  # no-returns at the origin
-    return clouds
 
 
 def test_the_odometry_maps_without_mixed_pixels_and_returns_every_return(small_sim) -> None:

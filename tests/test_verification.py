@@ -4,7 +4,6 @@ degenerate ones, and hands the pose graph an information matrix in GTSAM's order
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +14,6 @@ from slam_pr.errors import ConfigError
 from slam_pr.geometry import invert, transform_points
 from slam_pr.mapping.verification import VerificationParams, verify
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-HDL32 = SHARED / "realdata" / "hdl32_pair"
 # The suite runs on shared cores, where libgomp's spin-waiting makes two threads several times
 # slower than one; results do not depend on the thread count.
 PARAMS = VerificationParams(num_threads=1)
@@ -49,17 +46,6 @@ def translational_information(info: np.ndarray) -> np.ndarray:
 
 
 # -- real data ----------------------------------------------------------------------------
-
-@pytest.fixture(scope="module")
-def hdl32():
-    if not HDL32.is_dir():
-        pytest.skip(f"no shared data at {HDL32}")
-    from slam_pr.io.scan_folder import read_scan_file
-
-    clouds = [read_scan_file(HDL32 / f"{name}.ply").points for name in ("target", "source")]
-    clouds = [c[np.any(c != 0.0, axis=1)] for c in clouds]  # no-returns, should the reader keep them
-    return clouds[0], clouds[1], np.loadtxt(HDL32 / "T_target_source.txt")
-
 
 @pytest.mark.parametrize("translation, yaw, hypothesis", [((1.2, -0.9, 0.0), 8.0, 0), ((0.5, 0.5, 0.0), 180.0, 4)])
 def test_real_pair_is_recovered_from_a_poor_or_reversed_guess(hdl32, translation, yaw, hypothesis):

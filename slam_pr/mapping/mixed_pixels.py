@@ -40,7 +40,7 @@ def mixed_pixels(points: np.ndarray, range_gap: float, min_gap: float) -> np.nda
         return np.zeros(n, dtype=bool)
     x, y, z = points[:, 0], points[:, 1], points[:, 2]
     horizontal = np.hypot(x, y)
-    rng = np.hypot(horizontal, z)
+    ranges = np.hypot(horizontal, z)
     azimuth = np.arctan2(y, x)
     # Elevation in bins of LINE_GAP_DEG; a run of occupied bins is one scan line.
     cell = np.floor(np.arctan2(z, horizontal) / np.radians(LINE_GAP_DEG)).astype(np.int64)
@@ -48,7 +48,7 @@ def mixed_pixels(points: np.ndarray, range_gap: float, min_gap: float) -> np.nda
     occupied = np.bincount(cell) > 0
     line = np.cumsum(occupied & ~np.r_[False, occupied[:-1]])[cell]
     order = np.argsort(line * 8.0 + azimuth)  # by scan line, then azimuth (a span under 8 rad)
-    r, a, b = rng[order], azimuth[order], line[order]
+    r, a, b = ranges[order], azimuth[order], line[order]
     adjacent = (b[1:] == b[:-1]) & (a[1:] - a[:-1] <= np.radians(MAX_AZIMUTH_GAP_DEG))
     step = np.abs(r[1:] - r[:-1])
     tolerance = np.maximum(min_gap, range_gap * r)

@@ -131,10 +131,10 @@ class Odometry:
         cfg.registration.max_num_threads = params.num_threads
         self.params = params
         self._kiss = KissICP(cfg)
-        # KISS-ICP's deskewing without its range filter, so that the deskewed points stay paired
-        # with the scan's (for the mixed-pixel mask and the intensities); the filter is applied
-        # after it, as KISS-ICP does (``_in_range``).
-        self._deskewer = kiss_icp_pybind._Preprocessor(np.inf, 0.0, params.deskew, params.num_threads)
+        # KISS-ICP's deskewing with a range filter that keeps every point, so that the deskewed
+        # points stay paired with the scan's (for the mixed-pixel mask and the intensities); its
+        # own filter is applied after it, as KISS-ICP does (``_in_range``).
+        self._deskewer = kiss_icp_pybind._Preprocessor(np.inf, -np.inf, params.deskew, params.num_threads)
         self._vector = kiss_icp_pybind._Vector3dVector
         self.unregistered = 0  # scans with too few points, given the predicted pose
         self.bridged = 0  # scans registered from a guess bridging a gap
