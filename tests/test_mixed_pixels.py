@@ -4,6 +4,7 @@ and kept out of the odometry, which then holds where plain KISS-ICP breaks down.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from slam_pr.mapping.mixed_pixels import mixed_pixels
 
@@ -57,7 +58,7 @@ def test_real_scans_lose_few_returns(hdl32) -> None:
 def test_the_odometry_maps_without_mixed_pixels_and_returns_every_return(small_sim) -> None:
     """The first sweep of the small orchard with a fog of blends added along its beams: KISS-ICP's
     local map holds none of them, the deskewed frame that sub-maps are made of keeps them all,
-    each with its own intensity, and the share left out is counted."""
+    each with its own intensity, marked unregistered, and the share left out is counted."""
     from conftest import raw_sweep
     from slam_pr.mapping.odometry import Odometry, OdometryParams
 
@@ -74,11 +75,37 @@ def test_the_odometry_maps_without_mixed_pixels_and_returns_every_return(small_s
         _, frame = odo.register(points, times, intensity)
         assert len(frame) == in_range.sum()
         assert np.array_equal(frame[:, 3], intensity[in_range])  # first sweep: no motion, no deskew
+        assert odo.registered.shape == (len(frame),)
+        is_fog = intensity[in_range] >= len(points) - len(fog)
         local_map = {tuple(p) for p in np.round(np.asarray(odo._kiss.local_map.point_cloud()), 6)}
         fog_in_map = sum(tuple(p) in local_map for p in np.round(fog, 6))
         if filtered:
             assert fog_in_map < 0.02 * len(fog), fog_in_map
             assert 4.0 < odo.mixed_pixel_pct() < 40.0
+            assert odo.registered[is_fog].mean() < 0.1 and odo.registered[~is_fog].mean() > 0.6
+            assert 100.0 * (1.0 - odo.registered.mean()) == pytest.approx(odo.mixed_pixel_pct(), abs=0.01)
         else:
             assert fog_in_map > 0.2 * len(fog), fog_in_map
-            assert odo.mixed_pixel_pct() == 0.0
+            assert odo.mixed_pixel_pct() == 0.0 and odo.registered.all()
+
+
+def test_loops_are_verified_on_registered_returns_and_described_with_all() -> None:
+    """A sub-map's verification cloud leaves out the returns the odometry did not register (the
+    fog would inflate the registration's RMSE and break its overlap), while the cloud the model
+    describes keeps every return, as the model was trained."""
+    from slam_pr.mapping.submaps import SubmapBuilder, SubmapParams
+
+    rng = np.random.default_rng(2)
+    surface = np.column_stack([rng.uniform(-10, 10, (4000, 2)), np.zeros(4000)])
+    fog = np.column_stack([rng.uniform(-10, 10, (1000, 2)), rng.uniform(0.5, 3.0, 1000)])
+    scan = np.column_stack([np.concatenate([surface, fog]), np.arange(5000.0)])
+    registered = np.arange(5000) < 4000
+    finished = []
+    builder = SubmapBuilder(SubmapParams(distance=1.0, voxel=0.2), finished.append)
+    for i, x in enumerate((0.0, 2.0)):
+        pose = np.eye(4)
+        pose[0, 3] = x
+        builder.add(i, pose, scan, registered=registered)
+    (sub,) = finished
+    assert len(sub.cloud) > 1000 and float(sub.cloud[:, 2].max()) < 0.01  # the surface, without the fog
+    assert len(sub.descriptor_cloud) == 5000 and float(sub.descriptor_cloud[:, 2].max()) > 2.5

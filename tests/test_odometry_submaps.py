@@ -194,3 +194,27 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     assert r_ours < 0.85 * r_kiss and t_ours < 0.95 * t_kiss, (r_ours, r_kiss, t_ours, t_kiss)
     assert ours.redeskewed >= 6  # at least once in every turn
     assert np.linalg.norm(np.array(poses_ours)[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.2
+
+
+def test_the_local_map_forgets_what_it_no_longer_sees(orchard_sweeps) -> None:
+    """A standing robot; in the first sweep a vehicle 8 m ahead, gone after it. KISS-ICP's map
+    keeps its points for as long as they are within range (the orchard seen on an earlier lap,
+    with that lap's drift, stays in it too: on the two-lap orchard with mixed pixels the odometry
+    then broke on its revisit); with ``local_map_scans`` it holds only the last scans' points."""
+    _, points, times = orchard_sweeps[0][0]
+    rng = np.random.default_rng(3)
+    vehicle = rng.uniform([7.0, -1.0, 0.0], [9.0, 1.0, 1.5], (3000, 3))
+    first = (np.concatenate([points, vehicle]), np.concatenate([times, np.zeros(len(vehicle))]))
+
+    def vehicle_points(params: OdometryParams, vehicle_seen: bool = True) -> int:
+        odo = Odometry(params)
+        for p, t in [first if vehicle_seen else (points, times)] + [(points, times)] * 24:
+            odo.register(p, t)
+        m = np.asarray(odo._kiss.local_map.point_cloud())
+        return int(np.count_nonzero(np.all((m > [6.9, -1.1, -0.1]) & (m < [9.1, 1.1, 1.6]), axis=1)))
+
+    kept = vehicle_points(OdometryParams(num_threads=1, local_map_scans=0))
+    window = OdometryParams(num_threads=1, local_map_scans=20)
+    scene = vehicle_points(window, vehicle_seen=False)  # what the orchard itself has in that box
+    forgot = vehicle_points(window)
+    assert kept > 30 + scene and forgot == scene, (kept, forgot, scene)

@@ -177,7 +177,7 @@ class LoopClosure:
         t = time.perf_counter()
         pose, deskewed = self._odometry.register(points[finite], timestamps, intensity, step.periods)
         self.timer.add("odometry", t)
-        self._add(pose, deskewed, stamp_ns, step.gap_s)
+        self._add(pose, deskewed, stamp_ns, step.gap_s, self._odometry.registered)
         return pose
 
     def add_pose(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:
@@ -252,12 +252,14 @@ class LoopClosure:
             raise ValueError(f"scan stamp {stamp_ns} ns is not after the previous one ({self.stamps_ns[-1]} ns)")
         return self.clock.step(stamp_ns)
 
-    def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int, gap_s: float) -> None:
+    def _add(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int, gap_s: float,
+             registered: np.ndarray | None = None) -> None:
         t, others = time.perf_counter(), self.timer.total()
         index = len(self.stamps_ns)
         self.stamps_ns.append(int(stamp_ns))
         self.scan_poses.append(pose.copy())
-        self.builder.add(index, pose, points, gap_s)  # a finished sub-map is described, queried, verified here
+        # a finished sub-map is described, queried and verified in here
+        self.builder.add(index, pose, points, gap_s, registered)
         self.scan_submap.append(len(self.builder.submaps) - 1)
         self.timer.add("submaps", t, others)
 

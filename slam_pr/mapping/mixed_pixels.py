@@ -14,8 +14,9 @@ in range than ``odometry.mixed_pixel_gap`` times its range (and at least
 the beam) put as a range ratio. Scan lines are found from the points alone (the gaps in their
 elevations, ``LINE_GAP_DEG``; each line sorted by azimuth), so no ring field is needed. A
 neighbour more than ``MAX_AZIMUTH_GAP_DEG`` away in azimuth is no neighbour, and a return with
-none is kept. The flagged returns are left out of KISS-ICP's registration and its local map
-only; sub-maps, descriptors and ``map.ply`` keep every return. Canopy returns scattered in depth
+none is kept. The flagged returns are left out of KISS-ICP's registration and its local map, and
+so of the clouds loops are verified on and ``map.ply`` (``submaps.py``); the descriptors keep
+every return. Canopy returns scattered in depth
 are flagged too (22-34 % of all returns in the simulated worlds without mixed pixels), which is
 why the odometry does not use this by default (README, "Mapping", stage 1).
 """

@@ -27,11 +27,26 @@ scans are registered twice; the time is the same within the noise.
 
 Mixed pixels (``mixed_pixels``, see ``mixed_pixels.py``): returns isolated in range from their
 neighbours on the scan line, such as the blends of a leaf's edge with what lies behind it, are
-left out of registration and of KISS-ICP's local map; the deskewed frame returned, and so the
-sub-maps, keep them.
+left out of registration and of KISS-ICP's local map. The deskewed frame returned keeps them, for
+the descriptors and ``map.ply``; ``registered`` says which of its points were registered, and only
+those go into the clouds loops are verified on (``submaps.py``).
 
-``PLAIN_KISS_ICP`` (``velocity_window=1``, ``redeskew_deg=0``, ``mixed_pixels=False``) gives
-KISS-ICP's ``register_frame`` exactly (tested).
+Local map (``local_map_scans``). KISS-ICP keeps a point in its local map for as long as it is
+within ``max_range`` of the sensor, and adds none to a voxel that holds ``max_points_per_voxel``
+already. On an orchard most of the site is within range, so when a row is driven again the map
+still holds the first visit's points, placed with the odometry's drift at that time, and the new
+points cannot replace them; where that drift is tens of centimetres the revisit registers to two
+inconsistent maps at once. Here the map holds only the points of the last ``local_map_scans``
+scans: it is rebuilt from them every tenth of that many scans (so it holds 1.0-1.1 times as many).
+On the two laps of the default orchard with 60 % mixed pixels (``mixed_pixels`` on) KISS-ICP's
+map broke the odometry in the bulb turn that starts the second lap (eight jumps of 0.3-0.5 m,
+ATE 2.04 m); with the last 300 scans it holds (no jump, ATE 0.062 m). Off (0) by default: where
+the odometry hardly drifts the first visit's points anchor the revisit, and forgetting them lets
+the drift grow (the clean bench greenhouse: ATE 0.027 -> 0.038 m with 300 scans). A rebuild from
+300 VLP-32 scans (2M points, 46 MB) takes about 0.19 s, 6 ms a scan.
+
+``PLAIN_KISS_ICP`` (``velocity_window=1``, ``redeskew_deg=0``, ``mixed_pixels=False``,
+``local_map_scans=0``) gives KISS-ICP's ``register_frame`` exactly (tested).
 
 Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
@@ -76,7 +91,7 @@ GAP_HYPOTHESES_FROM = 4.0
 # KISS-ICP's own motion model (the last scan's motion, no re-deskewing) and every return
 # registered: ``register_frame``, pose for pose. ``OdometryParams(**PLAIN_KISS_ICP)`` is plain
 # KISS-ICP with slam-pr's other settings.
-PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False}
+PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False, "local_map_scans": 0}
 
 
 class OdometryParams(StrictModel):
@@ -98,7 +113,12 @@ class OdometryParams(StrictModel):
     )
     mixed_pixels: bool = Field(
         False, description="leave returns isolated in range from their scan-line neighbours (mixed pixels at leaf "
-                          "edges) out of registration and the local map; sub-maps keep them",
+                          "edges) out of registration, the local map and the verification clouds; descriptors keep them",
+    )
+    local_map_scans: int = Field(
+        0, ge=0, le=100_000,
+        description="the local map forgets points added more than this many scans ago (rebuilt every tenth of it); "
+                    "0 = KISS-ICP's map, which keeps every point within range",
     )
     mixed_pixel_gap: float = Field(0.03, gt=0.0, le=1.0, description="fraction of its range a neighbour must differ by")
     mixed_pixel_min_gap: float = Field(0.1, gt=0.0, le=5.0, description="m; the least range difference that counts")
@@ -141,6 +161,9 @@ class Odometry:
         self.redeskewed = 0  # scans deskewed again with their registered motion
         self.returns = 0  # returns within range, over all scans
         self.mixed_returns = 0  # of those, left out of registration as mixed pixels
+        self.registered = np.zeros(0, dtype=bool)  # which points of the last deskewed frame were registered
+        self._map_parts: list[np.ndarray] = []  # points added to the local map by the last scans, odometry frame
+        self._map_age = 0  # scans since the local map was last rebuilt from them
         self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
         self._since_gap = 0  # scans registered since the last gap or unregistered scan (or the start)
 
@@ -171,6 +194,7 @@ class Odometry:
             self.unregistered += 1
             self._recent, self._since_gap = [], 0
             kiss.last_pose = kiss.last_pose @ (_se3_power(kiss.last_delta, periods) if gap else kiss.last_delta)
+            self.registered = np.zeros(0, dtype=bool)
             return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
         keep = np.ones(len(points), dtype=bool)
         if self.params.mixed_pixels:
@@ -182,7 +206,7 @@ class Odometry:
             self._recent, self._since_gap = [kiss.last_pose], 0
         else:
             frame, within = self._register(points, norm, keep)
-        frame, values = frame[within], values[within]
+        frame, values, self.registered = frame[within], values[within], keep[within]
         shift = stamp_shift(kiss.last_delta, stamp_s)
         pose = kiss.last_pose @ shift
         if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
@@ -223,7 +247,7 @@ class Odometry:
                 self.redeskewed += 1
                 self._recent = [kiss.last_pose]  # the motion changed: average it afresh
         kiss.adaptive_threshold.update_model_deviation(invert(guess) @ pose)
-        kiss.local_map.update(downsampled, pose)
+        self._update_map(downsampled, pose)
         self._recent.append(pose)
         del self._recent[:-(w + 1)]
         if w > 1 and len(self._recent) == w + 1:
@@ -233,6 +257,22 @@ class Odometry:
         kiss.last_pose = pose
         self._since_gap += 1
         return frame, within
+
+    def _update_map(self, points: np.ndarray, pose: np.ndarray) -> None:
+        """KISS-ICP's local map update with a scan's voxelised points (sensor frame), forgetting
+        those of more than ``local_map_scans`` scans ago (see the module docstring)."""
+        local_map, n = self._kiss.local_map, self.params.local_map_scans
+        local_map.update(points, pose)
+        if not n:
+            return
+        self._map_parts.append(np.asarray(points) @ pose[:3, :3].T + pose[:3, 3])
+        del self._map_parts[:-n]
+        self._map_age += 1
+        if self._map_age >= max(1, n // 10):
+            local_map.clear()
+            local_map.add_points(np.concatenate(self._map_parts))
+            local_map.remove_far_away_points(pose[:3, 3])
+            self._map_age = 0
 
     def _align(self, source: np.ndarray, start: np.ndarray, sigma: float) -> np.ndarray:
         """KISS-ICP's ICP of ``source`` to its local map from ``start``, with its adaptive threshold."""
@@ -262,7 +302,7 @@ class Odometry:
             score = float(np.mean(np.asarray(sq) < (0.5 * self.params.voxel_size) ** 2))
             if score > best + (GAP_HYPOTHESIS_MARGIN if yaw else 0.0):
                 best, pose = score, found
-        kiss.local_map.update(downsampled, pose)
+        self._update_map(downsampled, pose)
         kiss.last_delta = _se3_power(invert(kiss.last_pose) @ pose, 1.0 / periods)
         kiss.last_pose = pose
         self.bridged += 1

@@ -7,7 +7,9 @@ A sub-map keeps:
   optimised correction over every scan);
 - ``cloud``: its scans, one every ``cloud_spacing`` metres of path (consecutive scans overlap
   almost entirely), merged in the keypose frame, cropped to ``radius`` and downsampled to
-  ``voxel`` metres (the cloud loops are verified on; float32);
+  ``voxel`` metres (the cloud loops are verified on, and ``map.ply`` is made of; float32). It
+  holds only the points the odometry registered: not the mixed pixels it leaves out
+  (``odometry.py``), whose fog would inflate a loop's RMSE;
 - ``descriptor_cloud``: what the place-recognition model describes (see below).
 
 What the model describes (``descriptor_input``):
@@ -131,9 +133,11 @@ class SubmapBuilder:
     def current(self) -> Submap | None:
         return self.submaps[-1] if self.submaps and not self.submaps[-1].finished else None
 
-    def add(self, index: int, pose: np.ndarray, points: np.ndarray, gap_s: float = 0.0) -> None:
+    def add(self, index: int, pose: np.ndarray, points: np.ndarray, gap_s: float = 0.0,
+            registered: np.ndarray | None = None) -> None:
         """One registered scan: global index, odometry pose, deskewed (M, 4) x y z intensity,
-        and the seconds of scans missing before it."""
+        the seconds of scans missing before it, and which points the odometry registered ((M,)
+        bool; None: all). Only those go into the verification cloud."""
         from kiss_icp.voxelization import voxel_down_sample
 
         if gap_s > 0.0:
@@ -174,12 +178,12 @@ class SubmapBuilder:
             return
         xyz = points[:, :3] @ rel[:3, :3].T + rel[:3, 3]
         near = np.linalg.norm(xyz[:, :2], axis=1) <= self.params.radius
-        xyz = xyz[near]
         if into_cloud:
             self._cloud_path = self.path
-            self._parts.append(voxel_down_sample(np.ascontiguousarray(xyz), self.params.voxel))
+            kept = near if registered is None else near & registered
+            self._parts.append(voxel_down_sample(np.ascontiguousarray(xyz[kept]), self.params.voxel))
         if describe:
-            in_key = np.column_stack([xyz, points[near, 3]]).astype(np.float32)
+            in_key = np.column_stack([xyz[near], points[near, 3]]).astype(np.float32)
             if self._merge:
                 self._merged.append(in_key)
                 self._merged_points += len(in_key)
