@@ -113,7 +113,8 @@ class OdometryParams(StrictModel):
     )
     mixed_pixels: bool = Field(
         False, description="leave returns isolated in range from their scan-line neighbours (mixed pixels at leaf "
-                          "edges) out of registration, the local map and the verification clouds; descriptors keep them",
+                          "edges) out of registration, the local map and the verification clouds; descriptors "
+                          "keep them",
     )
     local_map_scans: int = Field(
         0, ge=0, le=100_000,
