@@ -17,9 +17,9 @@ Sequences (simulated once into ``--work`` and reused while their settings do not
 - ``orchard-foliage``: the orchard with 60 % of the leaf returns mixed pixels
   (``sensor.mixed_pixels``: blends of a leaf's edge with what lies behind it), not in the
   default run. Plain KISS-ICP registers them; slam-pr here maps with ``odometry.mixed_pixels:
-  true``, which leaves them out of its odometry, and ``odometry.local_map_scans: 300``, which
-  keeps the first lap's drifted points out of the second lap's local map (``SEQUENCE_MAP_SETTINGS``;
-  README, "Mixed pixels").
+  true`` (``SEQUENCE_MAP_SETTINGS``), which leaves them out of its odometry (README, "Mixed
+  pixels"); its default ``odometry.local_map_scans`` keeps the first lap's drifted points out of
+  the second lap's local map.
 
 Systems, each in its own child process (its time and peak memory, ``VmHWM`` since its exec,
 are its own; ``wait4``'s ``ru_maxrss`` only for a child that died; one that crashes or runs past
@@ -86,7 +86,7 @@ from slam_pr.geometry import rotation_angle_deg
 SEQUENCES = ("orchard", "greenhouse", "orchard-gaps", "orchard-foliage")
 DEFAULT_SEQUENCES = ("orchard", "greenhouse")
 # Settings the slam-pr systems map a sequence with, over MapConfig()'s defaults.
-SEQUENCE_MAP_SETTINGS = {"orchard-foliage": {"odometry": {"mixed_pixels": True, "local_map_scans": 300}}}
+SEQUENCE_MAP_SETTINGS = {"orchard-foliage": {"odometry": {"mixed_pixels": True}}}
 SYSTEMS = ("kiss-icp", "slam-pr", "slam-pr-derived", "slam-pr-global", "kiss-slam")
 DEFAULT_SYSTEMS = ("kiss-icp", "slam-pr", "kiss-slam")
 LABELS = {

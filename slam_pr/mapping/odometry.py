@@ -37,13 +37,16 @@ already. On an orchard most of the site is within range, so when a row is driven
 still holds the first visit's points, placed with the odometry's drift at that time, and the new
 points cannot replace them; where that drift is tens of centimetres the revisit registers to two
 inconsistent maps at once. Here the map holds only the points of the last ``local_map_scans``
-scans: it is rebuilt from them every tenth of that many scans (so it holds 1.0-1.1 times as many).
-On the two laps of the default orchard with 60 % mixed pixels (``mixed_pixels`` on) KISS-ICP's
-map broke the odometry in the bulb turn that starts the second lap (eight jumps of 0.3-0.5 m,
-ATE 2.04 m); with the last 300 scans it holds (no jump, ATE 0.062 m). Off (0) by default: where
-the odometry hardly drifts the first visit's points anchor the revisit, and forgetting them lets
-the drift grow (the clean bench greenhouse: ATE 0.027 -> 0.038 m with 300 scans). A rebuild from
-300 VLP-32 scans (2M points, 46 MB) takes about 0.19 s, 6 ms a scan.
+scans (1000: 100 s at 10 Hz); it is rebuilt from them every quarter of that many scans
+(``LOCAL_MAP_REBUILDS``), so it holds 1.0-1.25 times as many. On the two laps of the default
+orchard with 60 % mixed pixels (``mixed_pixels`` on) KISS-ICP's map broke the odometry in the
+bulb turn that starts the second lap (eight jumps of 0.3-0.5 m, ATE 2.04 m); with the last 1000
+scans it holds (no jump, ATE 0.030 m). A short memory forgets what anchors a revisit where the
+odometry hardly drifts. Odometry ATE on the bench bags (2026-12-22) for ``local_map_scans`` 0
+(KISS-ICP's map) / 300 / 1000: clean orchard 0.026 / 0.035 / 0.024 m, greenhouse 0.027 / 0.038
+/ 0.027 m, foliage orchard 2.04 / 0.062 / 0.030 m. The points are kept as float32 (a VLP-32
+scan adds about 6200: 1000 scans take 75 MB); a rebuild re-adds them all (0.8 ms a scan's
+points), about 4 ms a scan on average.
 
 ``PLAIN_KISS_ICP`` (``velocity_window=1``, ``redeskew_deg=0``, ``mixed_pixels=False``,
 ``local_map_scans=0``) gives KISS-ICP's ``register_frame`` exactly (tested).
@@ -91,6 +94,7 @@ GAP_HYPOTHESES_FROM = 4.0
 # KISS-ICP's own motion model (the last scan's motion, no re-deskewing) and every return
 # registered: ``register_frame``, pose for pose. ``OdometryParams(**PLAIN_KISS_ICP)`` is plain
 # KISS-ICP with slam-pr's other settings.
+LOCAL_MAP_REBUILDS = 4  # rebuilds of the local map per ``local_map_scans`` scans (see the module docstring)
 PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False, "local_map_scans": 0}
 
 
@@ -117,9 +121,9 @@ class OdometryParams(StrictModel):
                           "keep them",
     )
     local_map_scans: int = Field(
-        0, ge=0, le=100_000,
-        description="the local map forgets points added more than this many scans ago (rebuilt every tenth of it); "
-                    "0 = KISS-ICP's map, which keeps every point within range",
+        1000, ge=0, le=100_000,
+        description="the local map forgets points added more than this many scans ago (rebuilt every quarter of "
+                    "it); 0 = KISS-ICP's map, which keeps every point within range",
     )
     mixed_pixel_gap: float = Field(0.03, gt=0.0, le=1.0, description="fraction of its range a neighbour must differ by")
     mixed_pixel_min_gap: float = Field(0.1, gt=0.0, le=5.0, description="m; the least range difference that counts")
@@ -163,7 +167,7 @@ class Odometry:
         self.returns = 0  # returns within range, over all scans
         self.mixed_returns = 0  # of those, left out of registration as mixed pixels
         self.registered = np.zeros(0, dtype=bool)  # which points of the last deskewed frame were registered
-        self._map_parts: list[np.ndarray] = []  # points added to the local map by the last scans, odometry frame
+        self._map_parts: list[np.ndarray] = []  # points the last scans added to the local map, odometry frame, float32
         self._map_age = 0  # scans since the local map was last rebuilt from them
         self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
         self._since_gap = 0  # scans registered since the last gap or unregistered scan (or the start)
@@ -266,12 +270,12 @@ class Odometry:
         local_map.update(points, pose)
         if not n:
             return
-        self._map_parts.append(np.asarray(points) @ pose[:3, :3].T + pose[:3, 3])
+        self._map_parts.append((np.asarray(points) @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32))
         del self._map_parts[:-n]
         self._map_age += 1
-        if self._map_age >= max(1, n // 10):
+        if self._map_age >= max(1, n // LOCAL_MAP_REBUILDS):
             local_map.clear()
-            local_map.add_points(np.concatenate(self._map_parts))
+            local_map.add_points(np.concatenate(self._map_parts).astype(np.float64))
             local_map.remove_far_away_points(pose[:3, 3])
             self._map_age = 0
 
