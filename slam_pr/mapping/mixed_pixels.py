@@ -16,9 +16,9 @@ elevations, ``LINE_GAP_DEG``; each line sorted by azimuth), so no ring field is 
 neighbour more than ``MAX_AZIMUTH_GAP_DEG`` away in azimuth is no neighbour, and a return with
 none is kept. The flagged returns are left out of KISS-ICP's registration and its local map, and
 so of the clouds loops are verified on and ``map.ply`` (``submaps.py``); the descriptors keep
-every return. Canopy returns scattered in depth
-are flagged too (22-34 % of all returns in the simulated worlds without mixed pixels), which is
-why the odometry does not use this by default (README, "Mapping", stage 1).
+every return. Canopy returns scattered in depth are flagged too (22-34 % of all returns in the
+simulated worlds without mixed pixels), which is why the odometry does not use this by default
+(README, "Mapping", stage 1).
 """
 
 from __future__ import annotations

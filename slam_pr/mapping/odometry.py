@@ -76,7 +76,7 @@ import small_gicp
 from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert, rotation_angle_deg, turn_z
+from slam_pr.geometry import invert, rotation_angle_deg, transform_points, turn_z
 from slam_pr.mapping.mixed_pixels import mixed_pixels
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
@@ -270,7 +270,7 @@ class Odometry:
         local_map.update(points, pose)
         if not n:
             return
-        self._map_parts.append((np.asarray(points) @ pose[:3, :3].T + pose[:3, 3]).astype(np.float32))
+        self._map_parts.append(transform_points(pose, np.asarray(points)).astype(np.float32))
         del self._map_parts[:-n]
         self._map_age += 1
         if self._map_age >= max(1, n // LOCAL_MAP_REBUILDS):
