@@ -220,7 +220,7 @@ def run_kiss_icp(bag: str, out: Path) -> dict:
     with open_bag(bag) as reader:
         for scan in reader:
             points, times, intensity = _finite(scan)
-            pose, _ = odom.register(points, times, intensity)
+            pose = odom.register(points, times, intensity).pose
             stamps.append(scan.stamp_ns)
             poses.append(pose)
     write_tum(out / "odometry.tum", np.array(stamps, dtype=np.int64), np.array(poses))

@@ -72,21 +72,21 @@ def test_the_odometry_maps_without_mixed_pixels_and_returns_every_return(small_s
     in_range = (np.linalg.norm(points, axis=1) > 1.0) & (np.linalg.norm(points, axis=1) < 50.0)
     for filtered in (True, False):
         odo = Odometry(OdometryParams(mixed_pixels=filtered, num_threads=1))
-        _, frame = odo.register(points, times, intensity)
+        _, frame, registered = odo.register(points, times, intensity)
         assert len(frame) == in_range.sum()
         assert np.array_equal(frame[:, 3], intensity[in_range])  # first sweep: no motion, no deskew
-        assert odo.registered.shape == (len(frame),)
+        assert registered.shape == (len(frame),)
         is_fog = intensity[in_range] >= len(points) - len(fog)
         local_map = {tuple(p) for p in np.round(np.asarray(odo._kiss.local_map.point_cloud()), 6)}
         fog_in_map = sum(tuple(p) in local_map for p in np.round(fog, 6))
         if filtered:
             assert fog_in_map < 0.02 * len(fog), fog_in_map
             assert 4.0 < odo.mixed_pixel_pct() < 40.0
-            assert odo.registered[is_fog].mean() < 0.1 and odo.registered[~is_fog].mean() > 0.6
-            assert 100.0 * (1.0 - odo.registered.mean()) == pytest.approx(odo.mixed_pixel_pct(), abs=0.01)
+            assert registered[is_fog].mean() < 0.1 and registered[~is_fog].mean() > 0.6
+            assert 100.0 * (1.0 - registered.mean()) == pytest.approx(odo.mixed_pixel_pct(), abs=0.01)
         else:
             assert fog_in_map > 0.2 * len(fog), fog_in_map
-            assert odo.mixed_pixel_pct() == 0.0 and odo.registered.all()
+            assert odo.mixed_pixel_pct() == 0.0 and registered.all()
 
 
 def test_loops_are_verified_on_registered_returns_and_described_with_all() -> None:

@@ -40,7 +40,7 @@ def test_odometry_follows_the_ground_truth_on_a_simulated_bag(small_bag) -> None
     odo, poses = Odometry(), []
     with open_bag(small_bag.bag) as reader:
         for scan in reader:
-            pose, deskewed = odo.register(scan.points, scan.times, scan.intensity)
+            pose, deskewed, _ = odo.register(scan.points, scan.times, scan.intensity)
             poses.append(pose)
             assert deskewed.shape[1] == 4 and len(deskewed) > 0.5 * len(scan)
     err = np.linalg.norm(np.array(poses)[:, :3, 3] - truth[: len(poses), :3, 3], axis=1)
@@ -52,8 +52,8 @@ def test_a_scan_too_sparse_to_register_takes_the_predicted_pose() -> None:
     odo = Odometry(OdometryParams(deskew=False))
     cloud = rng.uniform(-20, 20, (5000, 3))
     odo.register(cloud, None)
-    pose, deskewed = odo.register(np.zeros((0, 3)), None)
-    assert odo.unregistered == 1 and deskewed.shape == (0, 4)
+    pose, deskewed, registered = odo.register(np.zeros((0, 3)), None)
+    assert odo.unregistered == 1 and deskewed.shape == (0, 4) and registered.shape == (0,)
     assert np.isfinite(pose).all()
 
 
@@ -62,7 +62,7 @@ def test_intensities_stay_with_their_points() -> None:
     cloud = rng.uniform(-20, 20, (8000, 3))
     cloud = cloud[np.linalg.norm(cloud, axis=1) > 2.0]
     times = np.linspace(-0.1, 0.0, len(cloud))
-    _, out = Odometry().register(cloud, times, intensity=cloud[:, 0] * 10)
+    out = Odometry().register(cloud, times, intensity=cloud[:, 0] * 10).deskewed
     assert np.allclose(out[:, 3], out[:, 0] * 10, atol=1e-6)  # first scan: no motion, no deskew shift
 
 
@@ -151,7 +151,7 @@ def _poses(params: OdometryParams, sweeps, register_frame: bool = False) -> np.n
     odo = Odometry(params)
     if register_frame:  # KISS-ICP's own registration step in place of slam-pr's
         odo._register = lambda points, norm, keep: _all_within(odo._kiss.register_frame(points, norm)[0])
-    return np.array([odo.register(points, times)[0] for _, points, times in sweeps])
+    return np.array([odo.register(points, times).pose for _, points, times in sweeps])
 
 
 # One thread: KISS-ICP's parallel reductions are not bit-for-bit repeatable across thread counts.
@@ -187,8 +187,8 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     poses_ours, poses_kiss = [], []
     for scan in sim.sweeps():  # streamed: 840 sweeps would not fit in memory twice
         points, times = raw_sweep(scan)
-        poses_ours.append(ours.register(points, times)[0])
-        poses_kiss.append(kiss.register(points, times)[0])
+        poses_ours.append(ours.register(points, times).pose)
+        poses_kiss.append(kiss.register(points, times).pose)
     (t_ours, r_ours) = _step_errors(np.array(poses_ours), truth)
     (t_kiss, r_kiss) = _step_errors(np.array(poses_kiss), truth)
     assert r_ours < 0.85 * r_kiss and t_ours < 0.95 * t_kiss, (r_ours, r_kiss, t_ours, t_kiss)

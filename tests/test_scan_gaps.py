@@ -80,7 +80,7 @@ def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
     odo, clock, err = Odometry(params), ScanClock(), []
     for i, (stamp, points, times) in enumerate(scans):
         if i not in lost:
-            pose, _ = odo.register(points, times, None, clock.step(stamp).periods)
+            pose = odo.register(points, times, None, clock.step(stamp).periods).pose
             err.append(np.linalg.norm(pose[:3, 3] - truth[i][:3, 3]))
     return max(err)
 

@@ -175,9 +175,9 @@ class LoopClosure:
         if self._odometry is None:
             self._odometry = Odometry(self.config.odometry)
         t = time.perf_counter()
-        pose, deskewed = self._odometry.register(points[finite], timestamps, intensity, step.periods)
+        pose, deskewed, registered = self._odometry.register(points[finite], timestamps, intensity, step.periods)
         self.timer.add("odometry", t)
-        self._add(pose, deskewed, stamp_ns, step.gap_s, self._odometry.registered)
+        self._add(pose, deskewed, stamp_ns, step.gap_s, registered)
         return pose
 
     def add_pose(self, pose: np.ndarray, points: np.ndarray, stamp_ns: int) -> None:

@@ -28,8 +28,8 @@ scans are registered twice; the time is the same within the noise.
 Mixed pixels (``mixed_pixels``, see ``mixed_pixels.py``): returns isolated in range from their
 neighbours on the scan line, such as the blends of a leaf's edge with what lies behind it, are
 left out of registration and of KISS-ICP's local map. The deskewed frame returned keeps them, for
-the descriptors and ``map.ply``; ``registered`` says which of its points were registered, and only
-those go into the clouds loops are verified on (``submaps.py``).
+the descriptors and ``map.ply``; ``Registration.registered`` says which of its points were
+registered, and only those go into the clouds loops are verified on (``submaps.py``).
 
 Local map (``local_map_scans``). KISS-ICP keeps a point in its local map for as long as it is
 within ``max_range`` of the sensor, and adds none to a voxel that holds ``max_points_per_voxel``
@@ -71,6 +71,8 @@ and KISS-ICP's 1 m map voxel. A 0.5 m voxel resolves trunks better but costs 4x 
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 import small_gicp
 from pydantic import Field, model_validator
@@ -91,10 +93,19 @@ GAP_HYPOTHESIS_MARGIN = 0.02
 GAP_HYPOTHESES_FROM = 4.0
 
 
+class Registration(NamedTuple):
+    """One sweep registered (:meth:`Odometry.register`)."""
+
+    pose: np.ndarray  # (4, 4) sensor pose at ``header.stamp`` in the odometry frame
+    deskewed: np.ndarray  # (M, 4) x y z intensity of the points within range, sensor frame of ``pose``
+    registered: np.ndarray  # (M,) bool: which of them were registered (not mixed pixels)
+
+
+LOCAL_MAP_REBUILDS = 4  # rebuilds of the local map per ``local_map_scans`` scans (see the module docstring)
+
 # KISS-ICP's own motion model (the last scan's motion, no re-deskewing) and every return
 # registered: ``register_frame``, pose for pose. ``OdometryParams(**PLAIN_KISS_ICP)`` is plain
 # KISS-ICP with slam-pr's other settings.
-LOCAL_MAP_REBUILDS = 4  # rebuilds of the local map per ``local_map_scans`` scans (see the module docstring)
 PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False, "local_map_scans": 0}
 
 
@@ -166,7 +177,6 @@ class Odometry:
         self.redeskewed = 0  # scans deskewed again with their registered motion
         self.returns = 0  # returns within range, over all scans
         self.mixed_returns = 0  # of those, left out of registration as mixed pixels
-        self.registered = np.zeros(0, dtype=bool)  # which points of the last deskewed frame were registered
         self._map_parts: list[np.ndarray] = []  # points the last scans added to the local map, odometry frame, float32
         self._map_age = 0  # scans since the local map was last rebuilt from them
         self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
@@ -174,7 +184,7 @@ class Odometry:
 
     def register(
         self, points: np.ndarray, times: np.ndarray | None, intensity: np.ndarray | None = None, periods: float = 1.0
-    ) -> tuple[np.ndarray, np.ndarray]:
+    ) -> Registration:
         """Register one sweep.
 
         Args:
@@ -184,9 +194,8 @@ class Odometry:
             periods: scan periods since the previous sweep (1 unless scans are missing).
 
         Returns:
-            pose: (4, 4) sensor pose at ``header.stamp`` in the odometry frame.
-            deskewed: (M, 4) float64 x y z intensity of the points within range, in the sensor
-                frame of ``pose``.
+            The pose at ``header.stamp``, the deskewed points within range (float64) and which of
+            them were registered (:class:`Registration`).
         """
         kiss = self._kiss
         valid = self._in_range(points)
@@ -199,8 +208,8 @@ class Odometry:
             self.unregistered += 1
             self._recent, self._since_gap = [], 0
             kiss.last_pose = kiss.last_pose @ (_se3_power(kiss.last_delta, periods) if gap else kiss.last_delta)
-            self.registered = np.zeros(0, dtype=bool)
-            return self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4))
+            return Registration(self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4)),
+                                np.zeros(0, dtype=bool))
         keep = np.ones(len(points), dtype=bool)
         if self.params.mixed_pixels:
             keep = ~mixed_pixels(points, self.params.mixed_pixel_gap, self.params.mixed_pixel_min_gap)
@@ -211,13 +220,13 @@ class Odometry:
             self._recent, self._since_gap = [kiss.last_pose], 0
         else:
             frame, within = self._register(points, norm, keep)
-        frame, values, self.registered = frame[within], values[within], keep[within]
+        frame, values, registered = frame[within], values[within], keep[within]
         shift = stamp_shift(kiss.last_delta, stamp_s)
         pose = kiss.last_pose @ shift
         if stamp_s < 1.0:  # ``frame`` is in the sensor frame at the sweep's end; move it to the stamp
             back = invert(shift)
             frame = frame @ back[:3, :3].T + back[:3, 3]
-        return pose, np.column_stack([frame, values])
+        return Registration(pose, np.column_stack([frame, values]), registered)
 
     def _in_range(self, points: np.ndarray) -> np.ndarray:
         """Which points KISS-ICP's range filter keeps (strictly between min and max range)."""
@@ -267,10 +276,13 @@ class Odometry:
         """KISS-ICP's local map update with a scan's voxelised points (sensor frame), forgetting
         those of more than ``local_map_scans`` scans ago (see the module docstring)."""
         local_map, n = self._kiss.local_map, self.params.local_map_scans
-        local_map.update(points, pose)
         if not n:
+            local_map.update(points, pose)
             return
-        self._map_parts.append(transform_points(pose, np.asarray(points)).astype(np.float32))
+        world = transform_points(pose, np.asarray(points))
+        local_map.add_points(world)  # as ``update`` does, which would transform them again
+        local_map.remove_far_away_points(pose[:3, 3])
+        self._map_parts.append(world.astype(np.float32))
         del self._map_parts[:-n]
         self._map_age += 1
         if self._map_age >= max(1, n // LOCAL_MAP_REBUILDS):
