@@ -428,6 +428,33 @@ def test_gnss_factors_remove_drift_without_any_loop(sweeps, small_sim) -> None:
     assert ate(result.poses, truth) < 0.5 * ate(odometry, truth)
 
 
+def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweeps) -> None:
+    """A 20 Hz receiver puts up to four fixes within ``gnss.max_fix_gap_s`` (0.1 s) of a keypose.
+    The keypose takes the nearest one, as one factor: here that one is exact and the others
+    (0.1 and 0.05 s before it, 0.05 s after) each 3 m off in a random direction, so taking the
+    first, or all of them, would pull the map about by metres."""
+    stamps, truth, clouds, first = sweeps
+    cfg = MapConfig()
+    cfg.graph.gnss = True
+    cfg.candidates.top_k = 1
+    cfg.candidates.max_distance = 1e-12  # no loop candidates: GNSS alone
+    lc = LoopClosure(cfg)
+    odometry = drifting_odometry(truth)
+    world = (first @ truth)[:, :3, 3]  # the world frame is ENU; the antenna at the LiDAR's origin
+    rng = np.random.default_rng(5)
+    cov = np.diag([1e-4, 1e-4, 1e-4])
+    for stamp, xyz in zip(stamps, world):
+        for dt_ms in (-100, -50, 0, 50):
+            turn = rng.uniform(0.0, 2.0 * np.pi)
+            off = np.zeros(3) if dt_ms == 0 else 3.0 * np.array([np.cos(turn), np.sin(turn), 0.0])
+            lc.add_gnss(int(stamp) + dt_ms * 1_000_000, xyz + off, cov)
+    for stamp, pose, cloud in zip(stamps, odometry, clouds):
+        lc.add_pose(pose, cloud, int(stamp))
+    result = lc.finish()
+    assert result.counts["gnss_factors"] == result.counts["submaps"]  # one each: every keypose has its fix
+    assert ate(result.poses, truth) < 0.1 * ate(odometry, truth), (ate(result.poses, truth), ate(odometry, truth))
+
+
 def test_map_bag_reads_gnss_fixes_when_the_graph_uses_them(small_bag, tmp_path) -> None:
     from slam_pr.mapping.map_bag import map_bag
 

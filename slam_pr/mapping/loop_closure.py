@@ -137,7 +137,8 @@ class LoopClosure:
         self.counts: dict[str, int] = defaultdict(int)
         self._finished = False
         self._input: str | None = None  # "process_scan" or "add_pose": one odometry per run
-        self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS not yet given a keypose
+        self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS fixes that may be a keypose's nearest
+        self._keyposes_fixed = 0  # finished keyposes given their nearest fix (or found to have none)
         self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
         self._gnss_check: GnssCheck | None = None  # made by the first finish()
 
@@ -199,10 +200,11 @@ class LoopClosure:
     def add_gnss(self, stamp_ns: int, enu: np.ndarray, covariance: np.ndarray | None) -> None:
         """A GNSS fix (antenna position in a local ENU frame, metres, and its 3x3 covariance, or
         None where unknown), ``stamp_ns`` on the GNSS clock (``gnss.time_offset_s`` takes it to
-        the scans'). With ``graph.gnss`` a fix with a covariance becomes a factor on the keypose
-        within ``gnss.max_fix_gap_s`` of it; with :class:`GnssSegments` (``enu`` polygons, in the
-        same ENU frame) any fix places that keypose in its segment. Otherwise it is unused. Fixes
-        may come before or after the scans around them."""
+        the scans'). The fix nearest a keypose, if within ``gnss.max_fix_gap_s`` of it, is that
+        keypose's: with ``graph.gnss`` it becomes a factor on it (if it has a covariance), and with
+        :class:`GnssSegments` (``enu`` polygons, in the same ENU frame) it places the keypose in its
+        segment. Otherwise fixes are unused. Fixes come in time order, and may come before or
+        after the scans around them."""
         if self._finished:
             raise RuntimeError("finish() was called; start a new LoopClosure")
         if self.config.graph.gnss or self._gnss_segments:
@@ -212,24 +214,34 @@ class LoopClosure:
             self._fixes.append((stamp, np.asarray(enu, np.float64), cov))
             self._attach_fixes()
 
-    def _attach_fixes(self) -> None:
-        keyposes = [self.stamps_ns[s.scans[0]] for s in self.submaps if s.finished]
-        if not keyposes or not self._fixes:
+    def _attach_fixes(self, final: bool = False) -> None:
+        """Give each finished keypose the fix nearest it (scan clock), where that is within
+        ``gnss.max_fix_gap_s``: one fix, however fast the receiver. A keypose waits until a fix
+        beyond that gap after it has come (fixes come in time order), or for ``final``."""
+        done = [s for s in self.submaps if s.finished]
+        if not self._fixes or self._keyposes_fixed == len(done):
             return
-        stamps = np.array(keyposes, dtype=np.int64)
+        self._fixes.sort(key=lambda f: f[0])
+        fix_ns = np.array([f[0] for f in self._fixes], dtype=np.int64)
         max_gap_ns = round(self.config.gnss.max_fix_gap_s * 1e9)
-        left = []
-        for stamp, enu, cov in self._fixes:
-            k = int(np.argmin(np.abs(stamps - stamp)))
-            if abs(int(stamps[k]) - stamp) <= max_gap_ns:
+        k = self._keyposes_fixed
+        while k < len(done):
+            stamp = self.stamps_ns[done[k].scans[0]]
+            if not final and fix_ns[-1] <= stamp + max_gap_ns:
+                break  # a nearer fix may still come
+            j = int(np.argmin(np.abs(fix_ns - stamp)))
+            if abs(int(fix_ns[j]) - stamp) <= max_gap_ns:
+                _, enu, cov = self._fixes[j]
                 if self._gnss_segments:
                     self.segments.add_fix(k, enu, cov)
                 if self.config.graph.gnss and cov is not None:
                     self.graph.add_gnss(k, enu, cov)
                     self.counts["gnss_factors"] += 1
-            elif stamp > stamps[-1]:
-                left.append((stamp, enu, cov))  # its keypose may come later
-        self._fixes = left
+            k += 1
+        self._keyposes_fixed = k
+        # later keyposes lie after this one: fixes more than the gap before it are no one's
+        after_ns = self.stamps_ns[done[min(k, len(done) - 1)].scans[0]] - max_gap_ns
+        self._fixes = [f for f in self._fixes if f[0] >= after_ns]
 
     def _check_input(self, kind: str) -> None:
         """One run takes raw scans (KISS-ICP inside) or poses from another odometry, not both:
@@ -365,6 +377,7 @@ class LoopClosure:
             self._finished = True
         if not self._finished:
             self.builder.flush()
+            self._attach_fixes(final=True)
             self._query_ready(final=True)
             t = time.perf_counter()
             self.graph.update()
