@@ -428,11 +428,13 @@ def test_gnss_factors_remove_drift_without_any_loop(sweeps, small_sim) -> None:
     assert ate(result.poses, truth) < 0.5 * ate(odometry, truth)
 
 
-def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweeps) -> None:
+@pytest.mark.parametrize("arrival", ["all_first", "streamed"])
+def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweeps, arrival) -> None:
     """A 20 Hz receiver puts up to four fixes within ``gnss.max_fix_gap_s`` (0.1 s) of a keypose.
     The keypose takes the nearest one, as one factor: here that one is exact and the others
     (0.1 and 0.05 s before it, 0.05 s after) each 3 m off in a random direction, so taking the
-    first, or all of them, would pull the map about by metres."""
+    first, or all of them, would pull the map about by metres. So whether the fixes all come
+    first or each as its time comes, between the scans (as from a bag)."""
     stamps, truth, clouds, first = sweeps
     cfg = MapConfig()
     cfg.graph.gnss = True
@@ -443,13 +445,21 @@ def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweep
     world = (first @ truth)[:, :3, 3]  # the world frame is ENU; the antenna at the LiDAR's origin
     rng = np.random.default_rng(5)
     cov = np.diag([1e-4, 1e-4, 1e-4])
+    fixes = []
     for stamp, xyz in zip(stamps, world):
         for dt_ms in (-100, -50, 0, 50):
             turn = rng.uniform(0.0, 2.0 * np.pi)
             off = np.zeros(3) if dt_ms == 0 else 3.0 * np.array([np.cos(turn), np.sin(turn), 0.0])
-            lc.add_gnss(int(stamp) + dt_ms * 1_000_000, xyz + off, cov)
+            fixes.append((int(stamp) + dt_ms * 1_000_000, xyz + off))
+    if arrival == "all_first":
+        for fix_ns, enu in fixes:
+            lc.add_gnss(fix_ns, enu, cov)
     for stamp, pose, cloud in zip(stamps, odometry, clouds):
+        while arrival == "streamed" and fixes and fixes[0][0] <= stamp:
+            lc.add_gnss(*fixes.pop(0), cov)
         lc.add_pose(pose, cloud, int(stamp))
+    for fix_ns, enu in fixes if arrival == "streamed" else []:
+        lc.add_gnss(fix_ns, enu, cov)
     result = lc.finish()
     assert result.counts["gnss_factors"] == result.counts["submaps"]  # one each: every keypose has its fix
     assert ate(result.poses, truth) < 0.1 * ate(odometry, truth), (ate(result.poses, truth), ate(odometry, truth))
