@@ -81,6 +81,7 @@ def test_a_written_sequence_reads_back_exactly(tmp_path: Path) -> None:
     np.testing.assert_array_equal(t.anchors, [4, 5])
     assert [p.tolist() for p in t.positives] == [[0, 1], [2]]
     assert [n.tolist() for n in t.negatives] == [[3], [0, 1, 2]]
+    assert seq.eval_files() == ["ground_truth_loop_range_10m.pkl"]
     e = read_eval(seq, name="ground_truth_loop_range_10m")
     assert e.anchors.tolist() == [5] and e.positives[0].tolist() == [0, 1]
     # As the reference's loader reads them (our own file, so plain pickle is safe here): every

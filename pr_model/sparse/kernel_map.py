@@ -163,10 +163,6 @@ class KernelMap:
             self._pairs = [(k, self.in_idx[a:b], self.out_idx[a:b]) for k, a, b in self.segments]
         return self._pairs
 
-    @property
-    def n_pairs(self) -> int:
-        return int(self.in_idx.numel()) + (self.n_in if self.identity is not None else 0)
-
     def transposed(self) -> KernelMap:
         """The same pairs with inputs and outputs swapped (for a transposed convolution)."""
         if self._transposed is None:

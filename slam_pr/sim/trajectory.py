@@ -140,7 +140,7 @@ def plan(world: World, params: TrajectoryParams, rng: np.random.Generator) -> Tr
     spacing = float(world.params.row_spacing)
     radius = float(np.clip(spacing / 2, 1.2, 2.0))
     drives = traversals(len(world.lanes), params.laps)
-    first_row, first_dir = drives[0]
+    first_row = drives[0][0]
     x_west, x_east = -ROW_OVERSHOOT, length + ROW_OVERSHOOT
     start = np.array([x_west - 2.0, world.lanes[first_row]])
     pieces: list[np.ndarray] = [start[None]]
