@@ -377,6 +377,30 @@ def test_cli_help_and_a_clear_error_for_an_unknown_setting(sequences, tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_torchrun_trains_on_two_cpu_ranks_splitting_the_tuples_and_writing_once(sequences, tmp_path):
+    """``torchrun --nproc-per-node 2 -m pr_model.cli train`` on the CPU (gloo): the two ranks take
+    half the batches each, the epoch's loss and tuple count are summed over both (so they cover
+    what one process would train on), and rank 0 alone validates and writes the run folder."""
+    from pr_model.checkpoint import load_checkpoint
+
+    cfg = tiny_config(max_tuples_per_epoch=16, epochs=2)  # of 21 training tuples: 2 batches of 8 an epoch
+    (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "pr_model.cli",
+         "train", str(sequences[0].root), "--out", str(tmp_path / "ddp"), "--config", str(tmp_path / "cfg.yaml")],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert done.stdout.count("trained spvsoap3d for 2 epochs") == 1  # rank 0 speaks, rank 1 does not
+    history = json.loads((tmp_path / "ddp" / "history.json").read_text())
+    assert [e["tuples"] for e in history["epochs"]] == [16, 16]  # one batch on each rank, as one process trains
+    assert all(np.isfinite(e["loss"]) and "val" in e for e in history["epochs"])
+    assert load_checkpoint(tmp_path / "ddp" / "last.pt")["epoch"] == 2
+    # one set of files, no partial or per-rank leftovers
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["best.pt", "history.json", "last.pt",
+                                                                     "train_config.yaml"]
+
+
 def test_sequence_names_tell_same_named_folders_apart(tmp_path):
     """The simulator writes every sequence to <out>/horto: reports and folds must not merge them."""
     from pr_model.train.data import sequence_names
