@@ -24,7 +24,8 @@ of the initial model, then per epoch: loss, the validation recalls, seconds, tup
 Multi-GPU: under ``torchrun`` (``WORLD_SIZE`` > 1) the process group is initialised (NCCL on
 CUDA, gloo on CPU), each rank trains on every ``world_size``-th batch (DDP averages the
 gradients; ``batch_size`` is per rank), and only rank 0 validates and writes files.
-BatchNorm statistics stay per rank (no SyncBatchNorm).
+BatchNorm normalises each rank's batch by its own statistics (no SyncBatchNorm); the running
+statistics, which DDP broadcasts from rank 0 at each forward, are rank 0's.
 """
 
 from __future__ import annotations
