@@ -451,15 +451,17 @@ def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweep
             turn = rng.uniform(0.0, 2.0 * np.pi)
             off = np.zeros(3) if dt_ms == 0 else 3.0 * np.array([np.cos(turn), np.sin(turn), 0.0])
             fixes.append((int(stamp) + dt_ms * 1_000_000, xyz + off))
-    if arrival == "all_first":
-        for fix_ns, enu in fixes:
-            lc.add_gnss(fix_ns, enu, cov)
-    for stamp, pose, cloud in zip(stamps, odometry, clouds):
-        while arrival == "streamed" and fixes and fixes[0][0] <= stamp:
+
+    def give_fixes(until_ns: float) -> None:  # in time order, as a bag holds them
+        while fixes and fixes[0][0] <= until_ns:
             lc.add_gnss(*fixes.pop(0), cov)
+
+    if arrival == "all_first":
+        give_fixes(np.inf)
+    for stamp, pose, cloud in zip(stamps, odometry, clouds):
+        give_fixes(stamp)
         lc.add_pose(pose, cloud, int(stamp))
-    for fix_ns, enu in fixes if arrival == "streamed" else []:
-        lc.add_gnss(fix_ns, enu, cov)
+    give_fixes(np.inf)
     result = lc.finish()
     assert result.counts["gnss_factors"] == result.counts["submaps"]  # one each: every keypose has its fix
     assert ate(result.poses, truth) < 0.1 * ate(odometry, truth), (ate(result.poses, truth), ate(odometry, truth))
