@@ -216,12 +216,14 @@ def format_stamp_ns(ns: int) -> str:
     return f"{sign}{whole}.{frac:09d}"
 
 
-def _read_stamps(path: Path) -> np.ndarray:
+def parse_stamps(text: str, *, increasing: bool = False) -> np.ndarray:
+    """(N,) int64 ns from a timestamps file's text: the first token of each line, as
+    :func:`parse_stamp_ns` reads it; blank lines and ``#`` comments are skipped.
+
+    Raises ValueError ``"line N: ..."`` on a token that is not a stamp and, with ``increasing``,
+    on a stamp that is not after the previous one.
+    """
     stamps: list[int] = []
-    try:
-        text = path.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{path}: cannot read timestamps ({e})") from e
     for number, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#"):
@@ -229,8 +231,19 @@ def _read_stamps(path: Path) -> np.ndarray:
         try:
             stamps.append(parse_stamp_ns(tokens[0]))
         except ValueError as e:
-            raise DatasetError(f"{path}: line {number}: {e}") from None
+            raise ValueError(f"line {number}: {e}") from None
+        if increasing and len(stamps) > 1 and stamps[-1] <= stamps[-2]:
+            raise ValueError(f"line {number}: stamp {stamps[-1]} ns is not after the previous one, {stamps[-2]} ns")
     return np.asarray(stamps, dtype=np.int64)
+
+
+def _read_stamps(path: Path) -> np.ndarray:
+    try:
+        return parse_stamps(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path}: cannot read timestamps ({e})") from e
+    except ValueError as e:
+        raise DatasetError(f"{path}: {e}") from None
 
 
 def _index_array(value: Any, source: str, what: str, n: int | None) -> np.ndarray:

@@ -99,6 +99,14 @@ def test_the_flat_layout_and_integer_ns_stamps_are_read(tmp_path: Path) -> None:
     assert seq.labels is None and seq.gps is None
 
 
+def test_a_bad_stamp_is_named_by_file_and_line(tmp_path: Path) -> None:
+    _write(tmp_path / "seq", labels=None, gps=None, triplets=None, eval=None)
+    stamps = tmp_path / "seq" / "point_cloud_timestamp.txt"
+    stamps.write_text("# stamps\n1700000000.1\n\n1700000000.2x\n")
+    with pytest.raises(DatasetError, match=r"point_cloud_timestamp.txt: line 4: not a timestamp: '1700000000.2x'"):
+        read_sequence(tmp_path / "seq")
+
+
 def test_real_dataset_pickles_of_lists_are_read(tmp_path: Path) -> None:
     _write(tmp_path / "seq", labels=None)
     # The dataset's tools pickled labels as numpy int32 arrays or lists, with the plain pickler.

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pr_model.horto import parse_stamp_ns
+from pr_model.horto import parse_stamps
 from slam_pr.errors import InputError
 from slam_pr.scan import Scan, finite_intensity
 
@@ -316,24 +316,14 @@ class ScanFolder:
 
     def _read_stamps(self, path: Path) -> np.ndarray:
         try:
-            text = path.read_text(encoding="utf-8")
+            stamps = parse_stamps(path.read_text(encoding="utf-8"), increasing=True)
         except (OSError, UnicodeDecodeError) as e:
             raise InputError(f"cannot read timestamps ({e})", file=path) from e
-        stamps = []
-        for number, line in enumerate(text.splitlines(), start=1):
-            tokens = line.split()
-            if not tokens or tokens[0].startswith("#"):
-                continue
-            try:
-                stamps.append(parse_stamp_ns(tokens[0]))
-            except ValueError as e:
-                raise InputError(f"line {number}: {e}", file=path) from None
-            if len(stamps) > 1 and stamps[-1] <= stamps[-2]:
-                raise InputError(f"line {number}: stamp {stamps[-1]} ns is not after the previous one, {stamps[-2]} ns",
-                                 file=path)
+        except ValueError as e:
+            raise InputError(str(e), file=path) from None
         if len(stamps) != len(self.files):
             raise InputError(f"{len(stamps)} stamps for {len(self.files)} scans in {self.path}", file=path)
-        return np.asarray(stamps, dtype=np.int64)
+        return stamps
 
     def __len__(self) -> int:
         return len(self.files)
