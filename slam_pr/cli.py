@@ -303,8 +303,10 @@ def export(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out folder."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Export a mapped bag as a HORTO-3DLM sequence: clouds deskewed with the loop-closed trajectory,
-    its poses as ground truth, segment labels, triplets and loop ground truth."""
+    """Export a mapped bag as a HORTO-3DLM sequence: SLAM ground truth for place recognition.
+
+    Clouds deskewed with the loop-closed trajectory, its poses as ground truth, segment labels,
+    triplets and loop ground truth."""
     _export(bag, map_dir, out, cloud.value, topic=topic, segments=segments, merge_distance=merge_distance,
             gnss_topic=gnss_topic, skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
 
