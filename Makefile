@@ -19,7 +19,7 @@ demo: setup
 JOBS ?= $(shell n=$$(nproc 2>/dev/null || echo 1); [ $$n -gt 4 ] && n=4; echo $$n)
 
 test: setup
-	$(VENV)/bin/python -m pytest -n $(JOBS) --dist loadfile  # a file's tests share a worker
+	$(VENV)/bin/python -m pytest -n $(JOBS) --dist loadfile --no-loadscope-reorder  # a file's tests share a worker; slow files first (conftest)
 
 bench: setup
 	$(VENV)/bin/pip install -q -e ".[peers]"  # KISS-SLAM, the side-by-side peer

@@ -13,6 +13,18 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the CLI does: no spin-
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 
+# The files that take minutes, costliest first (2026-12-23, 2 cores: 400, 300, 245, 220, 210 s).
+# They run first: `make test` passes --no-loadscope-reorder, so pytest-xdist hands out files in
+# this order instead of by their number of tests, which queued the odometry file (few tests, one
+# of them six minutes long) last and left the other worker idle for its last minutes.
+SLOW_FILES = ("test_odometry_submaps.py", "test_mapping.py", "test_scan_gaps.py", "test_pretrained.py",
+              "test_training.py")
+
+
+def pytest_collection_modifyitems(items) -> None:
+    rank = {name: i for i, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: files stay whole, in order
+
 
 def small_config(**overrides) -> SimConfig:
     """Two 12 m rows, two laps: every row driven both ways in about 90 m of path."""

@@ -85,24 +85,28 @@ def _odometry_error(sweeps, lost: set[int], bridge: bool) -> float:
     return max(err)
 
 
-def test_odometry_bridges_a_one_second_gap_where_plain_kiss_icp_loses_a_metre(orchard_sweeps) -> None:
+@pytest.fixture(scope="module")
+def clean_error(orchard_sweeps) -> float:
+    """The bridging odometry's worst error with every scan there."""
+    return _odometry_error(orchard_sweeps, set(), True)
+
+
+def test_odometry_bridges_a_one_second_gap_where_plain_kiss_icp_loses_a_metre(orchard_sweeps, clean_error) -> None:
     """1.3 m driven in the gap: KISS-ICP's one-period guess lags by a trunk spacing and ICP
     settles on the wrong trunk; the bridged guess keeps the odometry as good as without a gap."""
     lost = set(range(60, 70))
-    clean = _odometry_error(orchard_sweeps, set(), True)
     bridged, plain = _odometry_error(orchard_sweeps, lost, True), _odometry_error(orchard_sweeps, lost, False)
-    assert bridged < max(0.2, 1.5 * clean), (bridged, clean)
+    assert bridged < max(0.2, 1.5 * clean_error), (bridged, clean_error)
     assert plain > 0.5 > bridged, (plain, bridged)
 
 
-def test_scattered_single_drops_are_bridged_as_well(orchard_sweeps) -> None:
+def test_scattered_single_drops_are_bridged_as_well(orchard_sweeps, clean_error) -> None:
     """A third of the scans lost, most one at a time (a recorder under load): bridged, the
     odometry stays as good as with every scan; plain KISS-ICP lags after each drop."""
     rng = np.random.default_rng(0)
     lost = {int(i) for i in np.flatnonzero(rng.uniform(size=len(orchard_sweeps[0])) < 0.3) if i > 10}
-    clean = _odometry_error(orchard_sweeps, set(), True)
     bridged, plain = _odometry_error(orchard_sweeps, lost, True), _odometry_error(orchard_sweeps, lost, False)
-    assert bridged < max(0.2, 1.5 * clean), (bridged, clean)
+    assert bridged < max(0.2, 1.5 * clean_error), (bridged, clean_error)
     assert plain > 1.5 * bridged, (plain, bridged)
 
 
