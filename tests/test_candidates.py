@@ -74,6 +74,21 @@ def test_recent_entries_are_never_returned(decoy_case, backend):
     assert index.query(q, labels, CandidateParams(exclude_recent=124.0, same_segment=False)) == []
 
 
+@pytest.mark.parametrize("backend", ["exact", "faiss"])
+def test_a_withdrawn_keypose_is_never_returned_nor_queries(decoy_case, backend):
+    """A sub-map withdrawn after it was added (an odometry jump right after it) drops out: the
+    next best takes the true match's place, and its own query finds nothing."""
+    index, labels, q = decoy_case
+    params = CandidateParams(backend=backend)
+    assert index.query(q, labels, params)[0].match == 2
+    index.withdraw(2)
+    found = index.query(q, labels, params)
+    assert found and 2 not in {c.match for c in found} and found[0].rank == 0
+    assert index.query(2, labels, CandidateParams(backend=backend, exclude_recent=0.0)) == []
+    with pytest.raises(IndexError, match="keypose 42 is not in the index"):
+        index.withdraw(len(index))
+
+
 def test_faiss_equals_exact_on_random_data():
     rng = np.random.default_rng(7)
     n, d = 600, 32

@@ -131,6 +131,14 @@ def test_loops_across_an_odometry_jump_put_the_trajectory_back(sweeps, small_sim
     reported = {j["scan"]: j for j in lc.odometry_jumps()}
     assert at in reported and reported[at]["translation_m"] == pytest.approx(0.8, abs=0.05)
     assert reported[at]["stamp_ns"] == stamps[at] and result.counts["odometry_jumps"] == len(reported)
+    # The sub-map before the jump's holds no jump itself but is withdrawn from loops too (it may
+    # hold a lag the jump caught up with), after it was described and indexed. No sub-map out
+    # of loops takes part in any verification.
+    withdrawn = lc.submaps[lc.scan_submap[at] - 1]
+    assert not set(withdrawn.scans) & set(reported) and not withdrawn.loop_ready
+    out = {s.index for s in lc.submaps if not s.loop_ready}
+    assert all(loop.query not in out and loop.match not in out for loop in lc.loops)
+    assert result.counts["unreliable_submaps"] == sum(not s.reliable for s in lc.submaps)
     errors = loop_errors(lc, truth)
     assert len(errors) >= 5 and errors[:, 0].max() < 0.5 and errors[:, 1].max() < 2.0
     spanning = [loop for loop in lc.loops if loop.accepted

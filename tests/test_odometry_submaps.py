@@ -122,7 +122,7 @@ def test_a_standing_robot_still_closes_submaps() -> None:
 
 def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
     """Constant-velocity driving (even turning) keeps sub-maps reliable; a pose that jumps by
-    half a metre in one scan, as KISS-ICP does when it loses track, does not."""
+    half a metre in one scan, as KISS-ICP does when it loses track or catches up, does not."""
     done = _Collect()
     builder = SubmapBuilder(SubmapParams(distance=3.0), done)
     for i in range(100):
@@ -131,9 +131,15 @@ def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
             pose = pose @ _pose(0.5, 0.0, 0.0)
         builder.add(i, pose, _corridor(500, seed=i))
     builder.flush()
-    jumped = [s for s in done if not s.reliable]
-    assert len(jumped) >= 1 and all(set(s.scans) & {45, 46, 47} for s in jumped)
-    assert sum(s.reliable for s in done) == len(done) - len(jumped) >= len(done) - 2
+    jumped = [s for s in done if set(s.scans) & {j.scan for j in builder.jumps}]
+    assert jumped and not any(s.reliable for s in jumped)
+    # The sub-map before is withdrawn too (it may hold the lag a jump catches up with), and
+    # reported as withdrawn after it had finished; every other sub-map stays in loops.
+    before = {s.index - 1 for s in jumped} - {s.index for s in jumped}
+    assert builder.withdrawn == sorted(before) and not any(done[k].reliable for k in before)
+    out = before | {s.index for s in jumped}
+    assert [s.index for s in done if s.reliable] == [s.index for s in done if s.index not in out]
+    assert sum(s.reliable for s in done) >= len(done) - 3
     # The jump is kept for the report: at scan 45, by the half metre (the scans after it, back on
     # the true path, depart from the jumped pose's prediction too).
     assert builder.jumps[0].scan == 45 and builder.jumps[0].translation_m == pytest.approx(0.5, abs=0.02)

@@ -106,6 +106,12 @@ class CandidateIndex:
         self._n += 1
         return k
 
+    def withdraw(self, k: int) -> None:
+        """Keypose ``k`` keeps its place but is no longer returned, nor does it query."""
+        if not 0 <= k < self._n:
+            raise IndexError(f"keypose {k} is not in the index ({self._n} keyposes)")
+        self._valid[k] = False
+
     def eligible(self, k: int, labels: np.ndarray | None, params: CandidateParams) -> np.ndarray:
         """Indices of the database entries query ``k`` may retrieve: with a descriptor, at least
         ``exclude_recent`` m of path before ``k``, and (``same_segment``) in ``k``'s segment."""

@@ -272,6 +272,10 @@ class LoopClosure:
         self.scan_poses.append(pose.copy())
         # a finished sub-map is described, queried and verified in here
         self.builder.add(index, pose, points, gap_s, registered)
+        for k in self.builder.withdrawn:  # a jump after a finished sub-map withdrew it from loops
+            self.index.withdraw(k)
+            self.counts["unreliable_submaps"] += 1
+        self.builder.withdrawn.clear()
         self.scan_submap.append(len(self.builder.submaps) - 1)
         self.timer.add("submaps", t, others)
 

@@ -23,7 +23,14 @@ What the model describes (``descriptor_input``):
 
 Odometry failures: a scan whose pose departs from the constant-velocity prediction by more than
 ``max_jump`` (m) or ``max_jump_deg`` marks its sub-map unreliable: its cloud does not fit its
-keypose (KISS-ICP jumped mid sub-map), so it takes part in no loop. Normal driving departs by a
+keypose (KISS-ICP jumped mid sub-map), so it takes part in no loop. The sub-map before it is
+withdrawn from loops as well (``withdrawn``): a jump is often KISS-ICP catching up with motion it
+under-registered over the scans before, sliding along a row that looks the same for metres, so
+that sub-map's cloud holds the lag. Measured on a small simulated polytunnel (OS-16, two 15 m
+rows, two laps, seed 1, 2026-12-23): the odometry fell 0.5 m behind over the first sub-map, as
+the robot moved off, and caught up in a jump of 0.57 m in the next; the four loops accepted onto
+that first sub-map were all 0.8-0.9 m off. Withdrawn, it took none: 12 loops, none false, against
+17 with 4 false (docs/benchmarks.md). Normal driving departs by a
 few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse were
 0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used. Each jump is
 kept (``jumps``: scan, metres, degrees) for the run's report, and added to ``jump_m`` and
@@ -92,7 +99,7 @@ class Submap:
     path_start: float = 0.0  # m of path travelled at the keypose
     path_length: float = 0.0  # m of path inside the sub-map
     cloud: np.ndarray | None = None  # (M, 3) float32, keypose frame, voxel-downsampled
-    reliable: bool = True  # False when the odometry jumped inside it
+    reliable: bool = True  # False when the odometry jumped inside it or in the next sub-map
     descriptor_cloud: np.ndarray | None = None  # (P, 4) float32 x y z intensity, keypose frame
     gap_before_s: float = 0.0  # s of scans missing just before the keypose
     gaps_inside_s: float = 0.0  # s of scans missing between its scans (short gaps, bridged inside)
@@ -106,8 +113,9 @@ class Submap:
 
     @property
     def loop_ready(self) -> bool:
-        """Whether it takes part in loops: no odometry jump inside it (its cloud fits its
-        keypose), and not the settling sub-map after a long gap (its keypose may still be off)."""
+        """Whether it takes part in loops: no odometry jump inside it or in the next sub-map (its
+        cloud fits its keypose), and not the settling sub-map after a long gap (its keypose may
+        still be off)."""
         return self.reliable and not self.settling
 
 
@@ -127,6 +135,7 @@ class SubmapBuilder:
         self._cloud_path = 0.0
         self._history: list[np.ndarray] = []
         self.jumps: list[Jump] = []
+        self.withdrawn: list[int] = []  # finished sub-maps a later jump withdrew from loops (drained by the caller)
         self._merge: bool | None = None if params.descriptor_input == "auto" else params.descriptor_input == "merged"
 
     @property
@@ -167,7 +176,12 @@ class SubmapBuilder:
         else:
             sub.gaps_inside_s += gap_s
         rel = invert(sub.keypose) @ pose
-        sub.reliable &= jump is None
+        if jump is not None:
+            sub.reliable = False
+            before = self.submaps[sub.index - 1] if sub.index else None
+            if before is not None and before.reliable:  # it may hold the lag the jump caught up with
+                before.reliable = False
+                self.withdrawn.append(before.index)
         sub.scans.append(index)
         sub.relative_poses.append(rel)
         sub.path_length = self.path - sub.path_start
