@@ -272,7 +272,9 @@ class LoopClosure:
         self.scan_poses.append(pose.copy())
         # a finished sub-map is described, queried and verified in here
         self.builder.add(index, pose, points, gap_s, registered)
-        for k in self.builder.withdrawn:  # a jump after a finished sub-map withdrew it from loops
+        # A jump just after a finished sub-map withdraws it from loops. It has not queried yet
+        # (queries wait query_delay sub-maps); with query_delay 0 the loops it made stand.
+        for k in self.builder.withdrawn:
             self.index.withdraw(k)
             self.counts["unreliable_submaps"] += 1
         self.builder.withdrawn.clear()
@@ -347,7 +349,7 @@ class LoopClosure:
     # -- output --------------------------------------------------------------------------
     def odometry_jumps(self) -> list[dict]:
         """Every scan whose odometry jumped (see ``submaps.py``), with its stamp: the trajectory
-        after it is suspect, and its sub-map took part in no loop."""
+        after it is suspect, and its sub-map and the one before took part in no loop."""
         return [{"scan": j.scan, "stamp_ns": self.stamps_ns[j.scan], "translation_m": round(j.translation_m, 3),
                  "rotation_deg": round(j.rotation_deg, 2)} for j in self.builder.jumps]
 
