@@ -123,8 +123,8 @@ def test_a_standing_robot_still_closes_submaps() -> None:
 def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
     """Constant-velocity driving (even turning) keeps sub-maps reliable; a pose that jumps by
     half a metre in one scan, as KISS-ICP does when it loses track or catches up, does not."""
-    done = _Collect()
-    builder = SubmapBuilder(SubmapParams(distance=3.0), done)
+    done, withdrawn = _Collect(), []
+    builder = SubmapBuilder(SubmapParams(distance=3.0), done, lambda s: withdrawn.append(s.index))
     for i in range(100):
         pose = _pose(0.1 * i, 0.0, 0.01 * i)
         if i == 45:
@@ -136,7 +136,7 @@ def test_an_odometry_jump_marks_its_submap_unreliable() -> None:
     # The sub-map before is withdrawn too (it may hold the lag a jump catches up with), and
     # reported as withdrawn after it had finished; every other sub-map stays in loops.
     before = {s.index - 1 for s in jumped} - {s.index for s in jumped}
-    assert builder.withdrawn == sorted(before) and not any(done[k].reliable for k in before)
+    assert withdrawn == sorted(before) and not any(done[k].reliable for k in before)
     out = before | {s.index for s in jumped}
     assert [s.index for s in done if s.reliable] == [s.index for s in done if s.index not in out]
     assert sum(s.reliable for s in done) >= len(done) - 3

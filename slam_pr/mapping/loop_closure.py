@@ -125,7 +125,7 @@ class LoopClosure:
         self._candidate_params = (
             cfg.candidates if self.describer.euclidean else cfg.candidates.model_copy(update={"backend": "exact"})
         )
-        self.builder = SubmapBuilder(cfg.submaps, self._on_submap)
+        self.builder = SubmapBuilder(cfg.submaps, self._on_submap, self._on_withdrawn)
         self._odometry: Odometry | None = None
         self.clock = ScanClock()
         self.loops: list[Loop] = []
@@ -272,12 +272,6 @@ class LoopClosure:
         self.scan_poses.append(pose.copy())
         # a finished sub-map is described, queried and verified in here
         self.builder.add(index, pose, points, gap_s, registered)
-        # A jump just after a finished sub-map withdraws it from loops. It has not queried yet
-        # (queries wait query_delay sub-maps); with query_delay 0 the loops it made stand.
-        for k in self.builder.withdrawn:
-            self.index.withdraw(k)
-            self.counts["unreliable_submaps"] += 1
-        self.builder.withdrawn.clear()
         self.scan_submap.append(len(self.builder.submaps) - 1)
         self.timer.add("submaps", t, others)
 
@@ -305,6 +299,12 @@ class LoopClosure:
         t = time.perf_counter()
         self.graph.update()
         self.timer.add("graph", t)
+
+    def _on_withdrawn(self, sub: Submap) -> None:
+        """A jump just after finished sub-map ``sub`` withdraws it from loops. It has not queried
+        yet (queries wait ``query_delay`` sub-maps); with ``query_delay`` 0 the loops it made stand."""
+        self.index.withdraw(sub.index)
+        self.counts["unreliable_submaps"] += 1
 
     def _query_ready(self, final: bool) -> None:
         last_ready = len(self.submaps) - 1 - self.config.query_delay

@@ -24,15 +24,15 @@ What the model describes (``descriptor_input``):
 Odometry failures: a scan whose pose departs from the constant-velocity prediction by more than
 ``max_jump`` (m) or ``max_jump_deg`` marks its sub-map unreliable: its cloud does not fit its
 keypose (KISS-ICP jumped mid sub-map), so it takes part in no loop. The sub-map before it is
-withdrawn from loops as well (``withdrawn``): a jump is often KISS-ICP catching up with motion it
-under-registered over the scans before, sliding along a row that looks the same for metres, so
-that sub-map's cloud holds the lag. Measured on a small simulated polytunnel (OS-16, two 15 m
-rows, two laps, seed 1, 2026-12-23): the odometry fell 0.5 m behind over the first sub-map, as
-the robot moved off, and caught up in a jump of 0.57 m in the next; the four loops accepted onto
-that first sub-map were all 0.8-0.9 m off. Withdrawn, it took none: 12 loops, none false, against
-17 with 4 false (docs/benchmarks.md). Normal driving departs by a
-few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse were
-0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used. Each jump is
+withdrawn from loops as well (``on_withdrawn(submap)``, as it has finished): a jump is often
+KISS-ICP catching up with motion it under-registered over the scans before, sliding along a row
+that looks the same for metres, so that sub-map's cloud holds the lag. Measured on a small
+simulated polytunnel (OS-16, two 15 m rows, two laps, seed 1, 2026-12-23): the odometry fell
+0.5 m behind over the first sub-map, as the robot moved off, and caught up in a jump of 0.57 m in
+the next; the four loops accepted onto that first sub-map were all 0.8-0.9 m off. Withdrawn, it
+took none: 12 loops, none false, against 17 with 4 false (docs/benchmarks.md). Normal driving
+departs by a few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse
+were 0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used. Each jump is
 kept (``jumps``: scan, metres, degrees) for the run's report, and added to ``jump_m`` and
 ``jump_deg`` of the sub-map that held the scan before it: the odometry from that keypose to the
 next one has it, so the pose graph loosens that factor and verification allows a loop across it
@@ -121,11 +121,14 @@ class Submap:
 
 class SubmapBuilder:
     """Feed ``add(index, pose, points[, gap_s])`` per scan; ``on_finished(submap)`` fires when a sub-map
-    closes (and from ``flush`` for the last one)."""
+    closes (and from ``flush`` for the last one), ``on_withdrawn(submap)`` when a jump in the next
+    one withdraws a finished sub-map from loops."""
 
-    def __init__(self, params: SubmapParams, on_finished: Callable[[Submap], None]) -> None:
+    def __init__(self, params: SubmapParams, on_finished: Callable[[Submap], None],
+                 on_withdrawn: Callable[[Submap], None] | None = None) -> None:
         self.params = params
         self.on_finished = on_finished
+        self.on_withdrawn = on_withdrawn
         self.submaps: list[Submap] = []
         self.path = 0.0
         self._last_position: np.ndarray | None = None
@@ -135,7 +138,6 @@ class SubmapBuilder:
         self._cloud_path = 0.0
         self._history: list[np.ndarray] = []
         self.jumps: list[Jump] = []
-        self.withdrawn: list[int] = []  # finished sub-maps a later jump withdrew from loops (drained by the caller)
         self._merge: bool | None = None if params.descriptor_input == "auto" else params.descriptor_input == "merged"
 
     @property
@@ -181,7 +183,8 @@ class SubmapBuilder:
             before = self.submaps[sub.index - 1] if sub.index else None
             if before is not None and before.reliable:  # it may hold the lag the jump caught up with
                 before.reliable = False
-                self.withdrawn.append(before.index)
+                if self.on_withdrawn is not None:
+                    self.on_withdrawn(before)
         sub.scans.append(index)
         sub.relative_poses.append(rel)
         sub.path_length = self.path - sub.path_start
