@@ -80,7 +80,8 @@ def raw_sweep(scan):
 
     r = scan.records.reshape(-1)
     r = r[np.isfinite(r["x"])]
-    return np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), r["time"].astype(np.float64)
+    times = r["time"].astype(np.float64) if "time" in r.dtype.names else r["t"] * 1e-9  # Ouster: ns
+    return np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), times
 
 
 @pytest.fixture(scope="session")

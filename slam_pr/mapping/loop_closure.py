@@ -410,6 +410,8 @@ class LoopClosure:
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
             # of the returns within range, the share left out of registration as mixed pixels
             "mixed_pixels_pct": 0.0 if self._odometry is None else self._odometry.mixed_pixel_pct(),
+            # whether registration kept only a few of the ground's returns (odometry.ground_thinning)
+            "ground_thinned": self._odometry is not None and bool(self._odometry.ground_thinned),
             "odometry_jumps": len(self.builder.jumps),
         }
         if self._gnss_segments:

@@ -31,6 +31,12 @@ left out of registration and of KISS-ICP's local map. The deskewed frame returne
 the descriptors and ``map.ply``; ``Registration.registered`` says which of its points were
 registered, and only those go into the clouds loops are verified on (``submaps.py``).
 
+Ground rings (``ground_thinning``, see ``ground.py``): the rings a spinning sensor draws on the
+ground move with it, and point-to-point ICP on them pulls each sweep back towards the poses
+already in the map. For a sparse sensor (``auto``: the first sweep registered has fewer than
+``SPARSE_SWEEP_RETURNS`` returns within range) registration keeps one ground return per
+``ground_cell`` (4.5 m) square; a dense one keeps its ground, which holds its height.
+
 Local map (``local_map_scans``). KISS-ICP keeps a point in its local map for as long as it is
 within ``max_range`` of the sensor, and adds none to a voxel that holds ``max_points_per_voxel``
 already. On an orchard most of the site is within range, so when a row is driven again the map
@@ -49,7 +55,7 @@ scan adds about 6200: 1000 scans take 75 MB); a rebuild re-adds them all (0.8 ms
 points), about 4 ms a scan on average.
 
 ``PLAIN_KISS_ICP`` (``velocity_window=1``, ``redeskew_deg=0``, ``mixed_pixels=False``,
-``local_map_scans=0``) gives KISS-ICP's ``register_frame`` exactly (tested).
+``local_map_scans=0``, ``ground_thinning="off"``) gives KISS-ICP's ``register_frame`` exactly (tested).
 
 Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
@@ -71,7 +77,7 @@ and KISS-ICP's 1 m map voxel. A 0.5 m voxel resolves trunks better but costs 4x 
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
 import small_gicp
@@ -79,6 +85,7 @@ from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg, transform_points, turn_z
+from slam_pr.mapping.ground import GROUND_BAND, SPARSE_SWEEP_RETURNS, thinned_ground
 from slam_pr.mapping.mixed_pixels import mixed_pixels
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
@@ -106,7 +113,8 @@ LOCAL_MAP_REBUILDS = 4  # rebuilds of the local map per ``local_map_scans`` scan
 # KISS-ICP's own motion model (the last scan's motion, no re-deskewing) and every return
 # registered: ``register_frame``, pose for pose. ``OdometryParams(**PLAIN_KISS_ICP)`` is plain
 # KISS-ICP with slam-pr's other settings.
-PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False, "local_map_scans": 0}
+PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False, "local_map_scans": 0,
+                  "ground_thinning": "off"}
 
 
 class OdometryParams(StrictModel):
@@ -136,6 +144,12 @@ class OdometryParams(StrictModel):
         description="the local map forgets points added more than this many scans ago (rebuilt every quarter of "
                     "it); 0 = KISS-ICP's map, which keeps every point within range",
     )
+    ground_thinning: Literal["auto", "on", "off"] = Field(
+        "auto", description="registration keeps one ground return per ground_cell square (the rings a sensor draws on "
+                            "the ground pull ICP back, see ground.py); auto = on for a sparse sensor, whose first "
+                            "sweep has fewer than 30 000 returns within range",
+    )
+    ground_cell: float = Field(4.5, gt=0.0, le=50.0, description="m; the square of ground thinning")
     mixed_pixel_gap: float = Field(0.03, gt=0.0, le=1.0, description="fraction of its range a neighbour must differ by")
     mixed_pixel_min_gap: float = Field(0.1, gt=0.0, le=5.0, description="m; the least range difference that counts")
 
@@ -177,6 +191,8 @@ class Odometry:
         self.redeskewed = 0  # scans deskewed again with their registered motion
         self.returns = 0  # returns within range, over all scans
         self.mixed_returns = 0  # of those, left out of registration as mixed pixels
+        # Whether registration thins the ground (see ground.py); with "auto", decided by the first sweep registered.
+        self.ground_thinned: bool | None = None if params.ground_thinning == "auto" else params.ground_thinning == "on"
         self._map_parts: list[np.ndarray] = []  # points the last scans added to the local map, odometry frame, float32
         self._map_age = 0  # scans since the local map was last rebuilt from them
         self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
@@ -210,6 +226,8 @@ class Odometry:
             kiss.last_pose = kiss.last_pose @ (_se3_power(kiss.last_delta, periods) if gap else kiss.last_delta)
             return Registration(self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4)),
                                 np.zeros(0, dtype=bool))
+        if self.ground_thinned is None:
+            self.ground_thinned = len(points) < SPARSE_SWEEP_RETURNS
         keep = np.ones(len(points), dtype=bool)
         if self.params.mixed_pixels:
             keep = ~mixed_pixels(points, self.params.mixed_pixel_gap, self.params.mixed_pixel_min_gap)
@@ -240,6 +258,9 @@ class Odometry:
         frame = np.asarray(self._deskewer._preprocess(self._vector(points), norm, delta))
         within = self._in_range(frame)
         source, downsampled = self._kiss.voxelize(frame[within & keep])
+        if self.ground_thinned:
+            source = np.asarray(source)
+            source = np.ascontiguousarray(source[thinned_ground(source, self.params.ground_cell, GROUND_BAND)])
         return frame, within, source, downsampled
 
     def _register(self, points: np.ndarray, norm: np.ndarray, keep: np.ndarray):

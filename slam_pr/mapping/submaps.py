@@ -30,7 +30,9 @@ that looks the same for metres, so that sub-map's cloud holds the lag. Measured 
 simulated polytunnel (OS-16, two 15 m rows, two laps, seed 1, 2026-12-23): the odometry fell
 0.5 m behind over the first sub-map, as the robot moved off, and caught up in a jump of 0.57 m in
 the next; the four loops accepted onto that first sub-map were all 0.8-0.9 m off. Withdrawn, it
-took none: 12 loops, none false, against 17 with 4 false (docs/benchmarks.md). Normal driving
+took none: 12 loops, none false, against 17 with 4 false (docs/benchmarks.md). That slide came
+from the ground rings, which the odometry now thins for a sparse sensor (``ground.py``), but a
+jump still says the odometry lost track for a while before it. Normal driving
 departs by a few centimetres and tenths of a degree; the jumps seen in the simulated greenhouse
 were 0.7-1.5 m and 25-34 degrees in one scan, and gave false loops when they were used. Each jump is
 kept (``jumps``: scan, metres, degrees) for the run's report, and added to ``jump_m`` and
