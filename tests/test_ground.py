@@ -26,7 +26,8 @@ def test_the_ground_keeps_one_return_per_cell_and_the_structure_all() -> None:
 
 def test_auto_thins_the_ground_of_a_sparse_sensor_only() -> None:
     """A dense sensor's ground holds its height: thinned, a VLP-32's odometry rose and fell by
-    0.26-0.32 m where it kept to 0.06-0.12 m (ground.py). The first sweep registered decides."""
+    0.26-0.32 m where it kept to 0.06-0.12 m (docs/benchmarks.md, "Ground rings"). The first
+    sweep registered decides."""
     rng = np.random.default_rng(1)
 
     def thinned(returns: int, mode: str = "auto") -> bool | None:
@@ -42,9 +43,9 @@ def test_auto_thins_the_ground_of_a_sparse_sensor_only() -> None:
 
 def test_a_16_beam_odometry_keeps_up_with_a_robot_moving_off_in_a_tunnel() -> None:
     """Simulated OS-16 polytunnel, the first 70 scans: 1 s at rest, then 0.4 m/s^2 along the row.
-    Point-to-point ICP on every ground return (``ground_thinning: off``) registered the robot moving off
-    barely at all, and fell behind by 0.7-1.2 m (seeds 0-2) by scan 60; with the ground thinned it
-    stays within 0.2 m (module docstring)."""
+    Point-to-point ICP on every ground return (``ground_thinning: off``) barely registered the
+    robot moving off: its largest error was 0.62-1.61 m (seeds 0-5); with the ground thinned,
+    0.09-0.15 m (ground.py)."""
     from conftest import raw_sweep
     from slam_pr.sim.config import SensorParams, SimConfig, TrajectoryParams, WorldParams
     from slam_pr.sim.sequence import Simulation
