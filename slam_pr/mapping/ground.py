@@ -18,7 +18,8 @@ Left out altogether, the odometry of an OS-16 orchard (trunks and canopies hold 
 height) rose and fell by 0.63 m. Thinned so, the OS-16 polytunnel's odometry kept within
 0.15 m of the robot moving off and its ATE fell 4-6x; a VLP-32's, whose rings lie closer,
 lost 15-37 % of its ATE in the orchard and greenhouse, so only a sparse sensor's ground is
-thinned by default (``odometry.ground_thinning: auto``, ``SPARSE_SWEEP_RETURNS``).
+thinned by default (``odometry.ground_thinning: auto``, ``SPARSE_SWEEP_RETURNS``). On OS-16
+orchards it is not always a gain: one lost 14 % of its ATE (0.043 -> 0.049 m) and 6 of 28 loops.
 Measured in ``docs/benchmarks.md``, "Ground rings".
 """
 
