@@ -6,6 +6,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+# A sweep with fewer points within range than this is a sparse sensor's (a 16-beam one's: about
+# 15 000; 32 beams and more give 40 000-60 000). Sub-maps then describe merged scans
+# (``submaps.sparse_scan_points``), and the odometry thins the ground (``odometry.ground_thinning``).
+SPARSE_SCAN_POINTS = 30_000
+
 
 @dataclass
 class Scan:

@@ -18,7 +18,7 @@ Left out altogether, the odometry of an OS-16 orchard (trunks and canopies hold 
 height) rose and fell by 0.63 m. Thinned so, the OS-16 polytunnel's odometry kept within
 0.15 m of the robot moving off and its ATE fell 4-6x; a VLP-32's, whose rings lie closer,
 lost 15-37 % of its ATE in the orchard and greenhouse, so only a sparse sensor's ground is
-thinned by default (``odometry.ground_thinning: auto``, ``SPARSE_SWEEP_RETURNS``). On OS-16
+thinned by default (``odometry.ground_thinning: auto``, ``slam_pr.scan.SPARSE_SCAN_POINTS``). On OS-16
 orchards it is not always a gain: one lost 14 % of its ATE (0.043 -> 0.049 m) and 6 of 28 loops.
 Measured in ``docs/benchmarks.md``, "Ground rings".
 """
@@ -28,9 +28,6 @@ from __future__ import annotations
 import numpy as np
 
 GROUND_BAND = 0.3  # m above the lowest return of its square that a return still counts as ground
-# A sweep with fewer returns within range is a sparse sensor's (a 16-beam one's, ~15k), as
-# ``submaps.sparse_scan_points`` has it; ``odometry.ground_thinning: auto`` thins its ground.
-SPARSE_SWEEP_RETURNS = 30_000
 
 
 def thinned_ground(points: np.ndarray, cell: float, band: float) -> np.ndarray:

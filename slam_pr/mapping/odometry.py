@@ -34,7 +34,7 @@ registered, and only those go into the clouds loops are verified on (``submaps.p
 Ground rings (``ground_thinning``, see ``ground.py``): the rings a spinning sensor draws on the
 ground move with it, and point-to-point ICP on them pulls each sweep back towards the poses
 already in the map. For a sparse sensor (``auto``: the first sweep registered has fewer than
-``SPARSE_SWEEP_RETURNS`` returns within range) registration keeps one ground return per
+``SPARSE_SCAN_POINTS`` returns within range) registration keeps one ground return per
 ``ground_cell`` (4.5 m) square; a dense one keeps its ground, which holds its height.
 
 Local map (``local_map_scans``). KISS-ICP keeps a point in its local map for as long as it is
@@ -85,8 +85,9 @@ from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg, transform_points, turn_z
-from slam_pr.mapping.ground import GROUND_BAND, SPARSE_SWEEP_RETURNS, thinned_ground
+from slam_pr.mapping.ground import GROUND_BAND, thinned_ground
 from slam_pr.mapping.mixed_pixels import mixed_pixels
+from slam_pr.scan import SPARSE_SCAN_POINTS
 
 MIN_POINTS = 100  # fewer valid points than this and a scan is not registered (pose predicted)
 # After a gap of at least GAP_HYPOTHESES_FROM periods, ICP also starts from the bridged guess
@@ -227,7 +228,7 @@ class Odometry:
             return Registration(self._at_stamp(kiss.last_pose, kiss.last_delta, stamp_s), np.zeros((0, 4)),
                                 np.zeros(0, dtype=bool))
         if self.ground_thinned is None:
-            self.ground_thinned = len(points) < SPARSE_SWEEP_RETURNS
+            self.ground_thinned = len(points) < SPARSE_SCAN_POINTS
         keep = np.ones(len(points), dtype=bool)
         if self.params.mixed_pixels:
             keep = ~mixed_pixels(points, self.params.mixed_pixel_gap, self.params.mixed_pixel_min_gap)

@@ -67,6 +67,7 @@ from pydantic import Field
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg
+from slam_pr.scan import SPARSE_SCAN_POINTS
 
 
 class SubmapParams(StrictModel):
@@ -77,7 +78,7 @@ class SubmapParams(StrictModel):
     radius: float = Field(40.0, gt=1.0, le=500.0, description="m around the keypose kept in the clouds")
     descriptor_input: Literal["auto", "scan", "merged"] = Field("auto", description="what the model describes (see docs)")
     merge_points: int = Field(100_000, ge=1000, le=10_000_000, description="points of a merged descriptor cloud (ON23: ~100k)")
-    sparse_scan_points: int = Field(30_000, ge=0, description="auto: scans with fewer points are merged")
+    sparse_scan_points: int = Field(SPARSE_SCAN_POINTS, ge=0, description="auto: scans with fewer points are merged")
     max_jump: float = Field(0.3, gt=0.0, description="m a scan's pose may depart from constant velocity before its sub-map is unreliable")
     max_jump_deg: float = Field(5.0, gt=0.0, description="deg, the same for rotation")
     split_gap_s: float = Field(0.5, gt=0.0, description="s; a gap this long or longer ends the sub-map, and the odometry settles after it")
