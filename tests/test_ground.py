@@ -35,6 +35,8 @@ def test_auto_thins_the_ground_of_a_sparse_sensor_only() -> None:
         first = rng.uniform(-20.0, 20.0, (returns, 3))
         odo.register(first, None)
         odo.register(first[: returns // 2], None)  # later sweeps do not change it
+        # the ground height step (ground_height.py) goes with the thinning under its own "auto"
+        assert (odo.heights is not None) == odo.ground_thinned
         return odo.ground_thinned
 
     assert thinned(15_000) and not thinned(40_000)
@@ -45,7 +47,7 @@ def test_a_16_beam_odometry_keeps_up_with_a_robot_moving_off_in_a_tunnel() -> No
     """Simulated OS-16 polytunnel, the first 70 scans: 1 s at rest, then 0.4 m/s^2 along the row.
     Point-to-point ICP on every ground return (``ground_thinning: off``) barely registered the
     robot moving off: its largest error was 0.62-1.61 m (seeds 0-5); with the ground thinned,
-    0.09-0.15 m (ground.py)."""
+    0.09-0.15 m (ground.py), and levelled on the ground as well (the default), 0.08-0.12 m."""
     from conftest import raw_sweep
     from slam_pr.sim.config import SensorParams, SimConfig, TrajectoryParams, WorldParams
     from slam_pr.sim.sequence import Simulation

@@ -12,15 +12,18 @@ behind (seeds 0-5); loops onto the sub-maps built meanwhile were false.
 
 The ground of a sweep is found without knowing the sensor's height: in each ``cell`` metre
 square of a grid over the sensor's xy plane, the returns below the sensor within
-``GROUND_BAND`` of the square's lowest. Registration keeps the first of them in each square,
-so the ground still holds the sensor's height, roll and pitch with a ninth of its points or so.
-Left out altogether, the odometry of an OS-16 orchard (trunks and canopies hold little of the
-height) rose and fell by 0.63 m. Thinned so, the OS-16 polytunnel's odometry kept within
-0.15 m of the robot moving off and its ATE fell 4-6x; a VLP-32's, whose rings lie closer,
-lost 15-37 % of its ATE in the orchard and greenhouse, so only a sparse sensor's ground is
-thinned by default (``odometry.ground_thinning: auto``, ``slam_pr.scan.SPARSE_SCAN_POINTS``). On OS-16
-orchards it is not always a gain: one lost 14 % of its ATE (0.043 -> 0.049 m) and 6 of 28 loops.
-Measured in ``docs/benchmarks.md``, "Ground rings".
+``GROUND_BAND`` of the square's lowest (:func:`ground_returns`). Registration keeps the first of
+them in each square, so the ground still holds the sensor's height, roll and pitch, with a
+ninth of its points or so, and loosely: the largest height error of an OS-16 orchard's
+odometry was 0.34-0.81 m. ``ground_height.py`` then levels each sweep on all its ground returns
+(``odometry.ground_height``), which holds it to 0.06-0.11 m. Left out altogether, the ground
+no longer holds the height where little else does: an OS-16 orchard's odometry rose and fell
+by 0.63 m. Thinned and levelled, the OS-16 polytunnels' odometry kept within 0.15 m of the
+robot moving off and its ATE fell 4-7x. A VLP-32's rings lie closer; thinned (before the
+levelling existed) it lost 15-37 % of its ATE in the orchard and greenhouse, so only a sparse
+sensor's ground is thinned by default (``odometry.ground_thinning: auto``,
+``slam_pr.scan.SPARSE_SCAN_POINTS``). Measured in ``docs/benchmarks.md``, "Ground rings" and
+"Ground heights".
 """
 
 from __future__ import annotations
@@ -30,22 +33,28 @@ import numpy as np
 GROUND_BAND = 0.3  # m above the lowest return of its square that a return still counts as ground
 
 
-def thinned_ground(points: np.ndarray, cell: float, band: float) -> np.ndarray:
-    """(N,) bool: which of ``points`` ((N, 3), sensor frame) registration keeps. Every return
-    but the ground is kept, and of the ground the first return in each ``cell`` metre square;
-    the ground is the returns below the sensor within ``band`` metres of the lowest return of
-    their square."""
-    n = len(points)
-    if n == 0:
-        return np.ones(0, dtype=bool)
+def ground_returns(points: np.ndarray, cell: float, band: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ground of ``points`` ((N, 3), sensor frame): the indices of the returns below the
+    sensor within ``band`` metres of the lowest return of their ``cell`` metre square, and the
+    index of each one's square."""
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
     keys = np.floor(points[:, :2] / cell).astype(np.int64)
-    _, square = np.unique(keys, axis=0, return_inverse=True)
+    _, square = np.unique((keys[:, 0] << 32) + keys[:, 1], return_inverse=True)  # 1-D: sorts 10x faster
     square = square.reshape(-1)
     lowest = np.full(int(square.max()) + 1, np.inf)
     np.minimum.at(lowest, square, points[:, 2])
     ground = np.flatnonzero((points[:, 2] < lowest[square] + band) & (points[:, 2] < 0.0))
-    keep = np.ones(n, dtype=bool)
+    return ground, square[ground]
+
+
+def thinned_ground(points: np.ndarray, cell: float, band: float) -> np.ndarray:
+    """(N,) bool: which of ``points`` ((N, 3), sensor frame) registration keeps. Every return
+    but the ground is kept, and of the ground the first return in each ``cell`` metre square
+    (:func:`ground_returns`)."""
+    ground, square = ground_returns(points, cell, band)
+    keep = np.ones(len(points), dtype=bool)
     keep[ground] = False
-    _, first = np.unique(square[ground], return_index=True)
+    _, first = np.unique(square, return_index=True)
     keep[ground[first]] = True
     return keep

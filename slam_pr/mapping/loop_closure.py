@@ -398,6 +398,7 @@ class LoopClosure:
                 self.timer.add("gnss_check", t)
             self._finished = True
         poses = self.optimized_poses()
+        heights = None if self._odometry is None else self._odometry.heights
         counts = dict(self.counts) | {
             "scans": len(self.stamps_ns),
             "submaps": len(self.submaps),
@@ -412,6 +413,9 @@ class LoopClosure:
             "mixed_pixels_pct": 0.0 if self._odometry is None else self._odometry.mixed_pixel_pct(),
             # whether registration kept only a few of the ground's returns (odometry.ground_thinning)
             "ground_thinned": self._odometry is not None and bool(self._odometry.ground_thinned),
+            # sweeps levelled on the mapped ground heights (odometry.ground_height), and those left as ICP had them
+            "ground_levelled_scans": 0 if heights is None else heights.corrected,
+            "ground_unlevelled_scans": 0 if heights is None else heights.skipped,
             "odometry_jumps": len(self.builder.jumps),
         }
         if self._gnss_segments:

@@ -35,7 +35,9 @@ Ground rings (``ground_thinning``, see ``ground.py``): the rings a spinning sens
 ground move with it, and point-to-point ICP on them pulls each sweep back towards the poses
 already in the map. For a sparse sensor (``auto``: the first sweep registered has fewer than
 ``SPARSE_SCAN_POINTS`` returns within range) registration keeps one ground return per
-``ground_cell`` (4.5 m) square; a dense one keeps its ground, which holds its height.
+``ground_cell`` (4.5 m) square; a dense one keeps its ground, which holds its height. Where the
+ground is thinned (``ground_height: auto``), each sweep is then levelled on the ground heights
+mapped so far with all its ground returns: its height, roll and pitch (``ground_height.py``).
 
 Local map (``local_map_scans``). KISS-ICP keeps a point in its local map for as long as it is
 within ``max_range`` of the sensor, and adds none to a voxel that holds ``max_points_per_voxel``
@@ -55,7 +57,8 @@ scan adds about 6200: 1000 scans take 75 MB); a rebuild re-adds them all (0.8 ms
 points), about 4 ms a scan on average.
 
 ``PLAIN_KISS_ICP`` (``velocity_window=1``, ``redeskew_deg=0``, ``mixed_pixels=False``,
-``local_map_scans=0``, ``ground_thinning="off"``) gives KISS-ICP's ``register_frame`` exactly (tested).
+``local_map_scans=0``, ``ground_thinning="off"``, ``ground_height="off"``) gives KISS-ICP's
+``register_frame`` exactly (tested).
 
 Gaps (``periods`` > 1: scans missing before this one, see ``scan_clock.py``): KISS-ICP would
 start ICP from the motion of one scan period, a metre or more behind the robot after a second's
@@ -85,7 +88,8 @@ from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg, transform_points, turn_z
-from slam_pr.mapping.ground import GROUND_BAND, thinned_ground
+from slam_pr.mapping.ground import GROUND_BAND, ground_returns, thinned_ground
+from slam_pr.mapping.ground_height import GroundHeights
 from slam_pr.mapping.mixed_pixels import mixed_pixels
 from slam_pr.scan import SPARSE_SCAN_POINTS
 
@@ -115,7 +119,7 @@ LOCAL_MAP_REBUILDS = 4  # rebuilds of the local map per ``local_map_scans`` scan
 # registered: ``register_frame``, pose for pose. ``OdometryParams(**PLAIN_KISS_ICP)`` is plain
 # KISS-ICP with slam-pr's other settings.
 PLAIN_KISS_ICP = {"velocity_window": 1, "redeskew_deg": 0.0, "mixed_pixels": False, "local_map_scans": 0,
-                  "ground_thinning": "off"}
+                  "ground_thinning": "off", "ground_height": "off"}
 
 
 class OdometryParams(StrictModel):
@@ -151,6 +155,11 @@ class OdometryParams(StrictModel):
                             "sweep has fewer than 30 000 returns within range",
     )
     ground_cell: float = Field(4.5, gt=0.0, le=50.0, description="m; the square of ground thinning")
+    ground_height: Literal["auto", "on", "off"] = Field(
+        "auto", description="after ICP, level each sweep (height, roll, pitch) on the ground heights mapped so far, "
+                            "with all its ground returns (ground_height.py); auto = on where the ground is thinned",
+    )
+    ground_height_cell: float = Field(1.0, gt=0.0, le=10.0, description="m; the cell of the ground height map")
     mixed_pixel_gap: float = Field(0.03, gt=0.0, le=1.0, description="fraction of its range a neighbour must differ by")
     mixed_pixel_min_gap: float = Field(0.1, gt=0.0, le=5.0, description="m; the least range difference that counts")
 
@@ -198,6 +207,8 @@ class Odometry:
         self._map_age = 0  # scans since the local map was last rebuilt from them
         self._recent: list[np.ndarray] = [np.eye(4)]  # end-of-sweep poses of the last scans, no gap between them
         self._since_gap = 0  # scans registered since the last gap or unregistered scan (or the start)
+        # The ground height map (ground_height.py), made once the first sweep decides ground_thinned under "auto".
+        self.heights: GroundHeights | None = None
 
     def register(
         self, points: np.ndarray, times: np.ndarray | None, intensity: np.ndarray | None = None, periods: float = 1.0
@@ -229,6 +240,9 @@ class Odometry:
                                 np.zeros(0, dtype=bool))
         if self.ground_thinned is None:
             self.ground_thinned = len(points) < SPARSE_SCAN_POINTS
+        mode = self.params.ground_height
+        if self.heights is None and (mode == "on" or (mode == "auto" and self.ground_thinned)):
+            self.heights = GroundHeights(self.params.ground_height_cell, self.params.max_range)
         keep = np.ones(len(points), dtype=bool)
         if self.params.mixed_pixels:
             keep = ~mixed_pixels(points, self.params.mixed_pixel_gap, self.params.mixed_pixel_min_gap)
@@ -282,6 +296,7 @@ class Odometry:
                 pose = self._align(source, pose, sigma)
                 self.redeskewed += 1
                 self._recent = [kiss.last_pose]  # the motion changed: average it afresh
+        pose = self._level(downsampled, pose)
         kiss.adaptive_threshold.update_model_deviation(invert(guess) @ pose)
         self._update_map(downsampled, pose)
         self._recent.append(pose)
@@ -293,6 +308,18 @@ class Odometry:
         kiss.last_pose = pose
         self._since_gap += 1
         return frame, within
+
+    def _level(self, points: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """``pose`` corrected in height, roll and pitch by the ground returns among ``points``
+        (the sweep's voxelised points, sensor frame), which then join the height map
+        (``ground_height.py``); ``pose`` itself without ``ground_height``."""
+        if self.heights is None:
+            return pose
+        points = np.asarray(points)
+        ground = points[ground_returns(points, self.params.ground_cell, GROUND_BAND)[0]]
+        pose = self.heights.correction(transform_points(pose, ground), pose[:3, 3]) @ pose
+        self.heights.add(transform_points(pose, ground), pose[:3, 3])
+        return pose
 
     def _update_map(self, points: np.ndarray, pose: np.ndarray) -> None:
         """KISS-ICP's local map update with a scan's voxelised points (sensor frame), forgetting
@@ -341,6 +368,7 @@ class Odometry:
             score = float(np.mean(np.asarray(sq) < (0.5 * self.params.voxel_size) ** 2))
             if score > best + (GAP_HYPOTHESIS_MARGIN if yaw else 0.0):
                 best, pose = score, found
+        pose = self._level(downsampled, pose)
         self._update_map(downsampled, pose)
         kiss.last_delta = _se3_power(invert(kiss.last_pose) @ pose, 1.0 / periods)
         kiss.last_pose = pose
