@@ -254,15 +254,7 @@ def kiss_slam_config(splitting_distance: float):
     p = OdometryParams()
     cfg = KissSLAMConfig()
     o = cfg.odometry
-    o.preprocessing.max_range = p.max_range
-    o.preprocessing.min_range = p.min_range
-    o.preprocessing.deskew = p.deskew
-    o.mapping.voxel_size = p.voxel_size
-    o.mapping.max_points_per_voxel = p.max_points_per_voxel
-    o.adaptive_threshold.initial_threshold = p.initial_threshold
-    o.adaptive_threshold.min_motion_th = p.min_motion
-    o.registration.max_num_iterations = p.max_iterations
-    o.registration.max_num_threads = p.num_threads
+    p.apply_to_kiss(o.preprocessing, o.mapping, o.adaptive_threshold, o.registration)
     cfg.local_mapper.splitting_distance = splitting_distance
     cfg.occupancy_mapper.max_range = p.max_range
     return cfg

@@ -163,6 +163,16 @@ class OdometryParams(StrictModel):
     mixed_pixel_gap: float = Field(0.03, gt=0.0, le=1.0, description="fraction of its range a neighbour must differ by")
     mixed_pixel_min_gap: float = Field(0.1, gt=0.0, le=5.0, description="m; the least range difference that counts")
 
+    def apply_to_kiss(self, preprocessing, mapping, adaptive_threshold, registration) -> None:
+        """Set the sections of a KISS-ICP config (``data`` is its preprocessing; KISS-SLAM's
+        ``odometry.preprocessing``) to these settings."""
+        preprocessing.max_range, preprocessing.min_range = self.max_range, self.min_range
+        preprocessing.deskew = self.deskew
+        mapping.voxel_size, mapping.max_points_per_voxel = self.voxel_size, self.max_points_per_voxel
+        adaptive_threshold.initial_threshold = self.initial_threshold
+        adaptive_threshold.min_motion_th = self.min_motion
+        registration.max_num_iterations, registration.max_num_threads = self.max_iterations, self.num_threads
+
     @model_validator(mode="after")
     def _range_is_an_interval(self) -> "OdometryParams":
         if self.min_range >= self.max_range:
@@ -180,15 +190,7 @@ class Odometry:
         from kiss_icp.pybind import kiss_icp_pybind
 
         cfg = load_config(None)
-        cfg.data.max_range = params.max_range
-        cfg.data.min_range = params.min_range
-        cfg.data.deskew = params.deskew
-        cfg.mapping.voxel_size = params.voxel_size
-        cfg.mapping.max_points_per_voxel = params.max_points_per_voxel
-        cfg.adaptive_threshold.initial_threshold = params.initial_threshold
-        cfg.adaptive_threshold.min_motion_th = params.min_motion
-        cfg.registration.max_num_iterations = params.max_iterations
-        cfg.registration.max_num_threads = params.num_threads
+        params.apply_to_kiss(cfg.data, cfg.mapping, cfg.adaptive_threshold, cfg.registration)
         self.params = params
         self._kiss = KissICP(cfg)
         # KISS-ICP's deskewing with a range filter that keeps every point, so that the deskewed
