@@ -93,7 +93,7 @@ def _height_errors(seed: int, scans: int, **params) -> float:
 def test_a_16_beam_orchard_odometry_keeps_its_height_on_the_ground() -> None:
     """OS-16 orchard, the first 180 scans. With its ground thinned, registration holds height
     loosely: the largest height error was 0.17-0.78 m (seeds 0-5). Levelled on all its ground
-    returns (``ground_height``, on by default where the ground is thinned): 0.05-0.09 m."""
+    returns (``ground_height``, on by default where the ground is thinned): 0.03-0.12 m."""
     levelled = _height_errors(1, 180)
     loose = _height_errors(1, 180, ground_height="off")
     assert levelled < 0.15 < 0.3 < loose, (levelled, loose)

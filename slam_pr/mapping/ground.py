@@ -16,7 +16,7 @@ square of a grid over the sensor's xy plane, the returns below the sensor within
 them in each square, so the ground still holds the sensor's height, roll and pitch, with a
 ninth of its points or so, and loosely: the largest height error of an OS-16 orchard's
 odometry was 0.34-0.81 m. ``ground_height.py`` then levels each sweep on all its ground returns
-(``odometry.ground_height``), which holds it to 0.06-0.11 m. Left out altogether, the ground
+(``odometry.ground_height``), which holds it to 0.13-0.17 m. Left out altogether, the ground
 no longer holds the height where little else does: an OS-16 orchard's odometry rose and fell
 by 0.63 m. Thinned and levelled, the OS-16 polytunnels' odometry kept within 0.15 m of the
 robot moving off and its ATE fell 4-7x. A VLP-32's rings lie closer; thinned (before the

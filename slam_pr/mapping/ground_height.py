@@ -7,7 +7,11 @@ constrains only what it observes. The map keeps the ground's height cell by cell
 metres, odometry frame), averaged over the sweeps registered so far; after ICP, the sweep's
 ground returns (``ground.ground_returns``) are compared with the heights of their cells, and the
 pose is turned about the sensor's x and y and moved along z by the small correction that best
-levels them (least squares, Huber-weighted). Its x, y and yaw are ICP's.
+levels them (least squares, Huber-weighted). Its x, y and yaw are ICP's. A return more than
+``OUTLIER`` off its cell's height is not that ground, and is left out of both. In a VLP-32
+polytunnel, levelling without that rule made the odometry worse (ATE 0.029 -> 0.035 m; 137 of
+2857 sweeps had a correction too large to apply), with it better (0.025 m): probably the table
+tops, a metre up, where they hide the floor of a far square (not checked return by return).
 
 A cell's height is the mean over the sweeps that saw it, the earlier ones weighing ``MEMORY``
 sweeps at most, so that the map follows a revisit rather than holding the first visit's height
@@ -23,6 +27,9 @@ MIN_RETURNS = 30  # ground returns in cells already mapped, below which a sweep 
 HUBER = 0.05  # m; residuals above it count linearly
 MAX_TILT_DEG = 2.0  # a correction larger than this (or MAX_LIFT) is not trusted and not applied
 MAX_LIFT = 0.3  # m
+# m; a return this far above or below its mapped cell's height is not that ground (a table top,
+# a pipe or a bin that hid the floor from one sweep): it neither corrects the sweep nor joins the map
+OUTLIER = 0.3
 MEMORY = 1000  # sweeps: the most weight a cell's earlier height has against one new sweep
 
 
@@ -46,14 +53,13 @@ class GroundHeights:
         """The (4, 4) correction, applied on the left of the pose, that best puts ``ground``
         ((N, 3) returns in the odometry frame) on the mapped heights, turning about ``sensor``
         (its position); the identity when too few returns fall in mapped cells."""
-        keys = self._cells(ground[:, :2])
-        i = np.clip(np.searchsorted(self._keys, keys), 0, max(len(self._keys) - 1, 0))
-        hit = np.flatnonzero(self._keys[i] == keys) if len(self._keys) else np.zeros(0, dtype=np.int64)
+        hit, r = self._residuals(ground)
+        inlier = np.abs(r) < OUTLIER
+        hit, r = hit[inlier], r[inlier]
         if len(hit) < MIN_RETURNS:
             self.skipped += 1
             return np.eye(4)
         p = ground[hit] - sensor
-        r = p[:, 2] + sensor[2] - self._z[i[hit]]
         # z' = z + dz + a * y - b * x for a small turn a about x and b about y (through the sensor)
         a = np.column_stack([np.ones(len(p)), p[:, 1], -p[:, 0]])
         x = np.zeros(3)
@@ -72,9 +78,22 @@ class GroundHeights:
         c[:3, 3] = sensor - turn @ sensor + np.array([0.0, 0.0, dz])
         return c
 
+    def _residuals(self, ground: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Which of ``ground`` ((N, 3), odometry frame) fall in mapped cells, and their heights
+        above those cells'."""
+        if not len(self._keys):
+            return np.zeros(0, dtype=np.int64), np.zeros(0)
+        keys = self._cells(ground[:, :2])
+        i = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
+        hit = np.flatnonzero(self._keys[i] == keys)
+        return hit, ground[hit, 2] - self._z[i[hit]]
+
     def add(self, ground: np.ndarray, sensor: np.ndarray) -> None:
-        """Fold a registered sweep's ground returns ((N, 3), odometry frame) into the map, and drop
-        the cells beyond ``max_range`` of ``sensor``."""
+        """Fold a registered sweep's ground returns ((N, 3), odometry frame) into the map, but for
+        those more than ``OUTLIER`` off their mapped cell's height, and drop the cells beyond
+        ``max_range`` of ``sensor``."""
+        hit, r = self._residuals(ground)
+        ground = np.delete(ground, hit[np.abs(r) >= OUTLIER], axis=0)
         if len(ground):
             new, inv = np.unique(self._cells(ground[:, :2]), return_inverse=True)
             count = np.bincount(inv).astype(float)
