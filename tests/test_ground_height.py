@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_pr.geometry import invert, transform_points
-from slam_pr.mapping.ground_height import MIN_RETURNS, GroundHeights, _rotation
+from slam_pr.geometry import invert, rpy_to_matrix, transform_points
+from slam_pr.mapping.ground_height import MIN_RETURNS, GroundHeights
 
 
 def _ground(rng: np.random.Generator, n: int = 3000, radius: float = 20.0) -> np.ndarray:
@@ -18,7 +18,7 @@ def _ground(rng: np.random.Generator, n: int = 3000, radius: float = 20.0) -> np
 def _error(lift: float, roll_deg: float, pitch_deg: float, along: float) -> np.ndarray:
     """A pose error: turned about the sensor, lifted, and slid ``along`` x."""
     e = np.eye(4)
-    e[:3, :3] = _rotation(np.radians(roll_deg), np.radians(pitch_deg))
+    e[:3, :3] = rpy_to_matrix(np.radians(roll_deg), 0.0, 0.0) @ rpy_to_matrix(0.0, np.radians(pitch_deg), 0.0)
     e[:3, 3] = [along, 0.0, lift]
     return e
 

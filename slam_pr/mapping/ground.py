@@ -33,14 +33,20 @@ import numpy as np
 GROUND_BAND = 0.3  # m above the lowest return of its square that a return still counts as ground
 
 
+def square_keys(xy: np.ndarray, size: float) -> np.ndarray:
+    """(N,) int64: one key per ``size`` metre square of a grid over the xy plane, ordered as the
+    squares' (x, y) indices are (x first), for the (N, 2) ``xy``."""
+    k = np.floor(xy / size).astype(np.int64)
+    return (k[:, 0] << 32) + k[:, 1]
+
+
 def ground_returns(points: np.ndarray, cell: float, band: float) -> tuple[np.ndarray, np.ndarray]:
     """The ground of ``points`` ((N, 3), sensor frame): the indices of the returns below the
     sensor within ``band`` metres of the lowest return of their ``cell`` metre square, and the
     index of each one's square."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    keys = np.floor(points[:, :2] / cell).astype(np.int64)
-    _, square = np.unique((keys[:, 0] << 32) + keys[:, 1], return_inverse=True)  # 1-D: sorts 10x faster
+    _, square = np.unique(square_keys(points[:, :2], cell), return_inverse=True)  # 1-D: sorts 10x faster than rows
     square = square.reshape(-1)
     lowest = np.full(int(square.max()) + 1, np.inf)
     np.minimum.at(lowest, square, points[:, 2])

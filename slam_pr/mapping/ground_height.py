@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from slam_pr.geometry import pose_matrix, rpy_to_matrix
+from slam_pr.mapping.ground import square_keys
+
 MIN_RETURNS = 30  # ground returns in cells already mapped, below which a sweep is not corrected
 HUBER = 0.05  # m; residuals above it count linearly
 MAX_TILT_DEG = 2.0  # a correction larger than this (or MAX_LIFT) is not trusted and not applied
@@ -44,10 +47,6 @@ class GroundHeights:
         self._weight = np.zeros(0)
         self.corrected = 0  # sweeps whose pose was corrected
         self.skipped = 0  # sweeps with too few ground returns in mapped cells, or an implausible correction
-
-    def _cells(self, xy: np.ndarray) -> np.ndarray:
-        k = np.floor(xy / self.cell).astype(np.int64)
-        return (k[:, 0] << 32) + k[:, 1]
 
     def correction(self, ground: np.ndarray, sensor: np.ndarray) -> np.ndarray:
         """The (4, 4) correction, applied on the left of the pose, that best puts ``ground``
@@ -72,18 +71,15 @@ class GroundHeights:
             self.skipped += 1
             return np.eye(4)
         self.corrected += 1
-        turn = _rotation(roll, pitch)
-        c = np.eye(4)
-        c[:3, :3] = turn
-        c[:3, 3] = sensor - turn @ sensor + np.array([0.0, 0.0, dz])
-        return c
+        turn = rpy_to_matrix(roll, 0.0, 0.0) @ rpy_to_matrix(0.0, pitch, 0.0)  # about x, then y: as linearised above
+        return pose_matrix(sensor - turn @ sensor + np.array([0.0, 0.0, dz]), turn)
 
     def _residuals(self, ground: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Which of ``ground`` ((N, 3), odometry frame) fall in mapped cells, and their heights
         above those cells'."""
         if not len(self._keys):
             return np.zeros(0, dtype=np.int64), np.zeros(0)
-        keys = self._cells(ground[:, :2])
+        keys = square_keys(ground[:, :2], self.cell)
         i = np.minimum(np.searchsorted(self._keys, keys), len(self._keys) - 1)
         hit = np.flatnonzero(self._keys[i] == keys)
         return hit, ground[hit, 2] - self._z[i[hit]]
@@ -95,7 +91,7 @@ class GroundHeights:
         hit, r = self._residuals(ground)
         ground = np.delete(ground, hit[np.abs(r) >= OUTLIER], axis=0)
         if len(ground):
-            new, inv = np.unique(self._cells(ground[:, :2]), return_inverse=True)
+            new, inv = np.unique(square_keys(ground[:, :2], self.cell), return_inverse=True)
             count = np.bincount(inv).astype(float)
             mean = np.column_stack([np.bincount(inv, ground[:, k]) for k in range(3)]) / count[:, None]
             # one new sweep against the cell's earlier ones, which weigh MEMORY sweeps at most
@@ -109,10 +105,3 @@ class GroundHeights:
         if not near.all():
             self._keys, self._xy, self._z, self._weight = (
                 self._keys[near], self._xy[near], self._z[near], self._weight[near])
-
-def _rotation(roll: float, pitch: float) -> np.ndarray:
-    """R_x(roll) @ R_y(pitch)."""
-    cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    return rx @ ry
