@@ -13,11 +13,11 @@ Sequences (simulated once into ``--work`` and reused while their settings do not
   is the end of the sweep.
 - ``orchard-gaps``: the orchard with 12 gaps of 2 s in the recording (``recording.gaps``:
   sweeps a recorder dropped, about 8 % of them), not in the default run. ``kiss-icp`` there is
-  plain KISS-ICP, as the other systems see it; slam-pr bridges the gaps (README, "Missing scans").
+  plain KISS-ICP, as the other systems see it; slam-pr bridges the gaps (docs/mapping.md, "Missing scans").
 - ``orchard-foliage``: the orchard with 60 % of the leaf returns mixed pixels
   (``sensor.mixed_pixels``: blends of a leaf's edge with what lies behind it), not in the
   default run. Plain KISS-ICP registers them; slam-pr here maps with ``odometry.mixed_pixels:
-  true`` (``SEQUENCE_MAP_SETTINGS``), which leaves them out of its odometry (README, "Mixed
+  true`` (``SEQUENCE_MAP_SETTINGS``), which leaves them out of its odometry (docs/mapping.md, "Mixed
   pixels"); its default ``odometry.local_map_scans`` keeps the first lap's drifted points out of
   the second lap's local map.
 

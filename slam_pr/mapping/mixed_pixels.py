@@ -18,7 +18,7 @@ none is kept. The flagged returns are left out of KISS-ICP's registration and it
 so of the clouds loops are verified on and ``map.ply`` (``submaps.py``); the descriptors keep
 every return. Canopy returns scattered in depth are flagged too (22-34 % of all returns in the
 simulated worlds without mixed pixels), which is why the odometry does not use this by default
-(README, "Mapping", stage 1).
+(docs/mapping.md, stage 1).
 """
 
 from __future__ import annotations
