@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slam_pr.evaluation.metrics import umeyama
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 from slam_pr.io.bag import open_bag
 from slam_pr.io.tum import read_tum
@@ -179,29 +180,49 @@ def _step_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
             float(np.degrees(np.sqrt(np.mean(np.arctan2(d[:, 1, 0], d[:, 0, 0]) ** 2)))))
 
 
+def _ate(poses: np.ndarray, truth: np.ndarray) -> float:
+    """Position RMSE after the best rigid alignment."""
+    a = umeyama(poses[:, :3, 3], truth[:, :3, 3])
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] @ a[:3, :3].T + a[:3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
+
+
+def _pitch_lag(poses: np.ndarray, truth: np.ndarray) -> float:
+    """Correlation of the pitch error with the true pitch rate: negative where the pitch lags."""
+    err = np.einsum("nji,njk->nik", truth[:, :3, :3], poses[:, :3, :3])
+    steps = invert(truth[:-1]) @ truth[1:]
+    return float(np.corrcoef(-np.arcsin(np.clip(err[1:, 2, 0], -1, 1)), -np.arcsin(np.clip(steps[:, 2, 0], -1, 1)))[0, 1])
+
+
 def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     """Over the first lap of the small orchard (420 scans, three headland turns) slam-pr's motion
     model (module docstring) cuts KISS-ICP's scan-to-scan heading oscillation, and the odometry
-    along the row is no worse. Measured with seeds 0, 1, 2, 3 (2026-12-24): heading 0.13-0.17 ->
-    0.10-0.11 deg (23-35 % less), translation 3-19 % less. Over both laps (840 scans) seeds 0-2
-    gave 29-32 % and 14-24 %. A simulation of its own: the session's shares its noise generator."""
+    along the row is no worse. Measured with seeds 0, 1, 2, 3 (2026-12-24, roll and pitch
+    averaged as the rest then): heading 0.13-0.17 -> 0.10-0.11 deg (23-35 % less), translation
+    3-19 % less. Averaged over the window as well, roll and pitch lag the robot's rocking: seeds
+    0 and 1, correlation of the pitch error with the pitch rate -0.48 and -0.29 (with the last
+    scan's: -0.08 and -0.01), ATE 0.028 and 0.033 m (0.027 and 0.029 m). A simulation of its
+    own: the session's shares its noise generator."""
     from conftest import raw_sweep, small_config
     from slam_pr.sim.sequence import Simulation
 
     scans = 420
     sim = Simulation(small_config())
     truth = invert(sim.poses[0]) @ sim.poses[:scans]
-    ours, kiss = Odometry(OdometryParams(num_threads=1)), Odometry(KISS_MOTION)
-    poses_ours, poses_kiss = [], []
+    odometries = {"ours": Odometry(OdometryParams(num_threads=1)), "kiss": Odometry(KISS_MOTION),
+                  "tilt averaged": Odometry(OdometryParams(num_threads=1, tilt_window=5))}
+    poses = {name: [] for name in odometries}
     for scan, _ in zip(sim.sweeps(), range(scans)):  # streamed: the sweeps would not fit in memory twice
         points, times = raw_sweep(scan)
-        poses_ours.append(ours.register(points, times).pose)
-        poses_kiss.append(kiss.register(points, times).pose)
-    (t_ours, r_ours) = _step_errors(np.array(poses_ours), truth)
-    (t_kiss, r_kiss) = _step_errors(np.array(poses_kiss), truth)
+        for name, odometry in odometries.items():
+            poses[name].append(odometry.register(points, times).pose)
+    ours, kiss, averaged = (np.array(poses[name]) for name in odometries)
+    (t_ours, r_ours), (t_kiss, r_kiss) = _step_errors(ours, truth), _step_errors(kiss, truth)
     assert r_ours < 0.85 * r_kiss and t_ours < t_kiss, (r_ours, r_kiss, t_ours, t_kiss)
-    assert ours.redeskewed >= 3  # at least once in every turn
-    assert np.linalg.norm(np.array(poses_ours)[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.2
+    assert odometries["ours"].redeskewed >= 3  # at least once in every turn
+    assert np.linalg.norm(ours[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.2
+    lag_ours, lag_averaged = _pitch_lag(ours, truth), _pitch_lag(averaged, truth)
+    assert lag_averaged < -0.25 and lag_ours > -0.2, (lag_averaged, lag_ours)
+    assert _ate(ours, truth) < _ate(averaged, truth)
 
 
 def test_the_local_map_forgets_what_it_no_longer_sees(orchard_sweeps) -> None:

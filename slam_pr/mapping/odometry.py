@@ -25,6 +25,19 @@ greenhouse and OS-16 orchard) this lowers the odometry's ATE by 16-26 % (orchard
 m, greenhouse 0.036 -> 0.027 m) and its scan-to-scan heading error by 20-43 %. 2-5 % of the
 scans are registered twice; the time is the same within the noise.
 
+Roll and pitch (``tilt_window``) are not averaged that way. The robot rocks over the ground
+at 0.4-1.6 Hz (periods of 0.6-2.5 s), and a 0.5 s average flattens the rocking: the
+odometry's pitch then lagged the robot's, its error correlating at -0.41 with the true pitch
+rate (the suite's orchard). Roll and pitch take the last scan's motion instead (``tilt_window``
+1); yaw and translation keep the average. Measured on 2026-12-24 on the first 400-700 scans of
+five simulated sequences, odometry ATE before -> after: orchard VLP-32 0.0232 -> 0.0205 m and
+0.0335 -> 0.0301 m (two seeds), orchard OS-16 0.0270 -> 0.0229 m, polytunnel VLP-32 0.0285 ->
+0.0284 m, greenhouse OS-64 0.0206 -> 0.0204 m (a flat floor: nothing rocks there). The
+orchard's scan-to-scan pitch error halved (0.112 -> 0.059 deg). On the side-by-side suite's
+whole sequences (2 rows of 30 m, 2 laps): orchard VLP-32 0.0252 -> 0.0238 m (the pitch error's
+correlation with the pitch rate -0.41 -> -0.07), polytunnel VLP-32 0.0327 -> 0.0320 m,
+greenhouse OS-64 0.0238 -> 0.023 m.
+
 Mixed pixels (``mixed_pixels``, see ``mixed_pixels.py``): returns isolated in range from their
 neighbours on the scan line, such as the blends of a leaf's edge with what lies behind it, are
 left out of registration and of KISS-ICP's local map. The deskewed frame returned keeps them, for
@@ -134,6 +147,11 @@ class OdometryParams(StrictModel):
     num_threads: int = Field(0, ge=0, le=256, description="KISS-ICP threads; 0 = all cores")
     bridge_gaps: bool = Field(True, description="after missing scans, predict with the motion over the whole gap")
     velocity_window: int = Field(5, ge=1, le=20, description="scans over which the motion for prediction and deskewing is averaged")
+    tilt_window: int = Field(
+        1, ge=1, le=20,
+        description="scans over which the roll and pitch rates are averaged instead (the robot rocks faster than "
+                    "velocity_window follows); at velocity_window or more, the same average as the rest",
+    )
     redeskew_deg: float = Field(
         1.0, ge=0.0, le=90.0,
         description="deg; a sweep whose registered motion turns this far from the predicted one is deskewed with "
@@ -304,7 +322,11 @@ class Odometry:
         self._recent.append(pose)
         del self._recent[:-(w + 1)]
         if w > 1 and len(self._recent) == w + 1:
-            kiss.last_delta = _se3_power(invert(self._recent[0]) @ pose, 1.0 / w)
+            delta = _se3_power(invert(self._recent[0]) @ pose, 1.0 / w)
+            t = self.params.tilt_window
+            if t < w:
+                delta = _with_tilt(delta, _se3_power(invert(self._recent[-1 - t]) @ pose, 1.0 / t))
+            kiss.last_delta = delta
         else:
             kiss.last_delta = invert(kiss.last_pose) @ pose
         kiss.last_pose = pose
@@ -407,6 +429,18 @@ def stamp_shift(delta: np.ndarray, stamp_s: float) -> np.ndarray:
     if stamp_s >= 1.0:
         return np.eye(4)
     return _se3_power(invert(delta), 1.0 - stamp_s)
+
+
+def _with_tilt(motion: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    """``motion`` with the roll and pitch of ``tilt``: rotation vectors in the sensor frame (x
+    forward, z up), the x and y parts of ``tilt``'s, the z part of ``motion``'s."""
+    import gtsam
+
+    rv = gtsam.Rot3.Logmap(gtsam.Rot3(motion[:3, :3]))
+    rv[:2] = gtsam.Rot3.Logmap(gtsam.Rot3(tilt[:3, :3]))[:2]
+    out = motion.copy()
+    out[:3, :3] = gtsam.Rot3.Expmap(rv).matrix()
+    return out
 
 
 def _se3_power(t: np.ndarray, s: float) -> np.ndarray:
