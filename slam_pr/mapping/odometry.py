@@ -146,7 +146,10 @@ class OdometryParams(StrictModel):
     max_iterations: int = Field(500, ge=1, le=5000, description="ICP iterations per scan")
     num_threads: int = Field(0, ge=0, le=256, description="KISS-ICP threads; 0 = all cores")
     bridge_gaps: bool = Field(True, description="after missing scans, predict with the motion over the whole gap")
-    velocity_window: int = Field(5, ge=1, le=20, description="scans over which the motion for prediction and deskewing is averaged")
+    velocity_window: int = Field(
+        5, ge=1, le=20,
+        description="scans over which the motion for prediction and deskewing is averaged (roll and pitch: tilt_window)",
+    )
     tilt_window: int = Field(
         1, ge=1, le=20,
         description="scans over which the roll and pitch rates are averaged instead (the robot rocks faster than "
