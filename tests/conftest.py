@@ -84,6 +84,17 @@ def raw_sweep(scan):
     return np.stack([r["x"], r["y"], r["z"]], 1).astype(np.float64), times
 
 
+def ate(poses, truth) -> float:
+    """Position RMSE of (N, 4, 4) ``poses`` against ``truth`` after the best rigid alignment
+    (Umeyama without scale)."""
+    import numpy as np
+
+    from slam_pr.evaluation.metrics import umeyama
+
+    a = umeyama(poses[:, :3, 3], truth[:, :3, 3])
+    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] @ a[:3, :3].T + a[:3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
+
+
 @pytest.fixture(scope="session")
 def orchard_sweeps(small_sim):
     """The first 200 raw sweeps of the small orchard (the first row and the headland turn at its

@@ -21,19 +21,9 @@ from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure
 from slam_pr.mapping.segment_source import FileSegments
 from slam_pr.sim.sequence import START_NS
-from conftest import small_config
+from conftest import ate, small_config
 
 STRIDE = 2  # every other sweep: 5 Hz is plenty for sub-maps and halves the simulation
-
-
-def ate(poses: np.ndarray, truth: np.ndarray) -> float:
-    """Position RMSE after the best rigid alignment (Umeyama without scale)."""
-    a, b = poses[:, :3, 3], truth[:, :3, 3]
-    ma, mb = a.mean(0), b.mean(0)
-    u, _, vt = np.linalg.svd((a - ma).T @ (b - mb))
-    d = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
-    r = vt.T @ d @ u.T
-    return float(np.sqrt(np.mean(np.sum((a @ r.T + (mb - r @ ma) - b) ** 2, axis=1))))
 
 
 def drifting_odometry(truth: np.ndarray, yaw_per_m: float = np.radians(0.1), scale: float = 1.0) -> np.ndarray:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from slam_pr.evaluation.metrics import umeyama
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 from slam_pr.io.bag import open_bag
 from slam_pr.io.tum import read_tum
@@ -180,12 +179,6 @@ def _step_errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
             float(np.degrees(np.sqrt(np.mean(np.arctan2(d[:, 1, 0], d[:, 0, 0]) ** 2)))))
 
 
-def _ate(poses: np.ndarray, truth: np.ndarray) -> float:
-    """Position RMSE after the best rigid alignment."""
-    a = umeyama(poses[:, :3, 3], truth[:, :3, 3])
-    return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] @ a[:3, :3].T + a[:3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
-
-
 def _pitch_lag(poses: np.ndarray, truth: np.ndarray) -> float:
     """Correlation of the pitch error with the true pitch rate: negative where the pitch lags."""
     err = np.einsum("nji,njk->nik", truth[:, :3, :3], poses[:, :3, :3])
@@ -202,7 +195,7 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     0 and 1, correlation of the pitch error with the pitch rate -0.48 and -0.29 (with the last
     scan's: -0.08 and -0.01), ATE 0.028 and 0.033 m (0.027 and 0.029 m). A simulation of its
     own: the session's shares its noise generator."""
-    from conftest import raw_sweep, small_config
+    from conftest import ate, raw_sweep, small_config
     from slam_pr.sim.sequence import Simulation
 
     scans = 420
@@ -222,7 +215,7 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     assert np.linalg.norm(ours[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.2
     lag_ours, lag_averaged = _pitch_lag(ours, truth), _pitch_lag(averaged, truth)
     assert lag_averaged < -0.25 and lag_ours > -0.2, (lag_averaged, lag_ours)
-    assert _ate(ours, truth) < _ate(averaged, truth)
+    assert ate(ours, truth) < ate(averaged, truth)
 
 
 def test_the_local_map_forgets_what_it_no_longer_sees(orchard_sweeps) -> None:

@@ -12,6 +12,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from conftest import ate
 from slam_pr.geometry import invert, matrix_to_quat, pose_matrix, rpy_to_matrix
 from slam_pr.mapping.pose_graph import (
     ALIGN_KEY,
@@ -88,15 +89,6 @@ def false_loops(gt, segment, count, rng):
             yaw = rng.choice([0.0, np.pi]) + rng.normal(0, 0.05)
             loops.append((int(i), int(j), pose_matrix(np.r_[rng.uniform(-1, 1, 2), 0.0], rpy_to_matrix(0, 0, yaw))))
     return loops
-
-
-def ate(est: np.ndarray, gt: np.ndarray) -> float:
-    """Position RMSE after the best rigid (SE(3), Umeyama without scale) alignment."""
-    p, q = est[:, :3, 3], gt[:, :3, 3]
-    mp, mq = p.mean(0), q.mean(0)
-    u, _, vt = np.linalg.svd((q - mq).T @ (p - mp))
-    r = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
-    return float(np.sqrt(np.mean(np.sum((q - mq - (p - mp) @ r.T) ** 2, axis=1))))
 
 
 def build(odom, loops, params=None, incremental=False) -> PoseGraph:
