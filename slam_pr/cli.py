@@ -353,13 +353,14 @@ def _print_warnings(warnings: list[str]) -> None:
         console.print(f"[bold yellow]warning:[/] {w}", highlight=False, soft_wrap=True)
 
 
-def main() -> None:
-    """Console entry point: run the app, turning known errors into one line and exit status 1."""
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: run the app on ``argv`` (default: the command line), turning known
+    errors into one line and exit status 1."""
     from pr_model.errors import PRModelError, print_error
     from slam_pr.errors import SlamPrError
 
     try:
-        app()
+        app(args=argv)
     except (SlamPrError, PRModelError, OSError) as e:
         if _state["debug"]:
             raise

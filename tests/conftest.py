@@ -46,6 +46,32 @@ def load_script():
     return load
 
 
+@pytest.fixture
+def slam_pr_cli(monkeypatch, capsys):
+    """slam_pr_cli(*args, cwd=None) -> CompletedProcess(returncode, stdout, stderr): the console
+    script's ``main`` (its one-line errors and exit status included) run in this process, which
+    has torch and the rest imported already; a new interpreter costs 4-5 s a call."""
+    import subprocess
+
+    from slam_pr.cli import main
+
+    def run(*args, cwd=None) -> subprocess.CompletedProcess:
+        args = [str(a) for a in args]
+        if cwd is not None:
+            monkeypatch.chdir(cwd)
+        monkeypatch.setenv("COLUMNS", "1000")  # rich wraps at 80 columns where there is no terminal
+        capsys.readouterr()
+        try:
+            main(args)
+            code = 0
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else int(e.code is not None)
+        out, err = capsys.readouterr()
+        return subprocess.CompletedProcess(args, code, out, err)
+
+    return run
+
+
 @pytest.fixture(scope="module")
 def one_torch_thread():
     """Small torch problems run faster on one thread, and are immune to a busy machine."""

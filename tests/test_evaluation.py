@@ -8,10 +8,7 @@ from __future__ import annotations
 import csv
 import itertools
 import json
-import os
 import shutil
-import subprocess
-import sys
 from types import SimpleNamespace
 
 import numpy as np
@@ -443,7 +440,7 @@ def test_references_with_nothing_usable_are_clear_errors(tmp_path, mapped):
     assert "trajectory.tum" in str(e.value)
 
 
-def test_the_cli_reports_and_fails_in_one_line(mapped, tmp_path):
+def test_the_cli_reports_and_fails_in_one_line(mapped, tmp_path, slam_pr_cli):
     from typer.testing import CliRunner
 
     from slam_pr.cli import app
@@ -460,9 +457,7 @@ def test_the_cli_reports_and_fails_in_one_line(mapped, tmp_path):
     shutil.copy(mapped.dir / "odometry.tum", no_trajectory)
     for args, message in ((["-r", str(tmp_path / "missing.tum")], "missing.tum"), (["-r", str(mapped.gt)], "trajectory.tum")):
         folder = mapped.dir if message == "missing.tum" else no_trajectory
-        res = subprocess.run([sys.executable, "-m", "slam_pr.cli", "evaluate", str(folder), *args],
-                             capture_output=True, text=True, cwd=tmp_path,
-                             env=dict(os.environ, COLUMNS="400"))  # rich wraps long paths at 80 columns
+        res = slam_pr_cli("evaluate", folder, *args, cwd=tmp_path)
         assert res.returncode == 1, res.stderr
         lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and message in lines[0] and "Traceback" not in res.stderr, res.stderr

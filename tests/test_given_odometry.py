@@ -2,10 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 
@@ -72,10 +68,8 @@ def test_poses_that_reach_no_scan_are_a_clear_error(small_bag, truth, tmp_path):
     assert not (tmp_path / "map" / "trajectory.tum").exists()
 
 
-def test_the_cli_names_a_missing_odometry_file_in_one_line(small_bag, tmp_path):
-    res = subprocess.run([sys.executable, "-m", "slam_pr.cli", "map", str(small_bag.bag), "--out", str(tmp_path / "m"),
-                          "-q", "--odometry", str(tmp_path / "none.tum")],
-                         capture_output=True, text=True, env={**os.environ, "COLUMNS": "1000"})
+def test_the_cli_names_a_missing_odometry_file_in_one_line(small_bag, tmp_path, slam_pr_cli):
+    res = slam_pr_cli("map", small_bag.bag, "--out", tmp_path / "m", "-q", "--odometry", tmp_path / "none.tum")
     assert res.returncode == 1 and "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "none.tum: no such odometry file" in res.stderr
 

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -185,7 +182,7 @@ def test_map_bag_places_geojson_segments_by_the_bags_gnss(small_bag, tmp_path) -
         map_bag(small_bag.bag, tmp_path / "none", gnss_topic="/fix", segments_file=small_bag.out_dir / "segments.geojson")
 
 
-def test_the_cli_refuses_gnss_placed_segments_for_a_bag_without_gnss(small_bag, tmp_path) -> None:
+def test_the_cli_refuses_gnss_placed_segments_for_a_bag_without_gnss(small_bag, tmp_path, slam_pr_cli) -> None:
     """A GNSS-denied bag (a greenhouse) cannot place WGS84 rows: one error line, exit 1."""
     from slam_pr.io.bag_writer import BagWriter
     from tests.test_bag_io import cloud_records
@@ -194,9 +191,7 @@ def test_the_cli_refuses_gnss_placed_segments_for_a_bag_without_gnss(small_bag, 
     with BagWriter(bag, "ros1") as writer:
         for k in range(3):
             writer.write_pointcloud("/points", cloud_records(k), 10**18 + k * 10**8, "os_sensor")
-    res = subprocess.run([sys.executable, "-m", "slam_pr.cli", "map", str(bag), "--out", str(tmp_path / "map"), "-q",
-                          "--segments", str(small_bag.out_dir / "segments.geojson")],
-                         capture_output=True, text=True, env={**os.environ, "COLUMNS": "1000"})
+    res = slam_pr_cli("map", bag, "--out", tmp_path / "map", "-q", "--segments", small_bag.out_dir / "segments.geojson")
     assert res.returncode == 1 and "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "no_gnss.bag: the segments of" in res.stderr
     assert "placed by GNSS, but the bag has no /gnss topic (nor any NavSatFix topic)" in res.stderr

@@ -9,10 +9,7 @@ perfectly deskewed ones, train and evaluate a tiny model on it, and check the CL
 
 from __future__ import annotations
 
-import os
 import shutil
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -230,16 +227,10 @@ def test_the_export_takes_the_gnss_fixes_on_the_maps_clock(exported, tmp_path) -
     assert np.nanmedian(np.linalg.norm((untold.gps - as_recorded.gps)[:, :2], axis=1)) > 1.0
 
 
-def _cli(*args: str, cwd) -> subprocess.CompletedProcess:
-    env = {**os.environ, "COLUMNS": "1000"}  # so that rich does not wrap the error line
-    return subprocess.run([sys.executable, "-m", "slam_pr.cli", *args], capture_output=True, text=True, cwd=cwd,
-                          env=env)
-
-
-def test_cli_errors_are_one_line_and_an_export_is_never_destroyed(exported, tmp_path) -> None:
+def test_cli_errors_are_one_line_and_an_export_is_never_destroyed(exported, tmp_path, slam_pr_cli) -> None:
     sim, map_dir, export_dir = exported
     # a folder that is not a map
-    res = _cli("export", str(sim.bag), "--map", str(tmp_path), "--out", str(tmp_path / "x"), "-q", cwd=tmp_path)
+    res = slam_pr_cli("export", str(sim.bag), "--map", str(tmp_path), "--out", str(tmp_path / "x"), "-q", cwd=tmp_path)
     assert res.returncode == 1 and "trajectory.tum" in res.stderr and "Traceback" not in res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
 
@@ -248,7 +239,7 @@ def test_cli_errors_are_one_line_and_an_export_is_never_destroyed(exported, tmp_
     other.mkdir()
     stamps, poses = read_tum(map_dir / "trajectory.tum")
     write_tum(other / "trajectory.tum", stamps + 1, poses)
-    res = _cli("export", str(sim.bag), "--map", str(other), "--out", str(tmp_path / "y"), "-q", cwd=tmp_path)
+    res = slam_pr_cli("export", str(sim.bag), "--map", str(other), "--out", str(tmp_path / "y"), "-q", cwd=tmp_path)
     assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
     assert len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert str(other / "trajectory.tum") in res.stderr and str(sim.bag) in res.stderr
@@ -256,17 +247,17 @@ def test_cli_errors_are_one_line_and_an_export_is_never_destroyed(exported, tmp_
 
     # an existing export stays as it was without --overwrite ...
     before = {p: p.stat().st_mtime_ns for p in export_dir.rglob("*")}
-    res = _cli("export", str(sim.bag), "--map", str(map_dir), "--out", str(export_dir), "-q", cwd=tmp_path)
+    res = slam_pr_cli("export", str(sim.bag), "--map", str(map_dir), "--out", str(export_dir), "-q", cwd=tmp_path)
     assert res.returncode == 1 and "not empty" in res.stderr and "--overwrite" in res.stderr
     assert {p: p.stat().st_mtime_ns for p in export_dir.rglob("*")} == before
     # ... also when asked of slam-pr map, which refuses before it maps
-    res = _cli("map", str(sim.bag), "--out", str(tmp_path / "map2"), "--export-horto", str(export_dir), "-q",
-               cwd=tmp_path)
+    res = slam_pr_cli("map", str(sim.bag), "--out", str(tmp_path / "map2"), "--export-horto", str(export_dir), "-q",
+                      cwd=tmp_path)
     assert res.returncode == 1 and "not empty" in res.stderr and not (tmp_path / "map2").exists()
     assert {p: p.stat().st_mtime_ns for p in export_dir.rglob("*")} == before
     # ... and so does the map when an export would replace it
-    res = _cli("export", str(sim.bag), "--map", str(map_dir), "--out", str(map_dir.parent), "--overwrite", "-q",
-               cwd=tmp_path)
+    res = slam_pr_cli("export", str(sim.bag), "--map", str(map_dir), "--out", str(map_dir.parent), "--overwrite", "-q",
+                      cwd=tmp_path)
     assert res.returncode == 1 and "replace" in res.stderr and (map_dir / "trajectory.tum").is_file()
 
 

@@ -305,19 +305,13 @@ def test_a_new_run_replaces_the_earlier_runs_outputs_as_one_set(mapped, tmp_path
         (["--config", "near.yaml"], "no scan has the 100 points within range"),
     ],
 )
-def test_bad_map_input_is_one_clear_error_line(small_bag, tmp_path, args, message) -> None:
-    import subprocess
-    import sys
-
+def test_bad_map_input_is_one_clear_error_line(small_bag, tmp_path, slam_pr_cli, args, message) -> None:
     (tmp_path / "binary.yaml").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     (tmp_path / "binary.json").write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
     (tmp_path / "device.yaml").write_text("descriptor:\n  device: gpu0\n")
     (tmp_path / "near.yaml").write_text("odometry:\n  min_range: 1.0\n  max_range: 1.01\n")  # no point in range
     out = tmp_path / "map"
-    res = subprocess.run(
-        [sys.executable, "-m", "slam_pr.cli", "map", str(small_bag.bag), "--out", str(out), "-q", *args],
-        capture_output=True, text=True, cwd=tmp_path,
-    )
+    res = slam_pr_cli("map", small_bag.bag, "--out", out, "-q", *args, cwd=tmp_path)
     assert res.returncode == 1, res.stderr
     assert message in res.stderr and "Traceback" not in res.stderr
     assert not out.exists() or not any(out.iterdir())
@@ -555,12 +549,10 @@ def test_the_plugin_api_refuses_input_it_would_get_wrong() -> None:
         cfg.odometry.min_range = 15.0
 
 
-def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path) -> None:
+def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path, slam_pr_cli) -> None:
     """A HORTO point_cloud/ folder (or any folder of .bin/.ply/.pcd with timestamps.txt): one
     pose per file at the folder's stamps, and a bad file named, or skipped with --skip-bad."""
     import shutil
-    import subprocess
-    import sys
 
     from slam_pr.io.tum import read_tum
     from slam_pr.sim.sequence import simulate
@@ -572,8 +564,7 @@ def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path) -> None:
     stamps, _ = read_tum(sim.out_dir / "ground_truth.tum")
 
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "slam_pr.cli", "map", str(folder), "-q", *map(str, args)],
-                              capture_output=True, text=True)
+        return slam_pr_cli("map", folder, "-q", *args)
 
     res = run("--out", tmp_path / "map", "--descriptor", "scancontext")
     assert res.returncode == 0, res.stderr
