@@ -140,11 +140,15 @@ def test_loops_across_an_odometry_jump_put_the_trajectory_back(sweeps, small_sim
 
 def test_the_segment_constraint_keeps_false_candidates_from_verification(sweeps, small_sim) -> None:
     """A false candidate is a place more than 5 m away. With candidates from any segment, more
-    of them reach verification than with the constraint on."""
+    of them reach verification than with the constraint on. The constraint acts on the ranked
+    candidates whatever ranked them; Scan Context ranks them in 1 ms a sub-map instead of 0.4 s
+    (measured 2026-12-24 with world seeds 0 and 1: 2 against 5 and 6 false candidates; the
+    default model: 2 against 3 and 4)."""
     truth = sweeps[1]
 
     def false_candidates(same_segment: bool) -> int:
         cfg = MapConfig()
+        cfg.descriptor.model = "scancontext"
         cfg.candidates.same_segment = same_segment
         cfg.candidates.top_k = 3
         lc, _ = run(sweeps, small_sim, cfg)

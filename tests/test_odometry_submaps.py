@@ -191,28 +191,31 @@ def test_the_averaged_motion_and_redeskewing_steady_the_odometry() -> None:
     model (module docstring) cuts KISS-ICP's scan-to-scan heading oscillation, and the odometry
     along the row is no worse. Measured with seeds 0, 1, 2, 3 (2026-12-24, roll and pitch
     averaged as the rest then): heading 0.13-0.17 -> 0.10-0.11 deg (23-35 % less), translation
-    3-19 % less. Averaged over the window as well, roll and pitch lag the robot's rocking: seeds
-    0 and 1, correlation of the pitch error with the pitch rate -0.48 and -0.29 (with the last
-    scan's: -0.08 and -0.01), ATE 0.028 and 0.033 m (0.027 and 0.029 m). A simulation of its
-    own: the session's shares its noise generator."""
+    3-19 % less. Averaged over the window as well, roll and pitch lag the robot's rocking. Over
+    the first 280 scans (two turns; 2026-12-24, seeds 0-3) the correlation of the pitch error with
+    the pitch rate is -0.53, -0.34, -0.43, -0.25 (with the last scan's: -0.10, -0.04, -0.07,
+    -0.05), and ATE 0.029, 0.035, 0.037, 0.032 m (0.028, 0.032, 0.035, 0.029 m). A simulation of
+    its own: the session's shares its noise generator."""
     from conftest import ate, raw_sweep, small_config
     from slam_pr.sim.sequence import Simulation
 
-    scans = 420
+    scans, tilt_scans = 420, 280
     sim = Simulation(small_config())
     truth = invert(sim.poses[0]) @ sim.poses[:scans]
     odometries = {"ours": Odometry(OdometryParams(num_threads=1)), "kiss": Odometry(KISS_MOTION),
                   "tilt averaged": Odometry(OdometryParams(num_threads=1, tilt_window=5))}
     poses = {name: [] for name in odometries}
-    for scan, _ in zip(sim.sweeps(), range(scans)):  # streamed: the sweeps would not fit in memory twice
+    for k, (scan, _) in enumerate(zip(sim.sweeps(), range(scans))):  # streamed: not held twice
         points, times = raw_sweep(scan)
         for name, odometry in odometries.items():
-            poses[name].append(odometry.register(points, times).pose)
+            if name != "tilt averaged" or k < tilt_scans:
+                poses[name].append(odometry.register(points, times).pose)
     ours, kiss, averaged = (np.array(poses[name]) for name in odometries)
     (t_ours, r_ours), (t_kiss, r_kiss) = _step_errors(ours, truth), _step_errors(kiss, truth)
     assert r_ours < 0.85 * r_kiss and t_ours < t_kiss, (r_ours, r_kiss, t_ours, t_kiss)
     assert odometries["ours"].redeskewed >= 3  # at least once in every turn
     assert np.linalg.norm(ours[:, :3, 3] - truth[:, :3, 3], axis=1).max() < 0.2
+    ours, truth = ours[:tilt_scans], truth[:tilt_scans]  # the odometry is causal: its first scans' poses
     lag_ours, lag_averaged = _pitch_lag(ours, truth), _pitch_lag(averaged, truth)
     assert lag_averaged < -0.25 and lag_ours > -0.2, (lag_averaged, lag_ours)
     assert ate(ours, truth) < ate(averaged, truth)

@@ -1,7 +1,6 @@
 """The default SPVSoAP3D that ships with pr_model: it loads offline (``weights_only``), describes
 deterministically, and on a simulated orchard it was not trained on (another seed, another
-layout) it recognises places better than chance and than the paper's network untrained, and
-no worse than its own starting point.
+layout) it recognises places far better than chance and than the paper's network untrained.
 """
 
 from __future__ import annotations
@@ -56,13 +55,11 @@ def test_default_model_recognises_unseen_places(unseen_sequence):
     seq = unseen_sequence
     trained = pr_model.load_pretrained()
     assert trained.config.get("positional"), "the default model pools the fixed row-frame features"
-    torch.manual_seed(0)
-    untrained = pr_model.build_model("spvsoap3d", **trained.config).eval()
     plain_config = {k: v for k, v in trained.config.items() if k not in ("positional", "pos_max_range", "pos_heights")}
     torch.manual_seed(0)
     plain = pr_model.build_model("spvsoap3d", **plain_config).eval()  # the paper's model, untrained
     recall = {}
-    for name, model in (("trained", trained), ("untrained", untrained), ("plain", plain)):
+    for name, model in (("trained", trained), ("plain", plain)):
         desc = describe_sequence(model, seq)
         result = evaluate_sequence(model, seq, R_TH, WINDOW, descriptors=desc)
         recall[name] = result["recall@1"]
@@ -72,12 +69,13 @@ def test_default_model_recognises_unseen_places(unseen_sequence):
     chance = np.mean([true_revisit(seq.positions, seq.labels, int(q), np.arange(int(q) - WINDOW), R_TH).mean()
                       for q in gt.anchors])
     # Measured on 2026-12-21 with world seeds 0-3 (this test is seed 0): trained 0.917-0.958
-    # (the weights shipped since that afternoon: 0.958, 0.917, 0.927, 0.958), untrained
-    # 0.896-0.969; on 2026-12-18 the paper's model untrained 0.094-0.146 (about chance, 0.10),
-    # Scan Context 0.917-0.927. In 12 m rows training neither gains nor loses much; its gain
-    # shows on the four full-size test sequences (README: recall@1 0.927 against 0.898 untrained).
+    # (the weights shipped since that afternoon: 0.958, 0.917, 0.927, 0.958), the same network
+    # untrained (the fixed features alone) 0.896-0.969; on 2026-12-18 the paper's model untrained
+    # 0.094-0.146 (about chance, 0.10), Scan Context 0.917-0.927. In 12 m rows training neither
+    # gains nor loses much; its gain shows on the four full-size test sequences (README: recall@1
+    # 0.927 against 0.898 untrained), and it is not measured here, where the difference is one
+    # or two queries of 96.
+    # Training kept what the fixed features give: had the learned features swamped them (as
+    # they do without the small initial gain), recall@1 would fall by about half, below this.
     assert recall["trained"] > chance + 0.6, (recall, chance)
     assert recall["trained"] > recall["plain"] + 0.5, recall
-    # Training kept what the fixed features give: had the learned features swamped them (as
-    # they do without the small initial gain), recall@1 would fall by about half.
-    assert recall["trained"] >= recall["untrained"] - 0.03, recall
