@@ -215,6 +215,30 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     run = json.loads((out / "run.json").read_text())
     assert run["odometry_jumps"] == [] and run["counts"]["odometry_jumps"] == 0
     assert "odometry jumps" not in res.output
+    assert run["counts"]["scans_without_times"] == 0 and run["warnings"] == []
+
+
+def test_a_bag_without_per_point_times_is_mapped_with_a_warning_that_it_was_not_deskewed(small_sim, tmp_path) -> None:
+    """Clouds without a time field (a driver that drops it, a filter that strips it) cannot be
+    deskewed; the map is still made, and run.json and the console say which scans went undeskewed."""
+    from numpy.lib import recfunctions
+
+    from slam_pr.io.bag_writer import BagWriter
+    from slam_pr.mapping.map_bag import map_bag
+
+    bag = tmp_path / "untimed.bag"
+    with BagWriter(bag, "ros1") as writer:
+        for scan, _ in zip(small_sim.sweeps(), range(12)):
+            writer.write_pointcloud("/points", recfunctions.drop_fields(scan.records, "time", usemask=False),
+                                    scan.stamp_ns, "velodyne")
+    cfg = MapConfig()
+    cfg.descriptor.model = "scancontext"
+    run = map_bag(bag, tmp_path / "map", config=cfg).run
+    assert run["counts"]["scans"] == run["counts"]["scans_without_times"] == 12
+    assert len(run["warnings"]) == 1 and "untimed.bag: topic /points: 12 of 12 scans have no per-point time" in \
+        run["warnings"][0] and "without deskewing" in run["warnings"][0]
+    cfg.odometry.deskew = False  # asked for: nothing to warn of
+    assert map_bag(bag, tmp_path / "map", config=cfg).run["warnings"] == []
 
 
 def test_the_cli_reports_where_the_odometry_jumped(small_bag, tmp_path) -> None:

@@ -94,8 +94,9 @@ def map_bag(
             check_fixes_near(segments.segments, fixes, segments_file, reader, gnss_topic)
         fix_span = (len(fixes), fixes[-1][0], fixes[0][0]) if fixes else None
         offset_ns = round(config.gnss.time_offset_s * 1e9)
-        total = len(reader)
+        total, read, untimed = len(reader), 0, 0
         for i, scan in enumerate(reader):
+            read, untimed = read + 1, untimed + (scan.times is None)
             while fixes and fixes[-1][0] - offset_ns <= scan.stamp_ns:
                 lc.add_gnss(*fixes.pop())
             if given is None:
@@ -134,12 +135,14 @@ def map_bag(
         "odometry": "KISS-ICP" if given is None else str(given.path),
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
         "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged),
+                                   "scans_without_times": untimed,
                                    **({"scans_outside_odometry": given.outside} if given is not None else {})},
         "skipped": [m._asdict() for m in skipped.messages],
         "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),
         **({"gnss_check": result.gnss_check.to_dict()} if result.gnss_check else {}),
-        "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings],
+        "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings]
+        + _untimed_warning(reader.name, scan_topic, untimed, read, bag, config),
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
         "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),
@@ -242,6 +245,19 @@ def check_fixes_near(segments: Segments, fixes, path, reader, topic: str) -> Non
     if gap > FAR_M:
         raise InputError(f"no fix comes within {gap / 1000:.1f} km of the segments of {path}: [lon, lat] swapped, "
                          "the wrong datum, or another site's segments?", file=reader.name, topic=topic)
+
+
+def _untimed_warning(name: str, topic: str, untimed: int, scans: int, bag: PathsLike, config: MapConfig) -> list[str]:
+    """A bag whose clouds carry no per-point time cannot be deskewed: say so, once. (A folder of
+    scan files never has them; its scans are taken as they are.)"""
+    from slam_pr.io.pointcloud2 import TIME_FIELDS
+    from slam_pr.io.scan_folder import is_scan_folder
+
+    if not untimed or not config.odometry.deskew or is_scan_folder(bag):
+        return []
+    return [f"{name}: topic {topic}: {untimed} of {scans} scans have no per-point time field "
+            f"({', '.join(TIME_FIELDS)}), so they were registered without deskewing; a sensor moving "
+            "during its sweep leaves those scans skewed by that motion"]
 
 
 def _open_input(bag: PathsLike, topic: str | None, skip_bad: bool):
