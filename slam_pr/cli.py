@@ -131,7 +131,7 @@ def info(
     bag: list[Path] = typer.Argument(..., help="Bag file(s) (ROS 1 .bag, split bags) or a ROS 2 / mcap bag."),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Summarise what can be read of a damaged bag."),
 ) -> None:
-    """Topics, types, counts, duration, and the detected point-cloud topic of a bag."""
+    """Topics, types, counts, duration, the detected point-cloud topic of a bag and its fields."""
     from slam_pr.io.bag import bag_info
 
     typer.echo(bag_info(bag, skip_bad=skip_bad).format())

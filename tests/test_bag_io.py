@@ -83,6 +83,8 @@ def test_round_trip_every_format(tmp_path, fmt, compress):
     assert info.duration == pytest.approx(0.4, abs=1e-6)
     assert info.pointcloud_topic == TOPIC and info.pointcloud_candidates == [TOPIC]
     assert TOPIC in info.format() and "nav_msgs/msg/Odometry" in str(info)
+    assert info.pointcloud_fields[:3] == ["x", "y", "z"] and "t" in info.pointcloud_fields
+    assert "(per-point time: t)" in info.format()
     assert info.storage == {"ros1": "ros1", "ros2": "ros2 sqlite3", "mcap": "ros2 mcap"}[fmt]
 
 

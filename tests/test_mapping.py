@@ -220,9 +220,11 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
 
 def test_a_bag_without_per_point_times_is_mapped_with_a_warning_that_it_was_not_deskewed(small_sim, tmp_path) -> None:
     """Clouds without a time field (a driver that drops it, a filter that strips it) cannot be
-    deskewed; the map is still made, and run.json and the console say which scans went undeskewed."""
+    deskewed; ``slam-pr info`` says so, the map is still made, and run.json and the console say
+    which scans went undeskewed."""
     from numpy.lib import recfunctions
 
+    from slam_pr.io.bag import bag_info
     from slam_pr.io.bag_writer import BagWriter
     from slam_pr.mapping.map_bag import map_bag
 
@@ -231,6 +233,8 @@ def test_a_bag_without_per_point_times_is_mapped_with_a_warning_that_it_was_not_
         for scan, _ in zip(small_sim.sweeps(), range(12)):
             writer.write_pointcloud("/points", recfunctions.drop_fields(scan.records, "time", usemask=False),
                                     scan.stamp_ns, "velodyne")
+    assert "point fields: x y z intensity ring (no per-point time (t, time, timestamp, offset_time): the scans " \
+        "cannot be deskewed)" in bag_info(bag).format()
     cfg = MapConfig()
     cfg.descriptor.model = "scancontext"
     run = map_bag(bag, tmp_path / "map", config=cfg).run

@@ -37,7 +37,7 @@ from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_typestore
 
 from slam_pr.errors import InputError
-from slam_pr.io.pointcloud2 import decode
+from slam_pr.io.pointcloud2 import TIME_FIELDS, decode
 from slam_pr.io.salvage import ScannedSource
 from slam_pr.scan import Scan
 
@@ -100,6 +100,7 @@ class BagInfo:
     pointcloud_topic: str | None
     pointcloud_candidates: list[str]
     damaged: list[str]
+    pointcloud_fields: list[str] | None = None  # of the point-cloud topic's first message
 
     @property
     def duration(self) -> float:
@@ -128,6 +129,11 @@ class BagInfo:
         if self.pointcloud_topic is not None:
             empty = any(t.name == self.pointcloud_topic and t.count == 0 for t in self.topics)
             lines.append(f"point cloud topic: {self.pointcloud_topic}{' (no messages)' if empty else ''}")
+            if self.pointcloud_fields is not None:
+                time_name = next((n for n in TIME_FIELDS if n in self.pointcloud_fields), None)
+                deskew = (f"per-point time: {time_name}" if time_name else
+                          f"no per-point time ({', '.join(TIME_FIELDS)}): the scans cannot be deskewed")
+                lines.append(f"point fields: {' '.join(self.pointcloud_fields)} ({deskew})")
         elif self.pointcloud_candidates:
             lines.append(f"point cloud topic: choose one of {', '.join(self.pointcloud_candidates)}")
         else:
@@ -144,10 +150,16 @@ def open_bag(paths: PathsLike, *, topic: str | None = None, skip_bad: bool = Fal
 
 
 def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
-    """Summarise the topics, counts and time span of a bag without reading its messages."""
+    """Summarise the topics, counts and time span of a bag, and the fields of its point clouds
+    (from the first message of the point-cloud topic, the only message read)."""
     with BagReader(paths, skip_bad=skip_bad) as reader:
         candidates = _pointcloud_topics(reader.topics)
+        fields = None
+        if len(candidates) == 1 and reader.counts[candidates[0]]:
+            first = next(reader.messages(candidates[0]), None)
+            fields = None if first is None else [f.name for f in first[2].fields]
         return BagInfo(
+            pointcloud_fields=fields,
             paths=reader.paths,
             storage=reader.storage,
             topics=[TopicSummary(n, t, reader.counts[n]) for n, t in reader.topics.items()],
