@@ -358,25 +358,42 @@ def test_an_error_in_a_split_bag_gives_the_index_within_its_file_too(tmp_path):
         list(reader)
 
 
-def test_undeserializable_message_is_reported_and_skippable(tmp_path):
-    path = tmp_path / "garbage.bag"
+def _bag_with_garbage(path, bad: int):
+    """Three clouds on TOPIC, message ``bad`` three bytes of garbage."""
     store = BagWriter(path, "ros1").typestore
     msg_type = store.types["sensor_msgs/msg/PointCloud2"]
     with Writer1(path) as writer:
         conn = writer.add_connection(TOPIC, msg_type.__msgtype__, typestore=store)
         for k in range(3):
-            if k == 1:
+            if k == bad:
                 writer.write(conn, T0 + k * DT, b"\x01\x02\x03")
                 continue
             m = encode(cloud_records(k), stamp_ns=T0 + k * DT, frame_id="os_sensor",
                        msg_type=msg_type)
             writer.write(conn, T0 + k * DT, store.serialize_ros1(m, msg_type.__msgtype__))
+    return path
+
+
+def test_undeserializable_message_is_reported_and_skippable(tmp_path):
+    path = _bag_with_garbage(tmp_path / "garbage.bag", bad=1)
     with open_bag(path) as reader:
         with pytest.raises(InputError, match="message 1: cannot deserialize"):
             list(reader)
     with open_bag(path, skip_bad=True) as reader:
         assert [s.stamp_ns for s in reader] == [T0, T0 + 2 * DT]
         assert [(m.topic, m.index) for m in reader.skipped.messages] == [(TOPIC, 1)]
+
+
+def test_info_summarises_a_bag_whose_first_cloud_is_unreadable(tmp_path):
+    """info reads the first cloud for its fields; garbage there is reported in its line, not
+    raised, since summarising a damaged bag is what info is for. With --skip-bad the next cloud
+    gives the fields."""
+    path = _bag_with_garbage(tmp_path / "garbage.bag", bad=0)
+    info = bag_info(path)
+    assert [(t.name, t.count) for t in info.topics] == [(TOPIC, 3)] and info.pointcloud_fields is None
+    text = info.format()
+    assert "point fields: unknown, the first message is unreadable" in text and "cannot deserialize" in text
+    assert "(per-point time: t)" in bag_info(path, skip_bad=True).format()
 
 
 def test_directory_permissions_are_not_private(tmp_path):

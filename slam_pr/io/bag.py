@@ -101,6 +101,7 @@ class BagInfo:
     pointcloud_candidates: list[str]
     damaged: list[str]
     pointcloud_fields: list[str] | None = None  # of the point-cloud topic's first message
+    pointcloud_fields_error: str | None = None  # why that message could not be read
 
     @property
     def duration(self) -> float:
@@ -134,6 +135,8 @@ class BagInfo:
                 deskew = (f"per-point time: {time_name}" if time_name else
                           f"no per-point time ({', '.join(TIME_FIELDS)}): the scans cannot be deskewed")
                 lines.append(f"point fields: {' '.join(self.pointcloud_fields)} ({deskew})")
+            elif self.pointcloud_fields_error is not None:
+                lines.append(f"point fields: unknown, the first message is unreadable ({self.pointcloud_fields_error})")
         elif self.pointcloud_candidates:
             lines.append(f"point cloud topic: choose one of {', '.join(self.pointcloud_candidates)}")
         else:
@@ -154,12 +157,14 @@ def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
     (from the first message of the point-cloud topic, the only message read)."""
     with BagReader(paths, skip_bad=skip_bad) as reader:
         candidates = _pointcloud_topics(reader.topics)
-        fields = None
+        fields = error = None
         if len(candidates) == 1 and reader.counts[candidates[0]]:
-            first = next(reader.messages(candidates[0]), None)
-            fields = None if first is None else [f.name for f in first[2].fields]
+            try:
+                first = next(reader.messages(candidates[0]), None)
+                fields = None if first is None else [f.name for f in first[2].fields]
+            except InputError as e:  # a summary of a damaged bag is what info is for
+                error = str(e)
         return BagInfo(
-            pointcloud_fields=fields,
             paths=reader.paths,
             storage=reader.storage,
             topics=[TopicSummary(n, t, reader.counts[n]) for n, t in reader.topics.items()],
@@ -168,6 +173,8 @@ def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
             pointcloud_topic=candidates[0] if len(candidates) == 1 else None,
             pointcloud_candidates=candidates,
             damaged=list(reader.skipped.damaged),
+            pointcloud_fields=fields,
+            pointcloud_fields_error=error,
         )
 
 
