@@ -602,6 +602,7 @@ def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path, slam_pr_cli) -> None:
     assert res.returncode == 0, res.stderr
     got, poses = read_tum(tmp_path / "map" / "trajectory.tum")
     np.testing.assert_array_equal(got, stamps)
+    assert json.loads((tmp_path / "map" / "run.json").read_text())["warnings"] == []  # untimed by nature: no warning
     assert np.isfinite(poses).all()
     (folder / "0000007.bin").write_bytes(b"\0" * 20)  # truncated
     res = run("--out", tmp_path / "bad", "--descriptor", "scancontext")

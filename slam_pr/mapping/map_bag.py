@@ -142,7 +142,7 @@ def map_bag(
         "odometry_jumps": lc.odometry_jumps(),
         **({"gnss_check": result.gnss_check.to_dict()} if result.gnss_check else {}),
         "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings]
-        + _untimed_warning(reader.name, scan_topic, untimed, read, bag, config),
+        + _untimed_warning(reader, scan_topic, untimed, read, config),
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
         "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),
@@ -247,15 +247,16 @@ def check_fixes_near(segments: Segments, fixes, path, reader, topic: str) -> Non
                          "the wrong datum, or another site's segments?", file=reader.name, topic=topic)
 
 
-def _untimed_warning(name: str, topic: str, untimed: int, scans: int, bag: PathsLike, config: MapConfig) -> list[str]:
+def _untimed_warning(reader, topic: str, untimed: int, scans: int, config: MapConfig) -> list[str]:
     """A bag whose clouds carry no per-point time cannot be deskewed: say so, once. (A folder of
-    scan files never has them; its scans are taken as they are.)"""
+    scan files, the reader ``_open_input`` chose for one, never has them; its scans are taken as
+    they are.)"""
     from slam_pr.io.pointcloud2 import TIME_FIELDS
-    from slam_pr.io.scan_folder import is_scan_folder
+    from slam_pr.io.scan_folder import ScanFolderReader
 
-    if not untimed or not config.odometry.deskew or is_scan_folder(bag):
+    if not untimed or not config.odometry.deskew or isinstance(reader, ScanFolderReader):
         return []
-    return [f"{name}: topic {topic}: {untimed} of {scans} scans have no per-point time field "
+    return [f"{reader.name}: topic {topic}: {untimed} of {scans} scans have no per-point time field "
             f"({', '.join(TIME_FIELDS)}), so they were registered without deskewing; a sensor moving "
             "during its sweep leaves those scans skewed by that motion"]
 
