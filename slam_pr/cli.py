@@ -225,6 +225,12 @@ def map_(
     if check:
         notes["GNSS check"] = ("DISAGREES with gnss.time_offset_s / lever_arm_m: see the warning below" if check["disagrees"]
                                else f"the fixes fit the odometry to {check['rms_applied_m']:.2f} m as configured")
+    rounds = run.run.get("refinement")
+    if rounds:
+        notes["refinement"] = "; ".join(
+            f"round {k + 1}: {r['refined']} scans moved (median {100 * r['median_correction_m']:.1f} cm, "
+            f"{r['median_correction_deg']:.2f}°), {r['untrusted']} not trusted, {r['isolated']} without neighbours"
+            for k, r in enumerate(rounds))
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))

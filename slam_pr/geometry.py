@@ -105,6 +105,31 @@ def rotation_angle_deg(r: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0))))
 
 
+def rotation_log(r: np.ndarray) -> np.ndarray:
+    """(..., 3) rotation vectors (axis times angle) of the (..., 3, 3) rotations ``r``, angles
+    below 180 degrees."""
+    r = np.asarray(r, dtype=np.float64)
+    skew = np.stack([r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]], axis=-1)
+    angle = np.arccos(np.clip((np.trace(r, axis1=-2, axis2=-1) - 1.0) / 2.0, -1.0, 1.0))
+    sin = np.sin(angle)
+    scale = np.where(sin > 1e-9, angle / (2.0 * np.where(sin > 1e-9, sin, 1.0)), 0.5)  # 0.5: the small-angle limit
+    return skew * scale[..., None]
+
+
+def rotation_exp(v: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotations of the (..., 3) rotation vectors ``v`` (Rodrigues)."""
+    v = np.asarray(v, dtype=np.float64)
+    angle = np.linalg.norm(v, axis=-1)
+    k = np.zeros(v.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    k = k - np.swapaxes(k, -1, -2)
+    small = angle < 1e-9
+    safe = np.where(small, 1.0, angle)
+    a = np.where(small, 1.0, np.sin(safe) / safe)[..., None, None]
+    b = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)[..., None, None]
+    return np.eye(3) + a * k + b * (k @ k)
+
+
 def fit_yaw_translation(src: np.ndarray, dst: np.ndarray,
                         weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The planar rigid fit (a turn about z and a shift) of points ``src`` onto ``dst``, both

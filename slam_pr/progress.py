@@ -8,10 +8,11 @@ from collections.abc import Callable, Iterator
 
 @contextlib.contextmanager
 def progress_bar(description: str, unit: str = "scans", *, enabled: bool = True) -> Iterator[Callable[..., None]]:
-    """Yield ``update(done, total, info="")``; draws a bar on stderr with ``unit``/s, elapsed,
-    ETA and ``info`` (e.g. loops accepted so far)."""
+    """Yield ``update(done, total, info="", stage=None)``; draws a bar on stderr with ``unit``/s,
+    elapsed, ETA and ``info`` (e.g. loops accepted so far). ``stage``: a later stage of the work
+    (``"refine"``), drawn as a bar of its own below the first."""
     if not enabled:
-        yield lambda done, total, info="": None
+        yield lambda done, total, info="", stage=None: None
         return
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -27,10 +28,14 @@ def progress_bar(description: str, unit: str = "scans", *, enabled: bool = True)
         TextColumn("{task.fields[info]}"),
     )
     with Progress(*columns, console=Console(stderr=True), transient=False) as bar:
-        task = bar.add_task(description, total=None, rate="", info="")
+        tasks = {description: bar.add_task(description, total=None, rate="", info="")}
 
-        def update(done: int, total: int, info: str = "") -> None:
-            elapsed = bar.tasks[0].elapsed or 0.0
+        def update(done: int, total: int, info: str = "", stage: str | None = None) -> None:
+            name = stage or description
+            if name not in tasks:  # a later stage of the same work gets a bar of its own
+                tasks[name] = bar.add_task(name, total=None, rate="", info="")
+            task = tasks[name]
+            elapsed = bar.tasks[task].elapsed or 0.0
             rate = f"{done / elapsed:.1f} {unit}/s" if elapsed > 0 else ""
             bar.update(task, completed=done, total=total, rate=rate, info=info)
 

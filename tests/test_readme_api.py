@@ -58,6 +58,7 @@ def test_the_mapping_api_examples_run_as_written(small_bag, tmp_path, monkeypatc
     exec(compile(blocks[0], "README: Python API, mapping", "exec"), namespace)  # noqa: S102
     first = namespace["result"]
     assert len(first.poses) == len(scans) and first.counts["scans"] == len(scans)
+    assert namespace["refined"].poses.shape == first.poses.shape and len(namespace["refined"].rounds) == 2
     exec(compile(blocks[1], "README: Python API, segments file", "exec"), namespace)  # noqa: S102
     assert namespace["lc"].segments is namespace["segments"]
     exec(compile(blocks[2], "README: Python API, GNSS segments", "exec"), namespace)  # noqa: S102

@@ -11,6 +11,7 @@ from slam_pr.mapping.candidates import CandidateParams
 from slam_pr.mapping.descriptors import DescriptorParams
 from slam_pr.mapping.odometry import OdometryParams
 from slam_pr.mapping.pose_graph import GraphParams
+from slam_pr.mapping.refinement import RefineParams
 from slam_pr.mapping.row_segmenter import RowSegmenterParams
 from slam_pr.mapping.segment_source import GnssParams
 from slam_pr.mapping.submaps import SubmapParams
@@ -33,6 +34,7 @@ class MapConfig(StrictModel):
     verification: VerificationParams = VerificationParams()
     graph: GraphParams = GraphParams()
     gnss: GnssParams = GnssParams()
+    refine: RefineParams = RefineParams()
     output: OutputParams = OutputParams()
     query_delay: int = Field(2, ge=0, le=100, description="sub-maps to wait before querying one (its segment settles)")
 

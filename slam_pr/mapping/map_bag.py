@@ -27,6 +27,7 @@ from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.loop_closure import LoopClosure, MapResult
 from slam_pr.mapping.odometry import MIN_POINTS
 from slam_pr.mapping.outputs import OUTPUTS, STALE, peak_memory_mb, write_outputs
+from slam_pr.mapping.refinement import Refinement, refine
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, load_segments_file
 from slam_pr.segments import Segments
 from slam_pr.trajectory import PoseInterpolator, deskew_scan
@@ -128,6 +129,7 @@ def map_bag(
                          file=reader.name, topic=gnss_topic)
     if progress is not None:  # loops found by the final queries
         progress(total, total, f"{lc.num_accepted} loops")
+    refinement = _refine(bag, topic, skip_bad, result, config, progress) if config.refine.rounds else None
     t = time.perf_counter()
     run = {
         "bag": [str(p) for p in reader.paths],
@@ -143,6 +145,7 @@ def map_bag(
         **({"gnss_check": result.gnss_check.to_dict()} if result.gnss_check else {}),
         "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings]
         + _untimed_warning(reader, scan_topic, untimed, read, config),
+        **({"refinement": [r.to_dict() for r in refinement.rounds]} if refinement is not None else {}),
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
         "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),
@@ -150,6 +153,27 @@ def map_bag(
     }
     paths = write_outputs(out_dir, lc, result, run)
     return MapRun(Path(out_dir), result, lc, run, paths)
+
+
+def _refine(bag: PathsLike, topic: str | None, skip_bad: bool, result: MapResult, config: MapConfig,
+            progress: Callable[..., None] | None) -> Refinement:
+    """``config.refine`` on the loop-closed poses, the scans read again from the bag; the result's
+    poses become the refined ones (``trajectory.tum``), its keyposes and the map stay the graph's."""
+    start = time.perf_counter()
+    index = {int(s): i for i, s in enumerate(result.stamps_ns)}
+
+    def scans():
+        with _open_input(bag, topic, skip_bad) as reader:
+            for scan in reader:
+                i = index.get(scan.stamp_ns)
+                if i is not None:
+                    yield i, scan.points, scan.times
+
+    update = None if progress is None else (lambda done, total, info: progress(done, total, info, stage="refine"))
+    refinement = refine(scans, result.stamps_ns, result.poses, config.refine, update)
+    result.poses = refinement.poses
+    result.timings["refine"] = time.perf_counter() - start
+    return refinement
 
 
 class GivenOdometry:

@@ -6,7 +6,8 @@ trajectory, are removed with the earlier run's outputs: the folder holds one run
 the earlier run's as they were (see :func:`write_outputs`).
 
 - ``odometry.tum``, ``trajectory.tum``: one pose per scan at ``header.stamp`` (KISS-ICP alone,
-  and after loop closure).
+  and after loop closure; with ``refine.rounds``, after refinement too:
+  :mod:`slam_pr.mapping.refinement`).
 - ``loops.csv``: every verified candidate, accepted or not, and why.
 - ``graph.g2o``: the pose graph. ``map.ply``: the optimised map, voxel-downsampled.
 - ``map.png``: a top view of it: the map's points, the segments, the odometry and the
