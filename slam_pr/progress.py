@@ -35,7 +35,7 @@ def progress_bar(description: str, unit: str = "scans", *, enabled: bool = True)
             if name not in tasks:  # a later stage of the same work gets a bar of its own
                 tasks[name] = bar.add_task(name, total=None, rate="", info="")
             task = tasks[name]
-            elapsed = bar.tasks[task].elapsed or 0.0
+            elapsed = next(t for t in bar.tasks if t.id == task).elapsed or 0.0
             rate = f"{done / elapsed:.1f} {unit}/s" if elapsed > 0 else ""
             bar.update(task, completed=done, total=total, rate=rate, info=info)
 

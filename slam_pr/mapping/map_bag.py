@@ -169,7 +169,8 @@ def _refine(bag: PathsLike, topic: str | None, skip_bad: bool, result: MapResult
                 if i is not None:
                     yield i, scan.points, scan.times
 
-    update = None if progress is None else (lambda done, total, info: progress(done, total, info, stage="refine"))
+    # one bar a round ("refine round 1", ...), each with its own rate
+    update = None if progress is None else (lambda done, total, info: progress(done, total, stage=f"refine {info}"))
     refinement = refine(scans, result.stamps_ns, result.poses, config.refine, update)
     result.poses = refinement.poses
     result.timings["refine"] = time.perf_counter() - start
