@@ -13,6 +13,7 @@ from conftest import ate
 from slam_pr.geometry import invert, rotation_angle_deg, rpy_to_matrix
 from slam_pr.io.tum import read_tum, write_tum
 from slam_pr.mapping.refinement import RefineParams, refine, smoothed
+from slam_pr.scan import Scan
 
 
 def _jittered(poses: np.ndarray, seed: int, metres: float = 0.03, degrees: float = 0.3) -> np.ndarray:
@@ -29,18 +30,19 @@ def _jittered(poses: np.ndarray, seed: int, metres: float = 0.03, degrees: float
 
 @pytest.fixture(scope="module")
 def sweeps(orchard_sweeps):
-    """The first 120 sweeps of the small orchard (the robot starts, accelerates and runs its first row)."""
+    """The first 120 sweeps of the small orchard (the robot starts, accelerates and runs its first
+    row) as Scans, and their true poses."""
     scans, truth = orchard_sweeps
-    return scans[:120], truth[:120]
+    return [Scan(p, t, None, stamp) for stamp, p, t in scans[:120]], truth[:120]
 
 
 def test_refinement_removes_most_of_a_scan_to_scan_error(sweeps):
     """Poses with 3 cm / 0.3 degrees of independent error per scan (each axis), the scans
     deskewed along them: one round brings the error below half."""
     scans, truth = sweeps
-    stamps = np.array([s[0] for s in scans])
+    stamps = np.array([s.stamp_ns for s in scans])
     noisy = _jittered(truth, seed=1)
-    result = refine(lambda: ((i, p, t) for i, (_, p, t) in enumerate(scans)), stamps, noisy, RefineParams(rounds=1))
+    result = refine(lambda: enumerate(scans), stamps, noisy, RefineParams(rounds=1))
     before, after = ate(noisy, truth), ate(result.poses, truth)
     assert after < 0.5 * before, (before, after)
     (r,) = result.rounds
@@ -51,10 +53,10 @@ def test_a_registration_that_moves_a_scan_further_than_trusted_leaves_it_where_i
     """A scan placed 1.5 m off is not dragged to wherever its registration ends: the correction is
     beyond ``max_correction_m``, so it keeps its pose, and it is counted."""
     scans, truth = sweeps
-    stamps = np.array([s[0] for s in scans])
+    stamps = np.array([s.stamp_ns for s in scans])
     off = truth.copy()
     off[60, :3, 3] += [1.5, 0.0, 0.0]
-    result = refine(lambda: ((i, p, t) for i, (_, p, t) in enumerate(scans) if 50 <= i < 80), stamps, off,
+    result = refine(lambda: ((i, s) for i, s in enumerate(scans) if 50 <= i < 80), stamps, off,
                     RefineParams(rounds=1, block_scans=1))
     assert np.array_equal(result.poses[60], off[60])
     assert result.rounds[0].untrusted >= 1

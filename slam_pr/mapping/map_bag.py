@@ -167,7 +167,7 @@ def _refine(bag: PathsLike, topic: str | None, skip_bad: bool, result: MapResult
             for scan in reader:
                 i = index.get(scan.stamp_ns)
                 if i is not None:
-                    yield i, scan.points, scan.times
+                    yield i, scan
 
     # one bar a round ("refine round 1", ...), each with its own rate
     update = None if progress is None else (lambda done, total, info: progress(done, total, stage=f"refine {info}"))

@@ -7,8 +7,8 @@ map made of scans with the same lag follows them (docs/mapping.md, "Refinement")
 that fixes a keypose every few metres cannot touch it. Each round:
 
 1. every scan is deskewed along the current trajectory smoothed over ``deskew_smoothing_s``
-   (a moving average of poses: the scan-to-scan jitter of the poses would otherwise skew the
-   sweep with it), downsampled to ``voxel``, with its covariances;
+   (a local quadratic fit of the poses, :func:`smoothed`: the scan-to-scan jitter of the poses
+   would otherwise skew the sweep with it), downsampled to ``voxel``, with its covariances;
 2. for each block of ``block_scans`` consecutive scans, a Gaussian voxel map is made of up to
    ``max_target_scans`` other scans, spread evenly among those within ``radius_m`` of the
    block's middle scan and at least ``min_gap_s`` from it in time, each placed with its current
@@ -36,7 +36,8 @@ from pydantic import Field
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import invert, rotation_angle_deg, rotation_exp, rotation_log
-from slam_pr.trajectory import PoseInterpolator, deskew
+from slam_pr.scan import Scan
+from slam_pr.trajectory import PoseInterpolator, deskew_scan
 
 
 COVARIANCE_NEIGHBOURS = 20
@@ -51,8 +52,8 @@ class RefineParams(StrictModel):
     max_target_scans: int = Field(20, ge=1, le=1000, description="scans in a block's map at most (spread evenly)")
     min_target_scans: int = Field(5, ge=1, description="fewer neighbours than this: the block keeps its poses")
     block_scans: int = Field(20, ge=1, le=1000, description="consecutive scans that share one map")
-    deskew_smoothing_s: float = Field(0.3, ge=0.0, le=5.0, description="s, half-width of the moving average "
-                                      "of the poses the scans are deskewed along (0: the poses as they are)")
+    deskew_smoothing_s: float = Field(0.3, ge=0.0, le=5.0, description="s, half-width of the local quadratic "
+                                      "fit of the poses the scans are deskewed along (0: the poses as they are)")
     max_range: float = Field(40.0, gt=0.0, description="m, returns further than this are left out")
     max_correspondence_m: float = Field(1.0, gt=0.0, description="m, VGICP correspondence distance")
     max_correction_m: float = Field(0.5, gt=0.0, description="m, a larger move is not trusted")
@@ -85,8 +86,8 @@ class Refinement:
     rounds: list[RefineRound]
 
 
-# (points (N, 3) in the sensor frame, times (N,) s relative to the stamp or None) of scan i
-ScanSource = Callable[[], Iterable[tuple[int, np.ndarray, np.ndarray | None]]]
+# (i, the slam_pr.scan.Scan whose pose is poses[i])
+ScanSource = Callable[[], Iterable[tuple[int, Scan]]]
 
 
 def smoothed(stamps_ns: np.ndarray, poses: np.ndarray, half_width_s: float) -> np.ndarray:
@@ -117,7 +118,7 @@ def smoothed(stamps_ns: np.ndarray, poses: np.ndarray, half_width_s: float) -> n
 def refine(scans: ScanSource, stamps_ns: np.ndarray, poses: np.ndarray, params: RefineParams,
            progress: Callable[[int, int, str], None] | None = None) -> Refinement:
     """``params.rounds`` rounds of refinement (module docstring) of ``poses`` ((N, 4, 4), one per
-    stamp). ``scans()`` yields ``(index, points, times)`` for the scans to refine, once per
+    stamp). ``scans()`` yields ``(index, scan)`` for the scans to refine, once per
     round (a bag is read again each time); a scan it does not yield keeps its pose."""
     stamps_ns = np.asarray(stamps_ns, dtype=np.int64)
     poses = np.asarray(poses, dtype=np.float64).copy()
@@ -138,13 +139,12 @@ def _clouds(scans: ScanSource, stamps_ns: np.ndarray, poses: np.ndarray,
     along = smoothed(stamps_ns, poses, params.deskew_smoothing_s)
     trajectory = PoseInterpolator(stamps_ns, along)
     clouds = {}
-    for i, points, times in scans():
-        finite = np.isfinite(points).all(axis=1) & (np.linalg.norm(points, axis=1) <= params.max_range)
-        t = None if times is None else np.nan_to_num(np.asarray(times, dtype=np.float64)[finite])
-        xyz = deskew(points[finite], t, int(stamps_ns[i]), along[i], trajectory)
+    for i, scan in scans():
+        xyz = deskew_scan(scan, along[i], trajectory)[:, :3].astype(np.float64)
+        xyz = xyz[np.linalg.norm(xyz, axis=1) <= params.max_range]
         if len(xyz):
             down = small_gicp.voxelgrid_sampling(xyz, params.voxel, params.num_threads)
-            clouds[i] = np.asarray(down.points(), dtype=np.float64)[:, :3].astype(np.float32)
+            clouds[i] = down.points()[:, :3].astype(np.float32)
     return clouds
 
 
