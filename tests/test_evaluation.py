@@ -122,6 +122,24 @@ def test_a_scale_error_is_its_drift_percentage_and_its_rpe():
     assert M.rpe(ref, ref[:, :3, 3], est, np.eye(4), 300.0)["pairs"] == 0  # longer than the path
 
 
+def test_a_map_too_small_by_a_constant_factor_is_its_scale_error_and_nothing_else():
+    # Odometry biased towards the poses already mapped shrinks the whole map; the rigid fit
+    # counts that as ATE, the Sim(3) fit says it is all scale.
+    ref = lap()
+    shrunk = ref.copy()
+    shrunk[:, :3, 3] *= 1.0 - 500e-6
+    moved = np.einsum("ij,njk->nik", pose(5.0, 2.0, 1.0, yaw_deg=30.0), shrunk)
+    m = measure(ref, moved)
+    assert m.scale["error_ppm"] == pytest.approx(-500.0, abs=1e-3)
+    assert m.scale["ate_rmse_m"] == pytest.approx(0.0, abs=1e-9) and m.ate["rmse"] > 0.01
+    assert measure(ref, ref).scale["error_ppm"] == pytest.approx(0.0, abs=1e-6)
+    # An error that is not a scale stays in the scale-fitted ATE too.
+    bumpy = ref.copy()
+    bumpy[:, 2, 3] += 0.05 * np.sign(np.sin(0.7 * np.arange(len(ref))))
+    b = measure(ref, bumpy)
+    assert abs(b.scale["error_ppm"]) < 500 and b.scale["ate_rmse_m"] == pytest.approx(b.ate["rmse"], rel=0.05)
+
+
 def test_a_heading_bias_is_its_rotation_drift():
     deg_per_m, step = 0.5, 0.5
     ref = straight(401, step)
@@ -362,10 +380,11 @@ def test_the_report_has_valid_figures_json_and_table(evaluated, mapped):
     assert data["headline"]["ate_after_m"] == pytest.approx(evaluated.ate_after)
     assert data["headline"]["precision"] == pytest.approx(evaluated.precision)
     assert data["alignment"] == "SE(3)" and data["reference"]["kind"] == "poses"
-    assert {"ate_m", "rpe_translation_m", "drift", "precision", "recall"} <= set(data["definitions"])
+    assert {"ate_m", "scale", "rpe_translation_m", "drift", "precision", "recall"} <= set(data["definitions"])
     assert data["trajectories"]["odometry"]["association"]["matched"] == len(mapped.stamps)
+    assert data["trajectories"]["optimised"]["scale"]["factor"] == pytest.approx(evaluated.optimised.scale["factor"])
     md = (out / "report.md").read_text()
-    for needle in ("| ATE RMSE m |", "| RPE 10m RMSE m |", "| drift translation % |", "| precision |",
+    for needle in ("| ATE RMSE m |", "| scale error ppm (Sim(3) fit) |", "| RPE 10m RMSE m |", "| drift translation % |", "| precision |",
                    "| recall |", "(top_view.png)", "(translation_error.png)"):
         assert needle in md, needle
     assert f"| {evaluated.ate_after:.3f} |" in md

@@ -35,6 +35,8 @@ DEFINITIONS = {
                  "to the reference's (Umeyama, evo). 'SE(3)': the reference has full poses. 'translation only': the "
                  "reference has positions only (GNSS); the same fit on positions, and only translation errors exist",
     "ate_m": "|R p_est + t - p_ref| per paired pose after the alignment (evo APE, translation part)",
+    "scale": "the same fit with a scale (Sim(3), Umeyama, evo): factor s of s R p_est + t; error_ppm = (1/s - 1) x 1e6, "
+             "positive when the estimate is too large; ate_rmse_m: the ATE RMSE after that fit",
     "rpe_translation_m": "for each reference pose i and the later pose j about delta m of reference path on "
                          "(within 10 %, all pairs; evo RPE): |translation of inv(inv(Q_i) Q_j) inv(P_i) P_j|; "
                          "positions only: |R (p_j - p_i) - (q_j - q_i)|",
@@ -119,6 +121,10 @@ class Evaluation:
                "matched": f"{len(opt.association)} of {opt.association.estimate_records} poses "
                           f"(within {opt.association.tolerance_s} s)",
                "ATE before -> after": f"{m(self.ate_before)} -> {m(self.ate_after)}"}
+        s0 = None if odo is None else odo.scale
+        out["scale error before -> after"] = (
+            f"{m(s0 and s0['error_ppm'], '{:+.0f} ppm')} -> {m(opt.scale['error_ppm'], '{:+.0f} ppm')} "
+            f"(ATE with the scale fitted: {m(s0 and s0['ate_rmse_m'])} -> {m(opt.scale['ate_rmse_m'])})")
         for key in opt.rpe:
             before = None if odo is None else odo.rpe[key]["rmse"]
             out[f"RPE {key} before -> after"] = f"{m(before, '{:.4f} m')} -> {m(opt.rpe[key]['rmse'], '{:.4f} m')}"

@@ -26,6 +26,14 @@ RPE (translation)
     of ``inv(inv(Q_i) Q_j) inv(P_i) P_j`` (``Q`` reference, ``P`` estimate), metres. With a
     position-only reference: ``|R (p_j - p_i) - (q_j - q_i)|`` (``R`` the alignment's rotation).
 
+Scale
+    The same Umeyama fit with a scale (Sim(3), evo's ``umeyama_alignment(..., with_scale=True)``):
+    ``factor`` is the ``s`` of ``s R p_est + t``, ``error_ppm`` is ``(1 / s - 1) 1e6`` (positive:
+    the estimate is too large; -500 ppm is a map 2.5 cm short over 50 m), and ``ate_rmse_m`` the
+    ATE RMSE after that fit. Odometry whose registration is biased towards the poses already
+    mapped makes a map too small by a constant factor, which loops cannot see; the SE(3) ATE
+    counts it, and this says how much of it is scale.
+
 KITTI drift (as the KITTI odometry devkit, with lengths suited to rows)
     Segments start at the first paired pose of every ``step_m`` (1 m) of reference path and end
     at the first pose at least ``L`` m of reference path further, for ``L`` in ``lengths``
@@ -127,6 +135,18 @@ def umeyama(est_positions: np.ndarray, ref_positions: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = r, t
     return T
+
+
+def scale_fit(est_positions: np.ndarray, ref_positions: np.ndarray) -> dict:
+    """The Sim(3) fit of ``est_positions`` to ``ref_positions`` ((N, 3) each; module docstring,
+    "Scale"): ``factor``, ``error_ppm`` and ``ate_rmse_m``."""
+    from evo.core.geometry import umeyama_alignment
+
+    est, ref = np.asarray(est_positions, float), np.asarray(ref_positions, float)
+    r, t, s = umeyama_alignment(est.T, ref.T, True)
+    residual = s * est @ r.T + t - ref
+    return {"factor": float(s), "error_ppm": float((1.0 / s - 1.0) * 1e6),
+            "ate_rmse_m": float(np.sqrt(np.mean(np.sum(residual ** 2, axis=1))))}
 
 
 def statistics(errors: np.ndarray) -> dict:
@@ -250,6 +270,7 @@ class TrajectoryMetrics:
     association: Association
     alignment: np.ndarray  # (4, 4) estimate frame -> reference frame
     ate: dict
+    scale: dict  # scale_fit
     rpe: dict[str, dict]
     drift: dict
     path_m: float  # the estimate's own path length (all poses)
@@ -258,7 +279,7 @@ class TrajectoryMetrics:
     distance: np.ndarray = field(repr=False)  # (M,) reference path distance at each paired pose
 
     def to_dict(self) -> dict:
-        return {"association": self.association.to_dict(), "path_m": self.path_m, "ate_m": self.ate,
+        return {"association": self.association.to_dict(), "path_m": self.path_m, "ate_m": self.ate, "scale": self.scale,
                 "rpe_translation_m": self.rpe, "drift": self.drift,
                 "alignment_T_reference_estimate": np.round(self.alignment, 9).tolist()}
 
@@ -293,7 +314,7 @@ def evaluate_trajectory(
     rpes = {f"{d:g}m": rpe(q, q_pos, p, T, d) for d in rpe_deltas}
     drift = kitti_drift(q, q_pos, p, T, drift_lengths, drift_step_m)
     return TrajectoryMetrics(
-        name=name, association=assoc, alignment=T, ate=stats, rpe=rpes, drift=drift,
+        name=name, association=assoc, alignment=T, ate=stats, scale=scale_fit(p[:, :3, 3], q_pos), rpe=rpes, drift=drift,
         path_m=float(path_distances(est_poses[:, :3, 3])[-1]), aligned=aligned, errors=errors,
         distance=path_distances(q_pos),
     )

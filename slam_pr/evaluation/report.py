@@ -140,7 +140,9 @@ def markdown(ev) -> str:
         "|---|---|---|",
     ]
     rows = [("ATE RMSE m", lambda t: _f(t.ate["rmse"])), ("ATE mean m", lambda t: _f(t.ate["mean"])),
-            ("ATE max m", lambda t: _f(t.ate["max"]))]
+            ("ATE max m", lambda t: _f(t.ate["max"])),
+            ("scale error ppm (Sim(3) fit)", lambda t: _f(t.scale["error_ppm"], "{:+.0f}")),
+            ("ATE RMSE m, scale fitted", lambda t: _f(t.scale["ate_rmse_m"]))]
     for key in ev.optimised.rpe:
         rows.append((f"RPE {key} RMSE m", lambda t, k=key: _f(t.rpe[k]["rmse"], "{:.4f}")))
     rows += [("drift translation %", lambda t: _f(t.drift["translation_pct"], "{:.2f}")),
