@@ -491,6 +491,31 @@ def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweep
     assert ate(result.poses, truth) < 0.1 * ate(odometry, truth), (ate(result.poses, truth), ate(odometry, truth))
 
 
+def test_a_fix_taken_before_its_keypose_constrains_where_the_robot_was_then(sweeps, small_sim) -> None:
+    """Every fix here is exact, but stamped 0.1 s (the most ``gnss.max_fix_gap_s`` allows) before
+    the keypose it is given to: 13 cm behind a robot at 1.3 m/s, in whichever direction the row
+    is driven. Taken as the keypose's own position, the fixes pulled the demo orchard's map 6.5 cm
+    back along each row on average (ATE 0.022 -> 0.067 m); carried along the odometry to the
+    fix's stamp, they agree with it."""
+    stamps, truth, clouds, first = sweeps
+    cfg = MapConfig()
+    cfg.graph.gnss = True
+    cfg.candidates.top_k = 1
+    cfg.candidates.max_distance = 1e-12  # no loop candidates: GNSS alone
+    lc = LoopClosure(cfg)
+    lag_ns = 100_000_000
+    fix_times = (stamps - lag_ns - START_NS) * 1e-9
+    enu = small_sim.trajectory.poses(fix_times)[:, :3, 3]  # the world frame is ENU; antenna at the LiDAR
+    speed = np.linalg.norm(np.diff(truth[:, :3, 3], axis=0), axis=1) / np.diff(stamps * 1e-9)
+    assert np.median(speed) * lag_ns * 1e-9 > 0.1  # the fix is over 10 cm behind the keypose
+    for stamp, fix, pose, cloud in zip(stamps, enu, truth, clouds):
+        lc.add_gnss(int(stamp) - lag_ns, fix, np.diag([1e-4, 1e-4, 1e-4]))
+        lc.add_pose(pose, cloud, int(stamp))
+    result = lc.finish()
+    assert result.counts["gnss_factors"] == result.counts["submaps"]
+    assert ate(result.poses, truth) < 0.01, ate(result.poses, truth)
+
+
 def test_map_bag_reads_gnss_fixes_when_the_graph_uses_them(small_bag, tmp_path) -> None:
     from slam_pr.mapping.map_bag import map_bag
 

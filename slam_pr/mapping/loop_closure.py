@@ -40,6 +40,7 @@ from slam_pr.mapping.segment_source import FileSegments, GnssSegments, Trajector
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
 from slam_pr.mapping.verification import verify
 from slam_pr.segments import Segments
+from slam_pr.trajectory import PoseInterpolator
 
 
 @dataclass
@@ -235,13 +236,24 @@ class LoopClosure:
                 if self._gnss_segments:
                     self.segments.add_fix(k, enu, cov)
                 if self.config.graph.gnss and cov is not None:
-                    self.graph.add_gnss(k, enu, cov)
+                    self.graph.add_gnss(k, enu, cov, self._odometry_motion(done[k].scans[0], int(fix_ns[j])))
                     self.counts["gnss_factors"] += 1
             k += 1
         self._keyposes_fixed = k
         # later keyposes lie after this one: fixes more than the gap before it are no one's
         after_ns = self.stamps_ns[done[min(k, len(done) - 1)].scans[0]] - max_gap_ns
         self._fixes = [f for f in self._fixes if f[0] >= after_ns]
+
+    def _odometry_motion(self, scan: int, stamp_ns: int) -> np.ndarray:
+        """(4, 4) the odometry's pose at ``stamp_ns`` in the frame of scan ``scan``'s pose:
+        interpolated between the two scans around ``stamp_ns`` (slerp and lerp), or extrapolated
+        from the two nearest at either end of the scans so far."""
+        stamps = np.asarray(self.stamps_ns, dtype=np.int64)
+        if len(stamps) < 2 or stamp_ns == stamps[scan]:
+            return np.eye(4)
+        hi = int(np.clip(np.searchsorted(stamps, stamp_ns), 1, len(stamps) - 1))
+        pair = PoseInterpolator(stamps[hi - 1:hi + 1], np.array(self.scan_poses[hi - 1:hi + 1]))
+        return invert(self.scan_poses[scan]) @ pair.at_stamp(stamp_ns)
 
     def _check_input(self, kind: str) -> None:
         """One run takes raw scans (KISS-ICP inside) or poses from another odometry, not both:

@@ -52,7 +52,8 @@ Factors
   :meth:`PoseGraph.loop_weights` expose what the final pass made of each loop.
 * GNSS: :func:`gnss_position_factor`, a Python ``CustomFactor`` on ``(T_enu_map, x_i)`` with error
   ``T_enu_map @ x_i @ lever_arm - enu`` (3-vector, metres; the lever arm is ``gnss.lever_arm_m``
-  of the map config) and analytic Jacobians, Gaussian noise
+  of the map config, carried along the odometry from the keypose's stamp to the fix's: a robot at
+  1.3 m/s covers 13 cm in the 0.1 s a fix may be from its keypose) and analytic Jacobians, Gaussian noise
   from the fix's covariance (eigenvalues floored at ``gnss_min_sigma_m``) in a robust kernel
   (Huber by default: fixes are mostly good, multipath outliers are bounded).
 
@@ -265,7 +266,7 @@ class PoseGraph:
         self._odom: list[gtsam.Pose3] = []
         self._edges: list[tuple[int, int, gtsam.Pose3, object]] = []  # Gaussian between factors, for g2o
         self._loops: list[tuple[gtsam.BetweenFactorPose3, object]] = []  # factor, its Gaussian model
-        self._gnss_buffer: list[tuple[int, np.ndarray, np.ndarray]] = []
+        self._gnss_buffer: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []  # key, enu, cov, antenna
         self._num_gnss = 0
         self._aligned = False
 
@@ -353,9 +354,11 @@ class PoseGraph:
         self._edges.append((i, j, measured, gaussian))
         self._loops.append((factor, gaussian))
 
-    def add_gnss(self, i: int, enu: np.ndarray, covariance: np.ndarray) -> None:
+    def add_gnss(self, i: int, enu: np.ndarray, covariance: np.ndarray, motion: np.ndarray | None = None) -> None:
         """Add a GNSS fix of keypose ``i``: antenna position ``enu`` (3,) in metres with its 3x3
-        covariance (m^2). Buffered until the ENU alignment can be initialised (module docstring)."""
+        covariance (m^2). ``motion``: the (4, 4) pose of the sensor at the fix's stamp in the
+        keypose's frame (the odometry's motion between the two stamps; None: the same instant).
+        Buffered until the ENU alignment can be initialised (module docstring)."""
         what = f"GNSS fix of keypose {i}"
         if not self.params.gnss:
             raise ValueError(f"{what}: GNSS is off (GraphParams.gnss=False)")
@@ -366,7 +369,8 @@ class PoseGraph:
         cov = _checked_psd(covariance, 3, f"{what} covariance")
         w, v = np.linalg.eigh(cov)
         cov = (v * np.maximum(w, self.params.gnss_min_sigma_m**2)) @ v.T
-        self._gnss_buffer.append((i, enu, cov))
+        antenna = self.lever_arm if motion is None else motion[:3, :3] @ self.lever_arm + motion[:3, 3]
+        self._gnss_buffer.append((i, enu, cov, antenna))
         if not self._aligned:
             self._try_align()
         if self._aligned:
@@ -374,10 +378,10 @@ class PoseGraph:
                 self._add_gnss_factor(*fix)
             self._gnss_buffer.clear()
 
-    def _add_gnss_factor(self, i: int, enu: np.ndarray, cov: np.ndarray) -> None:
+    def _add_gnss_factor(self, i: int, enu: np.ndarray, cov: np.ndarray, antenna: np.ndarray) -> None:
         p = self.params
         noise = _robust(p.gnss_kernel, p.gnss_kernel_width, gtsam.noiseModel.Gaussian.Covariance(cov))
-        self._add(gnss_position_factor(ALIGN_KEY, i, enu, self.lever_arm, noise), corrections=True)
+        self._add(gnss_position_factor(ALIGN_KEY, i, enu, antenna, noise), corrections=True)
         self._num_gnss += 1
 
     def _try_align(self) -> None:
@@ -388,7 +392,7 @@ class PoseGraph:
             return
         if spread(enu[:, :2]) < p.gnss_init_min_spread_m:
             return
-        src = np.array([self._estimate.atPose3(f[0]).transformFrom(self.lever_arm) for f in self._gnss_buffer])
+        src = np.array([self._estimate.atPose3(f[0]).transformFrom(f[3]) for f in self._gnss_buffer])
         r, _ = fit_yaw_translation(src[:, :2], enu[:, :2])
         rot = gtsam.Rot3.Yaw(float(np.arctan2(r[1, 0], r[0, 0])))
         align = gtsam.Pose3(rot, enu.mean(0) - rot.matrix() @ src.mean(0))
