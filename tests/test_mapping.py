@@ -434,13 +434,18 @@ def test_a_non_finite_descriptor_is_an_error_naming_the_model() -> None:
         describer.describe(np.random.default_rng(0).normal(size=(200, 4)))
 
 
-def test_gnss_factors_remove_drift_without_any_loop(sweeps, small_sim) -> None:
-    stamps, truth, clouds, _ = sweeps
+def gnss_only_loop_closure() -> LoopClosure:
+    """GNSS factors on, and no loop candidates: whatever the map gains, GNSS gave it."""
     cfg = MapConfig()
     cfg.graph.gnss = True
     cfg.candidates.top_k = 1
-    cfg.candidates.max_distance = 1e-12  # no loop candidates: GNSS alone must do it
-    lc = LoopClosure(cfg)
+    cfg.candidates.max_distance = 1e-12
+    return LoopClosure(cfg)
+
+
+def test_gnss_factors_remove_drift_without_any_loop(sweeps, small_sim) -> None:
+    stamps, truth, clouds, _ = sweeps
+    lc = gnss_only_loop_closure()  # GNSS alone must do it
     fixes = small_sim.fixes
     odometry = drifting_odometry(truth)
     for stamp, enu, cov in zip(fixes.stamps_ns + START_NS, fixes.enu, fixes.covariance):
@@ -460,11 +465,7 @@ def test_each_keypose_takes_only_its_nearest_fix_however_fast_the_receiver(sweep
     first, or all of them, would pull the map about by metres. So whether the fixes all come
     first or each as its time comes, between the scans (as from a bag)."""
     stamps, truth, clouds, first = sweeps
-    cfg = MapConfig()
-    cfg.graph.gnss = True
-    cfg.candidates.top_k = 1
-    cfg.candidates.max_distance = 1e-12  # no loop candidates: GNSS alone
-    lc = LoopClosure(cfg)
+    lc = gnss_only_loop_closure()
     odometry = drifting_odometry(truth)
     world = (first @ truth)[:, :3, 3]  # the world frame is ENU; the antenna at the LiDAR's origin
     rng = np.random.default_rng(5)
@@ -498,11 +499,7 @@ def test_a_fix_taken_before_its_keypose_constrains_where_the_robot_was_then(swee
     back along each row on average (ATE 0.022 -> 0.067 m); carried along the odometry to the
     fix's stamp, they agree with it."""
     stamps, truth, clouds, first = sweeps
-    cfg = MapConfig()
-    cfg.graph.gnss = True
-    cfg.candidates.top_k = 1
-    cfg.candidates.max_distance = 1e-12  # no loop candidates: GNSS alone
-    lc = LoopClosure(cfg)
+    lc = gnss_only_loop_closure()
     lag_ns = 100_000_000
     fix_times = (stamps - lag_ns - START_NS) * 1e-9
     enu = small_sim.trajectory.poses(fix_times)[:, :3, 3]  # the world frame is ENU; antenna at the LiDAR
