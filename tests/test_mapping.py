@@ -498,7 +498,7 @@ def test_a_fix_taken_before_its_keypose_constrains_where_the_robot_was_then(swee
     is driven. Taken as the keypose's own position, the fixes pulled the demo orchard's map 6.5 cm
     back along each row on average (ATE 0.022 -> 0.067 m); carried along the odometry to the
     fix's stamp, they agree with it."""
-    stamps, truth, clouds, first = sweeps
+    stamps, truth, clouds, _ = sweeps
     lc = gnss_only_loop_closure()
     lag_ns = 100_000_000
     fix_times = (stamps - lag_ns - START_NS) * 1e-9
