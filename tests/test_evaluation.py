@@ -122,6 +122,27 @@ def test_a_scale_error_is_its_drift_percentage_and_its_rpe():
     assert M.rpe(ref, ref[:, :3, 3], est, np.eye(4), 300.0)["pairs"] == 0  # longer than the path
 
 
+def test_fixes_between_the_scans_are_compared_with_the_estimate_at_their_own_stamps():
+    # A 10 Hz estimate that is exactly right, and 5 Hz fixes, exact too, stamped 30 ms after
+    # every other scan (a receiver on its own clock phase). The robot runs back and forth at up
+    # to 2 m/s, so the pose 30 ms away is up to 6 cm off, in a direction no rigid fit removes.
+    def position(t):
+        return np.stack([20.0 * np.sin(0.1 * t), 0.5 * t, 0.2 * np.sin(0.3 * t)], axis=-1)
+
+    est_stamps = T0_NS + 100_000_000 * np.arange(600, dtype=np.int64)
+    est = np.tile(np.eye(4), (600, 1, 1))
+    est[:, :3, 3] = position((est_stamps - T0_NS) * 1e-9)
+    fix_stamps = T0_NS + 30_000_000 + 200_000_000 * np.arange(299, dtype=np.int64)
+    fixes = position((fix_stamps - T0_NS) * 1e-9)
+    m = M.evaluate_trajectory("est", fix_stamps, fixes, None, est_stamps, est)
+    assert len(m.association) == 299 and m.association.max_dt_s == pytest.approx(0.03)
+    assert m.ate["rmse"] < 1e-3, m.ate
+    # The poses nearest in stamp, as evo pairs them, are centimetres off, aligned or not.
+    near = est[m.association.est_index]
+    aligned = np.einsum("ij,njk->nik", M.umeyama(near[:, :3, 3], fixes), near)
+    assert M.ate(M._poses_of(fixes), aligned)[0]["rmse"] > 0.02
+
+
 def test_a_map_too_small_by_a_constant_factor_is_its_scale_error_and_nothing_else():
     # Odometry biased towards the poses already mapped shrinks the whole map; the rigid fit
     # counts that as ATE, the Sim(3) fit says it is all scale.

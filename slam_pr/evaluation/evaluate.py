@@ -30,7 +30,8 @@ from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 
 DEFINITIONS = {
     "association": "each pose of the sparser trajectory paired with the nearest-stamped pose of the other, "
-                   "when the stamps differ by at most tolerance_s; unpaired poses are left out",
+                   "when the stamps differ by at most tolerance_s; where they differ, the estimate is interpolated "
+                   "at the reference's stamp between its two poses around it; unpaired poses are left out",
     "alignment": "the rigid transform (rotation + translation, no scale) that best fits the estimate's paired positions "
                  "to the reference's (Umeyama, evo). 'SE(3)': the reference has full poses. 'translation only': the "
                  "reference has positions only (GNSS); the same fit on positions, and only translation errors exist",

@@ -3,9 +3,12 @@
 Association
     Each pose of the sparser of the two trajectories is paired with the pose of the other whose
     stamp is nearest, when the two stamps differ by at most ``tolerance_s`` (default 0.05 s;
-    evo's ``sync.matching_time_indices``). A scan trajectory and a ground truth written at the
-    same ``header.stamp`` match exactly; 5 Hz GNSS fixes pair with the nearest 10 Hz scan.
-    Unpaired poses take no part in any metric; the counts are reported.
+    evo's ``sync.matching_time_indices``). Where the two stamps of a pair differ, the estimate is
+    taken at the reference's stamp, interpolated between its two poses around it (slerp and
+    lerp): 5 Hz GNSS fixes between 10 Hz scans would otherwise be compared with a pose up to
+    0.05 s away, 6.5 cm at 1.3 m/s. A scan trajectory and a ground truth written at the same
+    ``header.stamp`` match exactly. Unpaired poses take no part in any metric; the counts are
+    reported.
 
 Alignment
     The estimate is moved onto the reference by the rigid transform (rotation and translation,
@@ -101,6 +104,21 @@ def associate(ref_stamps_ns: np.ndarray, est_stamps_ns: np.ndarray, tolerance_s:
     ri, ei = ri[order], ei[order]
     dt = float(np.abs(ref_s[ri] - est_s[ei]).max()) if len(ei) else 0.0
     return Association(ri, ei, tolerance_s, len(ref), len(est), dt)
+
+
+def estimate_at(est_stamps_ns: np.ndarray, est_poses: np.ndarray, paired: np.ndarray,
+                stamps_ns: np.ndarray) -> np.ndarray:
+    """(M, 4, 4): pose ``paired[m]`` of the estimate, or, where its stamp is not ``stamps_ns[m]``,
+    the estimate interpolated at that stamp between its two poses around it (extrapolated
+    from the first or last two beyond its ends; module docstring, "Association")."""
+    from slam_pr.trajectory import PoseInterpolator
+
+    out = est_poses[paired].copy()
+    moved = np.flatnonzero(est_stamps_ns[paired] != stamps_ns)
+    if len(moved) and len(est_stamps_ns) > 1 and np.all(np.diff(est_stamps_ns) > 0):
+        trajectory = PoseInterpolator(est_stamps_ns, est_poses)
+        out[moved] = trajectory.at((stamps_ns[moved] - est_stamps_ns[0]) * 1e-9)
+    return out
 
 
 def _path(poses: np.ndarray, seconds: np.ndarray | None = None):
@@ -307,10 +325,11 @@ def evaluate_trajectory(
     ri, ei = assoc.ref_index, assoc.est_index
     q_pos = np.asarray(ref_positions, dtype=np.float64)[ri]
     q = None if ref_poses is None else np.asarray(ref_poses, dtype=np.float64)[ri]
-    p = est_poses[ei]
+    p = estimate_at(np.asarray(est_stamps_ns, dtype=np.int64), est_poses, ei,
+                    np.asarray(ref_stamps_ns, dtype=np.int64)[ri])
     T = umeyama(p[:, :3, 3], q_pos)
     aligned = np.einsum("ij,njk->nik", T, est_poses)
-    stats, errors = ate(q if q is not None else _poses_of(q_pos), aligned[ei])
+    stats, errors = ate(q if q is not None else _poses_of(q_pos), np.einsum("ij,njk->nik", T, p))
     rpes = {f"{d:g}m": rpe(q, q_pos, p, T, d) for d in rpe_deltas}
     drift = kitti_drift(q, q_pos, p, T, drift_lengths, drift_step_m)
     return TrajectoryMetrics(
