@@ -8,7 +8,8 @@ truth (as GTJ23 took its ground truth from a GTSAM-optimised SLAM trajectory).
   sensor frame at the scan's ``header.stamp``, deskewed with the trajectory (below);
 - ``tf_poses.txt`` / ``positions.txt``: the optimised poses (map frame: the first scan's odometry
   frame), ``point_cloud_timestamp.txt``: the scans' ``header.stamp`` to the nanosecond;
-- ``gps.txt`` when the bag has ``/gnss``: the fix nearest in time to each scan (stamps shifted by
+- ``gps.txt`` when the bag has ``/gnss``: the fixes interpolated to each scan's stamp where the two
+  around it are at most ``FIX_GAP_NS`` apart (a 5 Hz receiver's), else the fix nearest in time (stamps shifted by
   the map's ``gnss.time_offset_s``), ENU metres at the bag's first fix (the datum is in ``export.json``; not UTM, see :mod:`slam_pr.io.gnss`); NaN
   for a scan with no fix within ``FIX_GAP_NS`` (0.5 s: an outage), not a stale one;
 - ``point_row_labels.pkl``: segment ids from a segments file (``segments_file``, else
@@ -181,8 +182,10 @@ FIX_GAP_NS = 500_000_000  # a scan's fix in gps.txt is at most this far from it 
 
 
 def _gps(reader, topic: str, stamps_ns: np.ndarray, time_offset_s: float = 0.0) -> tuple[np.ndarray | None, dict | None]:
-    """ENU (m, datum = first fix) of the fix nearest in time to each stamp, the fixes' stamps
-    taken to the scans' clock by ``time_offset_s`` (``gnss.time_offset_s``); None without fixes."""
+    """ENU (m, datum = first fix) at each stamp, the fixes' stamps taken to the scans' clock by
+    ``time_offset_s`` (``gnss.time_offset_s``): interpolated between the two fixes around it
+    where they are at most ``FIX_GAP_NS`` apart (the nearest of 5 Hz fixes may be 0.1 s, 13 cm at
+    1.3 m/s, from the scan), else the nearest fix within ``FIX_GAP_NS``; None without fixes."""
     if topic not in reader.topics:
         return None, None
     from slam_pr.io.reference import read_navsatfix
@@ -194,6 +197,12 @@ def _gps(reader, topic: str, stamps_ns: np.ndarray, time_offset_s: float = 0.0) 
     fix_ns = rec.stamps_ns - round(time_offset_s * 1e9)
     idx = _nearest(fix_ns, stamps_ns)
     gps = enu[idx].copy()
+    after = np.searchsorted(fix_ns, stamps_ns, side="right").clip(1, max(len(fix_ns) - 1, 1))
+    before = after - 1
+    span = fix_ns[after] - fix_ns[before]
+    inside = (fix_ns[before] <= stamps_ns) & (stamps_ns <= fix_ns[after]) & (span > 0) & (span <= FIX_GAP_NS)
+    w = ((stamps_ns[inside] - fix_ns[before[inside]]) / span[inside])[:, None]
+    gps[inside] = (1.0 - w) * enu[before[inside]] + w * enu[after[inside]]
     gps[np.abs(fix_ns[idx] - stamps_ns) > FIX_GAP_NS] = np.nan  # an outage: no stale fix
     return gps, datum.to_dict()
 

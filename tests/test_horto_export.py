@@ -85,7 +85,7 @@ def test_the_export_holds_the_trajectory_labels_and_constrained_tuples(exported)
     t_truth, world = read_tum(sim.out_dir / "ground_truth.tum")
     assert seq.gps is not None and seq.gps.shape == (len(seq), 3)
     offset = world[:, :3, 3] - seq.gps
-    assert np.abs(offset - np.median(offset, axis=0)).max() < 0.3  # RTK noise and up to 0.1 s to a fix
+    assert np.abs(offset - np.median(offset, axis=0)).max() < 0.3  # RTK noise (float episodes: decimetres)
 
     info = read_export_info(seq)
     assert info["cloud"] == "scan" and info["labels"].endswith("segments.json")
@@ -286,6 +286,31 @@ def test_the_export_command_derives_segments_from_the_trajectory_without_a_file(
     far = np.bincount(truth[(truth != row) & (truth >= 0)]).argmax()
     turn = np.bincount(seq.labels[(truth == far) & (seq.labels >= 0)]).argmax()
     assert in_row >= 0 and turn != in_row
+
+
+def test_gps_txt_interpolates_5_hz_fixes_to_the_scans_between_them(monkeypatch) -> None:
+    """Exact fixes at 5 Hz and 10 Hz scans 30 ms after every fix's stamp and between two: each
+    scan gets the position at its own stamp, not that of a fix up to 0.1 s (13 cm) away."""
+    import slam_pr.io.reference as reference
+    from slam_pr.horto_export import _gps
+
+    fix_ns = np.arange(50, dtype=np.int64) * 200_000_000
+    north = 1.3 * fix_ns * 1e-9  # 1.3 m/s due north
+    lat = 52.0 + north / 6_371_000.0 * 180.0 / np.pi
+    n = len(fix_ns)
+    records = reference.GnssRecords(fix_ns, lat, np.full(n, 5.0), np.zeros(n), np.zeros((n, 3, 3)),
+                                    np.zeros(n, np.uint8), np.zeros(n, np.int8))
+    monkeypatch.setattr(reference, "read_navsatfix", lambda reader, topic: records)
+
+    class Reader:
+        topics = {"/gnss": "sensor_msgs/msg/NavSatFix"}
+
+    scans = 30_000_000 + np.arange(95, dtype=np.int64) * 100_000_000
+    gps, _ = _gps(Reader(), "/gnss", scans)
+    at_fixes, _ = _gps(Reader(), "/gnss", fix_ns)  # the fixes themselves, in ENU
+    assert np.ptp(np.diff(at_fixes[:, 1])) < 1e-4  # 26 cm north between fixes, steadily
+    np.testing.assert_allclose(gps[:, 1], np.interp(scans, fix_ns, at_fixes[:, 1]), atol=1e-6)
+    assert np.abs(gps[:, 1] - at_fixes[(scans + 100_000_000) // 200_000_000, 1]).max() > 0.08  # nearest: 0.07 s, 9 cm
 
 
 def test_gps_txt_has_no_stale_fix_for_a_scan_in_an_outage(monkeypatch) -> None:
