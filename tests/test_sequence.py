@@ -15,7 +15,7 @@ from slam_pr.io.tum import read_tum
 from pr_model.row_boxes import RowBoxes
 from slam_pr.segments import Segment, Segments
 from slam_pr.sim.config import SensorParams
-from slam_pr.sim.sequence import Simulation, simulate
+from slam_pr.sim.sequence import START_NS, Simulation, simulate
 from tests.conftest import small_config
 
 
@@ -73,6 +73,11 @@ def test_horto_export_has_true_poses_and_segment_labels(tmp_path):
     np.testing.assert_allclose(seq.poses, sim.poses, atol=1e-5)
     np.testing.assert_array_equal(seq.labels, sim.world.segments.label(sim.poses[:, :2, 3]))
     np.testing.assert_array_equal(seq.timestamps, sim.stamps_ns)
+    # gps.txt: the 5 Hz fixes at each 10 Hz scan's own stamp, not the nearest fix's (0.1 s away
+    # for every other scan)
+    fix_ns = START_NS + sim.fixes.stamps_ns
+    at_scans = np.stack([np.interp(seq.timestamps, fix_ns, sim.fixes.enu[:, a]) for a in range(3)], axis=1)
+    np.testing.assert_allclose(seq.gps, at_scans, atol=1e-6)
     cloud = seq.read_scan(5)
     assert cloud.shape[1] == 4 and len(cloud) > 10000
     # The segments in HORTO's row-box form label the path exactly as the polygons do.

@@ -211,10 +211,10 @@ def _simulate_into(config: SimConfig, out_dir: Path, final_bag: Path, horto: boo
 
             gps = None
             if fixes is not None:
-                # The fix nearest in time to each scan, in the world (ENU) frame.
-                idx = np.searchsorted(START_NS + fixes.stamps_ns, sim.stamps_ns).clip(1, len(fixes.stamps_ns) - 1)
-                before = np.abs(START_NS + fixes.stamps_ns[idx - 1] - sim.stamps_ns) < np.abs(START_NS + fixes.stamps_ns[idx] - sim.stamps_ns)
-                gps = fixes.enu[idx - before.astype(int)]
+                # The fixes interpolated to each scan's stamp, in the world (ENU) frame, as
+                # slam-pr export writes gps.txt (the nearest 5 Hz fix may be 0.1 s away).
+                fix_s, scan_s = fixes.stamps_ns * 1e-9, (sim.stamps_ns - START_NS) * 1e-9
+                gps = np.stack([np.interp(scan_s, fix_s, fixes.enu[:, a]) for a in range(3)], axis=1)
             write_sequence(
                 out_dir / "horto", (scan.deskewed() for scan in scans), sim.poses, timestamps=sim.stamps_ns,
                 labels=sim.world.segments.label(sim.poses[:, :2, 3]), gps=gps, overwrite=True,
