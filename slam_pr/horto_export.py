@@ -9,9 +9,9 @@ truth (as GTJ23 took its ground truth from a GTSAM-optimised SLAM trajectory).
 - ``tf_poses.txt`` / ``positions.txt``: the optimised poses (map frame: the first scan's odometry
   frame), ``point_cloud_timestamp.txt``: the scans' ``header.stamp`` to the nanosecond;
 - ``gps.txt`` when the bag has ``/gnss``: the fixes interpolated to each scan's stamp where the two
-  around it are at most ``FIX_GAP_NS`` apart (a 5 Hz receiver's), else the fix nearest in time (stamps shifted by
+  around it are at most ``GPS_TXT_GAP_NS`` apart (a 5 Hz receiver's), else the fix nearest in time (stamps shifted by
   the map's ``gnss.time_offset_s``), ENU metres at the bag's first fix (the datum is in ``export.json``; not UTM, see :mod:`slam_pr.io.gnss`); NaN
-  for a scan with no fix within ``FIX_GAP_NS`` (0.5 s: an outage), not a stale one;
+  for a scan with no fix within ``GPS_TXT_GAP_NS`` (0.5 s: an outage), not a stale one;
 - ``point_row_labels.pkl``: segment ids from a segments file (``segments_file``, else
   ``map_dir/segments.json``), else rows and headlands derived from the trajectory;
 - ``triplet/`` and ``eval/``: training tuples and loop ground truth with the paper's three
@@ -63,6 +63,7 @@ from pr_model.horto import HortoSequence, eval_name, read_sequence, write_sequen
 from slam_pr.errors import ConfigError, InputError
 from slam_pr.geometry import invert
 from slam_pr.io.bag import PathsLike, open_bag
+from slam_pr.io.gnss import GPS_TXT_GAP_NS, nearest_stamp, positions_at
 from slam_pr.io.tum import format_seconds_ns, read_tum
 from slam_pr.mapping.submaps import SubmapParams
 from slam_pr.trajectory import PoseInterpolator, deskew_scan
@@ -164,28 +165,18 @@ def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: 
     source = GnssSegments(segments, params)
     for k, pose in enumerate(poses):
         source.add(pose)
-    nearest = _nearest(fix_stamps, stamps)
+    nearest = nearest_stamp(fix_stamps, stamps)
     for k in np.flatnonzero(np.abs(fix_stamps[nearest] - stamps) <= round(params.max_fix_gap_s * 1e9)):
         source.add_fix(int(k), *fixes[nearest[k]][1:])
     return source.labels()
 
 
-def _nearest(sorted_ns: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
-    """Index into ``sorted_ns`` (ascending, not empty) of the stamp nearest each of
-    ``stamps_ns``; of two equally near, the earlier."""
-    after = np.searchsorted(sorted_ns, stamps_ns).clip(0, len(sorted_ns) - 1)
-    before = (after - 1).clip(0)
-    return np.where(np.abs(sorted_ns[before] - stamps_ns) <= np.abs(sorted_ns[after] - stamps_ns), before, after)
-
-
-FIX_GAP_NS = 500_000_000  # a scan's fix in gps.txt is at most this far from it in time
 
 
 def _gps(reader, topic: str, stamps_ns: np.ndarray, time_offset_s: float = 0.0) -> tuple[np.ndarray | None, dict | None]:
-    """ENU (m, datum = first fix) at each stamp, the fixes' stamps taken to the scans' clock by
-    ``time_offset_s`` (``gnss.time_offset_s``): interpolated between the two fixes around it
-    where they are at most ``FIX_GAP_NS`` apart (the nearest of 5 Hz fixes may be 0.1 s, 13 cm at
-    1.3 m/s, from the scan), else the nearest fix within ``FIX_GAP_NS``; None without fixes."""
+    """ENU (m, datum = first fix) at each stamp (:func:`slam_pr.io.gnss.positions_at`, gaps up to
+    ``GPS_TXT_GAP_NS``), the fixes' stamps taken to the scans' clock by ``time_offset_s``
+    (``gnss.time_offset_s``); None without fixes."""
     if topic not in reader.topics:
         return None, None
     from slam_pr.io.reference import read_navsatfix
@@ -194,17 +185,7 @@ def _gps(reader, topic: str, stamps_ns: np.ndarray, time_offset_s: float = 0.0) 
     if len(rec) == 0:
         return None, None
     enu, datum = rec.enu()  # up is NaN for a fix without altitude
-    fix_ns = rec.stamps_ns - round(time_offset_s * 1e9)
-    idx = _nearest(fix_ns, stamps_ns)
-    gps = enu[idx].copy()
-    after = np.searchsorted(fix_ns, stamps_ns, side="right").clip(1, max(len(fix_ns) - 1, 1))
-    before = after - 1
-    span = fix_ns[after] - fix_ns[before]
-    inside = (fix_ns[before] <= stamps_ns) & (stamps_ns <= fix_ns[after]) & (span > 0) & (span <= FIX_GAP_NS)
-    w = ((stamps_ns[inside] - fix_ns[before[inside]]) / span[inside])[:, None]
-    gps[inside] = (1.0 - w) * enu[before[inside]] + w * enu[after[inside]]
-    gps[np.abs(fix_ns[idx] - stamps_ns) > FIX_GAP_NS] = np.nan  # an outage: no stale fix
-    return gps, datum.to_dict()
+    return positions_at(rec.stamps_ns - round(time_offset_s * 1e9), enu, stamps_ns, GPS_TXT_GAP_NS), datum.to_dict()
 
 
 # --- clouds ---------------------------------------------------------------------------------------
@@ -426,7 +407,7 @@ def export_horto(
             "labels": label_source,
             "gps": None if datum is None else {"frame": "ENU at datum (the bag's first fix)", "topic": gnss_topic,
                                                 "datum": datum, "scans_without_fix": int(np.isnan(gps[:, 0]).sum()),
-                                                "max_fix_gap_s": FIX_GAP_NS / 1e9,
+                                                "max_fix_gap_s": GPS_TXT_GAP_NS / 1e9,
                                                 "time_offset_s": _map_config(map_dir).gnss.time_offset_s,
                                                 "positions": "the antenna's, as fixed (gnss.lever_arm_m not taken off)"},
             "tuples": {**asdict(tuples), "file": tuples.file_name()},

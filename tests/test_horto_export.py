@@ -313,6 +313,14 @@ def test_gps_txt_interpolates_5_hz_fixes_to_the_scans_between_them(monkeypatch) 
     assert np.abs(gps[:, 1] - at_fixes[(scans + 100_000_000) // 200_000_000, 1]).max() > 0.08  # nearest: 0.07 s, 9 cm
 
 
+def test_gps_from_a_single_fix_is_that_fix_near_it_and_nan_beyond() -> None:
+    from slam_pr.io.gnss import positions_at
+
+    gps = positions_at(np.array([10**9]), np.array([[1.0, 2.0, 3.0]]), np.array([9, 12, 20]) * 10**8, 500_000_000)
+    np.testing.assert_array_equal(gps[:2], [[1.0, 2.0, 3.0]] * 2)
+    assert np.isnan(gps[2]).all()
+
+
 def test_gps_txt_has_no_stale_fix_for_a_scan_in_an_outage(monkeypatch) -> None:
     """A scan more than 0.5 s from every fix gets NaN, not the last fix before the outage."""
     import slam_pr.io.reference as reference

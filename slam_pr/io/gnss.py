@@ -22,6 +22,8 @@ COVARIANCE_TYPE_APPROXIMATED = 1
 COVARIANCE_TYPE_DIAGONAL_KNOWN = 2
 COVARIANCE_TYPE_KNOWN = 3
 
+GPS_TXT_GAP_NS = 500_000_000  # a scan's position in a gps.txt is from fixes at most this far from it in time
+
 
 @dataclass(frozen=True)
 class GeodeticDatum:
@@ -71,3 +73,30 @@ def navsatfix_covariance_enu(position_covariance: np.ndarray, covariance_type: i
     if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
         raise ValueError("NavSatFix covariance has a non-finite or negative variance")
     return 0.5 * (cov + cov.T)  # receivers print rounded values; keep the matrix symmetric
+
+
+def nearest_stamp(sorted_ns: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
+    """Index into ``sorted_ns`` (ascending, not empty) of the stamp nearest each of
+    ``stamps_ns``; of two equally near, the earlier."""
+    after = np.searchsorted(sorted_ns, stamps_ns).clip(0, len(sorted_ns) - 1)
+    before = (after - 1).clip(0)
+    return np.where(np.abs(sorted_ns[before] - stamps_ns) <= np.abs(sorted_ns[after] - stamps_ns), before, after)
+
+
+def positions_at(fix_ns: np.ndarray, enu: np.ndarray, stamps_ns: np.ndarray, max_gap_ns: int) -> np.ndarray:
+    """(M, 3) positions of fixes ((N,) ascending stamps, (N, 3) ``enu``) at each of ``stamps_ns``:
+    interpolated between the two fixes around a stamp where they are at most ``max_gap_ns``
+    apart (the nearest of 5 Hz fixes may be 0.1 s, 13 cm at 1.3 m/s, from a 10 Hz scan), else the
+    nearest fix; NaN where no fix is within ``max_gap_ns`` (an outage), not a stale one."""
+    fix_ns, stamps_ns = np.asarray(fix_ns, dtype=np.int64), np.asarray(stamps_ns, dtype=np.int64)
+    idx = nearest_stamp(fix_ns, stamps_ns)
+    out = np.asarray(enu, dtype=np.float64)[idx].copy()
+    if len(fix_ns) > 1:
+        after = np.searchsorted(fix_ns, stamps_ns, side="right").clip(1, len(fix_ns) - 1)
+        before = after - 1
+        span = fix_ns[after] - fix_ns[before]
+        inside = (fix_ns[before] <= stamps_ns) & (stamps_ns <= fix_ns[after]) & (span > 0) & (span <= max_gap_ns)
+        w = ((stamps_ns[inside] - fix_ns[before[inside]]) / span[inside])[:, None]
+        out[inside] = (1.0 - w) * enu[before[inside]] + w * enu[after[inside]]
+    out[np.abs(fix_ns[idx] - stamps_ns) > max_gap_ns] = np.nan
+    return out

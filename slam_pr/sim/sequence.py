@@ -23,7 +23,7 @@ from pr_model.atomic import atomic_write_text, replace_together
 from slam_pr.errors import ConfigError
 from slam_pr.geometry import invert
 from slam_pr.io.bag_writer import BagWriter
-from slam_pr.io.gnss import GeodeticDatum, enu_to_geodetic
+from slam_pr.io.gnss import GPS_TXT_GAP_NS, GeodeticDatum, enu_to_geodetic, positions_at
 from slam_pr.io.tum import write_tum
 from slam_pr.sim import gnss as gnss_sim
 from slam_pr.sim.config import RecordingParams, SimConfig
@@ -211,10 +211,9 @@ def _simulate_into(config: SimConfig, out_dir: Path, final_bag: Path, horto: boo
 
             gps = None
             if fixes is not None:
-                # The fixes interpolated to each scan's stamp, in the world (ENU) frame, as
-                # slam-pr export writes gps.txt (the nearest 5 Hz fix may be 0.1 s away).
-                fix_s, scan_s = fixes.stamps_ns * 1e-9, (sim.stamps_ns - START_NS) * 1e-9
-                gps = np.stack([np.interp(scan_s, fix_s, fixes.enu[:, a]) for a in range(3)], axis=1)
+                # The fixes at each scan's stamp, in the world (ENU) frame, as slam-pr export
+                # writes gps.txt.
+                gps = positions_at(START_NS + fixes.stamps_ns, fixes.enu, sim.stamps_ns, GPS_TXT_GAP_NS)
             write_sequence(
                 out_dir / "horto", (scan.deskewed() for scan in scans), sim.poses, timestamps=sim.stamps_ns,
                 labels=sim.world.segments.label(sim.poses[:, :2, 3]), gps=gps, overwrite=True,
