@@ -222,25 +222,26 @@ def _checked_psd(matrix: np.ndarray, dim: int, what: str) -> np.ndarray:
 
 
 def gnss_position_factor(
-    align_key: int, pose_key: int, enu: np.ndarray, lever_arm: np.ndarray, noise
+    align_key: int, pose_key: int, enu: np.ndarray, antenna: np.ndarray, noise
 ) -> gtsam.CustomFactor:
-    """Factor on ``(T_enu_map, x_i)`` with error ``T_enu_map @ x_i @ lever_arm - enu`` (metres).
+    """Factor on ``(T_enu_map, x_i)`` with error ``T_enu_map @ x_i @ antenna - enu`` (metres);
+    ``antenna``: the antenna's position at the fix's stamp in the keypose's frame.
 
     Jacobians (right perturbations ``x @ Exp([w, v])``, as GTSAM retracts Pose3): for the antenna
-    in the map frame ``p = R_x l + t_x``, ``dp/dw = -R_x [l]x`` and ``dp/dv = R_x``; for
+    in the map frame ``p = R_x l + t_x`` (``l`` the antenna), ``dp/dw = -R_x [l]x`` and ``dp/dv = R_x``; for
     ``q = R_a p + t_a``, ``dq/dw_a = -R_a [p]x``, ``dq/dv_a = R_a`` and ``dq/dx = R_a dp/dx``.
     """
     enu = np.asarray(enu, dtype=np.float64).copy()
-    lever = np.asarray(lever_arm, dtype=np.float64).copy()
+    antenna = np.asarray(antenna, dtype=np.float64).copy()
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
         a = values.atPose3(this.keys()[0])
         x = values.atPose3(this.keys()[1])
         ra, rx = a.rotation().matrix(), x.rotation().matrix()
-        p = rx @ lever + x.translation()
+        p = rx @ antenna + x.translation()
         if jacobians is not None:
             jacobians[0] = np.hstack([-ra @ _skew(p), ra])
-            jacobians[1] = ra @ np.hstack([-rx @ _skew(lever), rx])
+            jacobians[1] = ra @ np.hstack([-rx @ _skew(antenna), rx])
         return ra @ p + a.translation() - enu
 
     return gtsam.CustomFactor(noise, [align_key, pose_key], error)
