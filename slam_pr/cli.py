@@ -231,6 +231,11 @@ def map_(
             f"round {k + 1}: {r['refined']} scans moved (median {100 * r['median_correction_m']:.1f} cm, "
             f"{r['median_correction_deg']:.2f}°), {r['untrusted']} not trusted, {r['isolated']} without neighbours"
             for k, r in enumerate(rounds))
+    smoothing = run.run.get("smoothing")
+    if smoothing:
+        notes["smoothing"] = (f"±{smoothing['half_width_s']:g} s (output.smoothing_s): poses moved "
+                              f"{100 * smoothing['rms_change_m']:.1f} cm RMS, {100 * smoothing['max_change_m']:.1f} cm "
+                              f"at most, {smoothing['rms_change_deg']:.2f}° RMS")
     jumps = run.run["odometry_jumps"]
     if jumps:
         worst = max(jumps, key=lambda j: (j["translation_m"], j["rotation_deg"]))

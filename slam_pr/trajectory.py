@@ -1,11 +1,12 @@
 """Poses along a trajectory between its stamps, and sweeps deskewed along it: for ``slam-pr
-export`` (the loop-closed trajectory) and ``slam-pr map --odometry`` (another odometry's)."""
+export`` (the loop-closed trajectory) and ``slam-pr map --odometry`` (another odometry's); and a
+trajectory smoothed in time (``slam-pr map``'s last stage, and refinement's deskew)."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from slam_pr.geometry import invert, matrix_to_quat, quat_to_matrix
+from slam_pr.geometry import invert, matrix_to_quat, quat_to_matrix, rotation_exp, rotation_log
 
 
 class PoseInterpolator:
@@ -79,3 +80,27 @@ def deskew_scan(scan, pose: np.ndarray, trajectory: PoseInterpolator) -> np.ndar
     intensity = np.zeros(len(xyz)) if scan.intensity is None else np.asarray(scan.intensity)[finite]
     return np.column_stack([xyz, intensity]).astype(np.float32)
 
+
+def smoothed(stamps_ns: np.ndarray, poses: np.ndarray, half_width_s: float) -> np.ndarray:
+    """Each pose replaced by a local quadratic fit in time (Savitzky-Golay) of the poses within
+    ``half_width_s`` of it: positions, and rotations as rotation vectors about its own. A
+    quadratic keeps the robot's rocking (below 2 Hz) that a moving average of that width would
+    flatten, and removes jitter from one scan to the next."""
+    if half_width_s <= 0.0 or len(poses) < 4:
+        return poses.copy()
+    t = (np.asarray(stamps_ns, dtype=np.int64) - int(stamps_ns[0])) * 1e-9
+    lo = np.searchsorted(t, t - half_width_s, side="left")
+    hi = np.searchsorted(t, t + half_width_s, side="right")
+    out = poses.copy()
+    for k in range(len(poses)):
+        a, b = lo[k], hi[k]
+        if b - a < 4:
+            continue
+        dt = t[a:b] - t[k]
+        basis = np.stack([np.ones_like(dt), dt, dt * dt], axis=1)
+        rotvec = rotation_log(np.einsum("ji,njk->nik", poses[k, :3, :3], poses[a:b, :3, :3]))
+        values = np.concatenate([poses[a:b, :3, 3], rotvec], axis=1)
+        coef, *_ = np.linalg.lstsq(basis, values, rcond=None)
+        out[k, :3, 3] = coef[0, :3]
+        out[k, :3, :3] = poses[k, :3, :3] @ rotation_exp(coef[0, 3:])
+    return out

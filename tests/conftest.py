@@ -121,6 +121,47 @@ def ate(poses, truth) -> float:
     return float(np.sqrt(np.mean(np.sum((poses[:, :3, 3] @ a[:3, :3].T + a[:3, 3] - truth[:, :3, 3]) ** 2, axis=1))))
 
 
+def jittered(poses, seed: int, metres: float = 0.03, degrees: float = 0.3):
+    """Each (4, 4) pose moved by its own random error (1-sigma per axis): the kind of error the
+    odometry leaves from one scan to the next."""
+    import numpy as np
+
+    from slam_pr.geometry import rpy_to_matrix
+
+    rng = np.random.default_rng(seed)
+    out = poses.copy()
+    for k in range(len(out)):
+        e = np.eye(4)
+        e[:3, :3] = rpy_to_matrix(*np.radians(rng.normal(0.0, degrees, 3)))
+        e[:3, 3] = rng.normal(0.0, metres, 3)
+        out[k] = out[k] @ e
+    return out
+
+
+def map_jittered(small_bag, out, slam_pr_cli, config: str | None = None):
+    """``slam-pr map --odometry`` on the small bag into ``out``, the odometry its true poses (in
+    the first scan's frame) with 3 cm / 0.3° of jitter per scan, ``config`` the YAML of
+    ``--config``. Returns the finished command, the truth, the poses of odometry.tum and of
+    trajectory.tum, and run.json."""
+    import json
+
+    from slam_pr.geometry import invert
+    from slam_pr.io.tum import read_tum, write_tum
+
+    stamps, truth = read_tum(small_bag.out_dir / "ground_truth.tum")
+    truth = invert(truth[0]) @ truth
+    out.mkdir(parents=True, exist_ok=True)
+    given, args = out / "jittered.tum", []
+    write_tum(given, stamps, jittered(truth, seed=3))
+    if config is not None:
+        (out / "map.yaml").write_text(config)
+        args = ["--config", str(out / "map.yaml")]
+    done = slam_pr_cli("map", str(small_bag.bag), "--out", str(out / "map"), "--odometry", str(given), *args, "-q")
+    assert done.returncode == 0, done.stderr
+    odometry, trajectory = (read_tum(out / "map" / name)[1] for name in ("odometry.tum", "trajectory.tum"))
+    return done, truth, odometry, trajectory, json.loads((out / "map" / "run.json").read_text())
+
+
 @pytest.fixture(scope="session")
 def orchard_sweeps(small_sim):
     """The first 200 raw sweeps of the small orchard (the first row and the headland turn at its

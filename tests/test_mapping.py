@@ -216,6 +216,7 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     assert run["odometry_jumps"] == [] and run["counts"]["odometry_jumps"] == 0
     assert "odometry jumps" not in res.output
     assert run["counts"]["scans_without_times"] == 0 and run["warnings"] == []
+    assert run["smoothing"]["half_width_s"] == 0.3  # "auto" with KISS-ICP
 
 
 def test_a_bag_without_per_point_times_is_mapped_with_a_warning_that_it_was_not_deskewed(small_sim, tmp_path) -> None:

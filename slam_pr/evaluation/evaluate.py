@@ -15,6 +15,7 @@ the definitions.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -180,6 +181,7 @@ def evaluate_run(
     ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames)
     notes: list[str] = []
     cfg = _map_config(map_dir, notes)
+    notes += _after_stages(map_dir)
     fixes, lever = ref, np.zeros(3)
     if ref.source == GNSS_SOURCE:  # fixes on the GNSS clock, of the antenna: as the map took them
         ref, lever = _as_mapped(ref, cfg.gnss, notes), np.array(cfg.gnss.lever_arm_m)
@@ -270,6 +272,22 @@ def _as_mapped(ref: Reference, gnss, notes: list[str]) -> Reference:
         notes.append(f"trajectories compared at the GNSS antenna, gnss.lever_arm_m = {list(gnss.lever_arm_m)} m in the "
                      "LiDAR frame")
     return replace(ref, stamps_ns=ref.stamps_ns - round(gnss.time_offset_s * 1e9))
+
+
+def _after_stages(map_dir: Path) -> list[str]:
+    """What trajectory.tum holds besides loop closure (refinement rounds, smoothing), from the
+    map's run.json: the "after" figures measure them too."""
+    try:
+        run = json.loads((map_dir / "run.json").read_text())
+    except (OSError, ValueError):
+        return []
+    stages = [f"{len(run['refinement'])} round(s) of refinement"] if run.get("refinement") else []
+    if run.get("smoothing"):
+        s = run["smoothing"]
+        stages.append(f"smoothing over ±{s['half_width_s']:g} s (output.smoothing_s; it moved the poses "
+                      f"{100 * s['rms_change_m']:.1f} cm RMS)")
+    return [f"the optimised trajectory (trajectory.tum) is after loop closure and {' and '.join(stages)}; "
+            "odometry.tum is the odometry alone"] if stages else []
 
 
 def _map_config(map_dir: Path, notes: list[str]):

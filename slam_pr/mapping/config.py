@@ -4,6 +4,8 @@ defaults."""
 
 from __future__ import annotations
 
+from typing import Annotated, Literal
+
 from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
@@ -18,8 +20,23 @@ from slam_pr.mapping.submaps import SubmapParams
 from slam_pr.mapping.verification import VerificationParams
 
 
+# output.smoothing_s "auto" with KISS-ICP: keeps the simulated robot's rocking (0.4-1.6 Hz) to 1.4 mm
+# and takes 11-20 % off the loop-closed ATE of the simulated sequences (docs/mapping.md, stage 8)
+AUTO_SMOOTHING_S = 0.3
+
+
 class OutputParams(StrictModel):
     map_voxel: float = Field(0.25, gt=0.01, le=5.0, description="m, voxel of map.ply")
+    smoothing_s: Literal["auto"] | Annotated[float, Field(ge=0.0, le=2.0)] = Field(
+        "auto", description="s, half-width of the local quadratic fit in time of trajectory.tum's poses: a motion "
+        f"prior that takes out KISS-ICP's jitter from one scan to the next (0: off; auto: {AUTO_SMOOTHING_S} s with "
+        "KISS-ICP, off with --odometry, whose poses are taken as they are)")
+
+    def smoothing_for(self, kiss_icp: bool) -> float:
+        """The half-width (s) to smooth with: ``smoothing_s``, or what "auto" means."""
+        if self.smoothing_s == "auto":
+            return AUTO_SMOOTHING_S if kiss_icp else 0.0
+        return float(self.smoothing_s)
 
 
 class MapConfig(StrictModel):

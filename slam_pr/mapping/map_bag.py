@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from slam_pr.errors import ConfigError, InputError
-from slam_pr.geometry import invert
+from slam_pr.geometry import invert, rotation_log
 from slam_pr.io.bag import PathsLike, open_bag
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
@@ -30,7 +30,7 @@ from slam_pr.mapping.outputs import OUTPUTS, STALE, peak_memory_mb, write_output
 from slam_pr.mapping.refinement import Refinement, refine
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, load_segments_file
 from slam_pr.segments import Segments
-from slam_pr.trajectory import PoseInterpolator, deskew_scan
+from slam_pr.trajectory import PoseInterpolator, deskew_scan, smoothed
 
 GROUND_TRUTH_TOPIC = "/ground_truth"
 GNSS_TOPIC = "/gnss"
@@ -130,6 +130,8 @@ def map_bag(
     if progress is not None:  # loops found by the final queries
         progress(total, total, f"{lc.num_accepted} loops")
     refinement = _refine(bag, topic, skip_bad, result, config, progress) if config.refine.rounds else None
+    half_width_s = config.output.smoothing_for(kiss_icp=given is None)
+    smoothing = _smooth(result, half_width_s) if half_width_s else None
     t = time.perf_counter()
     run = {
         "bag": [str(p) for p in reader.paths],
@@ -146,6 +148,7 @@ def map_bag(
         "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings]
         + _untimed_warning(reader, scan_topic, untimed, read, config),
         **({"refinement": [r.to_dict() for r in refinement.rounds]} if refinement is not None else {}),
+        **({"smoothing": smoothing} if smoothing is not None else {}),
         "timings_s": {k: round(v, 3) for k, v in result.timings.items()},
         "total_s": round(t - start, 3),
         "scans_per_s": round(len(result.stamps_ns) / max(t - start, 1e-9), 2),
@@ -175,6 +178,22 @@ def _refine(bag: PathsLike, topic: str | None, skip_bad: bool, result: MapResult
     result.poses = refinement.poses
     result.timings["refine"] = time.perf_counter() - start
     return refinement
+
+
+def _smooth(result: MapResult, half_width_s: float) -> dict:
+    """The last stage: ``result.poses`` (loop-closed, or refined) replaced by their local
+    quadratic fit over ±``half_width_s`` (:func:`slam_pr.trajectory.smoothed`); returns how far
+    that moved them, for run.json."""
+    start = time.perf_counter()
+    before = result.poses
+    result.poses = smoothed(result.stamps_ns, before, half_width_s)
+    moved = np.linalg.norm(result.poses[:, :3, 3] - before[:, :3, 3], axis=1)
+    turned = np.degrees(np.linalg.norm(rotation_log(np.einsum("nji,njk->nik", before[:, :3, :3],
+                                                              result.poses[:, :3, :3])), axis=1))
+    result.timings["smoothing"] = time.perf_counter() - start
+    return {"half_width_s": half_width_s, "rms_change_m": round(float(np.sqrt(np.mean(moved ** 2))), 4),
+            "max_change_m": round(float(moved.max()), 4),
+            "rms_change_deg": round(float(np.sqrt(np.mean(turned ** 2))), 4)}
 
 
 class GivenOdometry:

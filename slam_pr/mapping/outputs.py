@@ -7,7 +7,8 @@ the earlier run's as they were (see :func:`write_outputs`).
 
 - ``odometry.tum``, ``trajectory.tum``: one pose per scan at ``header.stamp`` (KISS-ICP alone,
   and after loop closure; with ``refine.rounds``, after refinement too:
-  :mod:`slam_pr.mapping.refinement`).
+  :mod:`slam_pr.mapping.refinement`; then smoothed over ``output.smoothing_s``:
+  :func:`slam_pr.trajectory.smoothed`).
 - ``loops.csv``: every verified candidate, accepted or not, and why.
 - ``graph.g2o``: the pose graph. ``map.ply``: the optimised map, voxel-downsampled.
 - ``map.png``: a top view of it: the map's points, the segments, the odometry and the

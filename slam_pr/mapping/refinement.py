@@ -7,8 +7,9 @@ map made of scans with the same lag follows them (docs/mapping.md, "Refinement")
 that fixes a keypose every few metres cannot touch it. Each round:
 
 1. every scan is deskewed along the current trajectory smoothed over ``deskew_smoothing_s``
-   (a local quadratic fit of the poses, :func:`smoothed`: the scan-to-scan jitter of the poses
-   would otherwise skew the sweep with it), downsampled to ``voxel``, with its covariances;
+   (a local quadratic fit of the poses, :func:`slam_pr.trajectory.smoothed`: the scan-to-scan
+   jitter of the poses would otherwise skew the sweep with it), downsampled to ``voxel``, with
+   its covariances;
 2. for each block of ``block_scans`` consecutive scans, a Gaussian voxel map is made of up to
    ``max_target_scans`` other scans, spread evenly among those within ``radius_m`` of the
    block's middle scan and at least ``min_gap_s`` from it in time, each placed with its current
@@ -35,9 +36,9 @@ import small_gicp
 from pydantic import Field
 
 from slam_pr.config_io import StrictModel
-from slam_pr.geometry import invert, rotation_angle_deg, rotation_exp, rotation_log
+from slam_pr.geometry import invert, rotation_angle_deg
 from slam_pr.scan import Scan
-from slam_pr.trajectory import PoseInterpolator, deskew_scan
+from slam_pr.trajectory import PoseInterpolator, deskew_scan, smoothed
 
 
 COVARIANCE_NEIGHBOURS = 20
@@ -88,31 +89,6 @@ class Refinement:
 
 # (i, the slam_pr.scan.Scan whose pose is poses[i])
 ScanSource = Callable[[], Iterable[tuple[int, Scan]]]
-
-
-def smoothed(stamps_ns: np.ndarray, poses: np.ndarray, half_width_s: float) -> np.ndarray:
-    """Each pose replaced by a local quadratic fit in time (Savitzky-Golay) of the poses within
-    ``half_width_s`` of it: positions, and rotations as rotation vectors about its own. A
-    quadratic keeps the robot's rocking (below 2 Hz) that a moving average of that width would
-    flatten, and removes jitter from one scan to the next."""
-    if half_width_s <= 0.0 or len(poses) < 4:
-        return poses.copy()
-    t = (np.asarray(stamps_ns, dtype=np.int64) - int(stamps_ns[0])) * 1e-9
-    lo = np.searchsorted(t, t - half_width_s, side="left")
-    hi = np.searchsorted(t, t + half_width_s, side="right")
-    out = poses.copy()
-    for k in range(len(poses)):
-        a, b = lo[k], hi[k]
-        if b - a < 4:
-            continue
-        dt = t[a:b] - t[k]
-        basis = np.stack([np.ones_like(dt), dt, dt * dt], axis=1)
-        rotvec = rotation_log(np.einsum("ji,njk->nik", poses[k, :3, :3], poses[a:b, :3, :3]))
-        values = np.concatenate([poses[a:b, :3, 3], rotvec], axis=1)
-        coef, *_ = np.linalg.lstsq(basis, values, rcond=None)
-        out[k, :3, 3] = coef[0, :3]
-        out[k, :3, :3] = poses[k, :3, :3] @ rotation_exp(coef[0, 3:])
-    return out
 
 
 def refine(scans: ScanSource, stamps_ns: np.ndarray, poses: np.ndarray, params: RefineParams,
