@@ -8,6 +8,7 @@ import pytest
 import yaml
 from conftest import ate, jittered, map_jittered
 
+from slam_pr.evaluation.evaluate import evaluate_run
 from slam_pr.geometry import invert, rotation_angle_deg
 from slam_pr.mapping.refinement import RefineParams, refine
 from slam_pr.scan import Scan
@@ -60,3 +61,5 @@ def test_map_with_refinement_writes_the_refined_trajectory_and_reports_each_roun
     assert 0.005 < r["median_correction_m"] < 0.2
     assert max(rotation_angle_deg((invert(a) @ b)[:3, :3]) for a, b in zip(odometry, refined, strict=True)) < 2.0
     assert yaml.safe_load((tmp_path / "map" / "config.yaml").read_text())["refine"]["rounds"] == 1
+    after = evaluate_run(tmp_path / "map", small_bag.out_dir / "ground_truth.tum").after
+    assert after == "loop closure and 1 round(s) of refinement"  # slam-pr evaluate's "after" says so

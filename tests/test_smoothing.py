@@ -54,9 +54,11 @@ def test_map_smooths_trajectory_tum_and_says_how_far(small_bag, tmp_path, slam_p
     assert run["smoothing"]["half_width_s"] == 0.3 and 0.01 < run["smoothing"]["rms_change_m"] < 0.06
     assert yaml.safe_load((tmp_path / "on" / "map" / "config.yaml").read_text())["output"]["smoothing_s"] == 0.3
     reference = small_bag.out_dir / "ground_truth.tum"
-    assert any("smoothing over ±0.3 s" in n for n in evaluate_run(tmp_path / "on" / "map", reference).notes)
+    evaluated = evaluate_run(tmp_path / "on" / "map", reference)  # its "after" says so
+    assert "smoothing over ±0.3 s" in evaluated.after and "smoothing over ±0.3 s" in evaluated.summary()["after"]
+    assert any("smoothing" in n for n in evaluated.notes)
 
     _, _, _, raw, run = map_jittered(small_bag, tmp_path / "auto", slam_pr_cli)
     assert "smoothing" not in run
     assert ate(raw, truth) > 0.9 * ate(odometry, truth)  # 30 scans, no loop: the odometry as it was
-    assert not any("smoothing" in n for n in evaluate_run(tmp_path / "auto" / "map", reference).notes)
+    assert evaluate_run(tmp_path / "auto" / "map", reference).after == "loop closure"

@@ -74,6 +74,7 @@ class Evaluation:
     segments: object | None = field(default=None, repr=False)  # Segments in the map frame, or None
     gnss_check: GnssCheck | None = None  # a GNSS reference against odometry.tum: clock offset, lever arm
     warnings: list[str] = field(default_factory=list)  # what makes the figures doubtful
+    after: str = "loop closure"  # what trajectory.tum holds besides the odometry (from run.json)
 
     @property
     def ate_after(self) -> float:
@@ -108,6 +109,7 @@ class Evaluation:
             "definitions": DEFINITIONS,
             **({"gnss_check": self.gnss_check.to_dict()} if self.gnss_check is not None else {}),
             "warnings": self.warnings,
+            "after": self.after,
             "notes": self.notes,
             "files": self.files,
         }
@@ -120,6 +122,7 @@ class Evaluation:
 
         opt, odo = self.optimised, self.odometry
         out = {"reference": f"{self.reference.source} ({len(self.reference)} records, {self.alignment} alignment)",
+               "after": f"trajectory.tum: {self.after}",
                "matched": f"{len(opt.association)} of {opt.association.estimate_records} poses "
                           f"(within {opt.association.tolerance_s} s)",
                "ATE before -> after": f"{m(self.ate_before)} -> {m(self.ate_after)}"}
@@ -181,7 +184,9 @@ def evaluate_run(
     ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames)
     notes: list[str] = []
     cfg = _map_config(map_dir, notes)
-    notes += _after_stages(map_dir)
+    after = _after_stages(map_dir)
+    if after != "loop closure":
+        notes.append(f"the optimised trajectory (trajectory.tum) is after {after}; odometry.tum is the odometry alone")
     fixes, lever = ref, np.zeros(3)
     if ref.source == GNSS_SOURCE:  # fixes on the GNSS clock, of the antenna: as the map took them
         ref, lever = _as_mapped(ref, cfg.gnss, notes), np.array(cfg.gnss.lever_arm_m)
@@ -254,7 +259,7 @@ def evaluate_run(
                   "loop_true_within": {"translation_m": loops_mod.FALSE_TRANSLATION_M,
                                        "yaw_deg": loops_mod.FALSE_YAW_DEG}},
         notes=notes, loop_rows=loop_rows, segments=segments, gnss_check=check,
-        warnings=warnings,
+        warnings=warnings, after=after,
     )
     if write_report:
         from slam_pr.evaluation.report import write_report as write
@@ -274,20 +279,21 @@ def _as_mapped(ref: Reference, gnss, notes: list[str]) -> Reference:
     return replace(ref, stamps_ns=ref.stamps_ns - round(gnss.time_offset_s * 1e9))
 
 
-def _after_stages(map_dir: Path) -> list[str]:
-    """What trajectory.tum holds besides loop closure (refinement rounds, smoothing), from the
-    map's run.json: the "after" figures measure them too."""
+def _after_stages(map_dir: Path) -> str:
+    """What trajectory.tum holds besides the odometry: loop closure, and from the map's run.json
+    the rounds of refinement and the smoothing, which the "after" figures measure too."""
     try:
         run = json.loads((map_dir / "run.json").read_text())
     except (OSError, ValueError):
-        return []
-    stages = [f"{len(run['refinement'])} round(s) of refinement"] if run.get("refinement") else []
+        run = {}
+    stages = ["loop closure"]
+    if run.get("refinement"):
+        stages.append(f"{len(run['refinement'])} round(s) of refinement")
     if run.get("smoothing"):
         s = run["smoothing"]
         stages.append(f"smoothing over ±{s['half_width_s']:g} s (output.smoothing_s; it moved the poses "
                       f"{100 * s['rms_change_m']:.1f} cm RMS)")
-    return [f"the optimised trajectory (trajectory.tum) is after loop closure and {' and '.join(stages)}; "
-            "odometry.tum is the odometry alone"] if stages else []
+    return ", ".join(stages[:-1]) + " and " + stages[-1] if len(stages) > 1 else stages[0]
 
 
 def _map_config(map_dir: Path, notes: list[str]):
