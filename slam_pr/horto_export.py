@@ -171,8 +171,6 @@ def _gnss_labels(reader, stamps: np.ndarray, poses: np.ndarray, segments, path: 
     return source.labels()
 
 
-
-
 def _gps(reader, topic: str, stamps_ns: np.ndarray, time_offset_s: float = 0.0) -> tuple[np.ndarray | None, dict | None]:
     """ENU (m, datum = first fix) at each stamp (:func:`slam_pr.io.gnss.positions_at`, gaps up to
     ``GPS_TXT_GAP_NS``), the fixes' stamps taken to the scans' clock by ``time_offset_s``

@@ -20,6 +20,7 @@ correction over its scans.
 
 from __future__ import annotations
 
+import bisect
 import time
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -248,11 +249,12 @@ class LoopClosure:
         """(4, 4) the odometry's pose at ``stamp_ns`` in the frame of scan ``scan``'s pose:
         interpolated between the two scans around ``stamp_ns`` (slerp and lerp), or extrapolated
         from the two nearest at either end of the scans so far."""
-        stamps = np.asarray(self.stamps_ns, dtype=np.int64)
+        stamps = self.stamps_ns  # ascending (process_scan / add_pose refuse others); not copied per fix
         if len(stamps) < 2 or stamp_ns == stamps[scan]:
             return np.eye(4)
-        hi = int(np.clip(np.searchsorted(stamps, stamp_ns), 1, len(stamps) - 1))
-        pair = PoseInterpolator(stamps[hi - 1:hi + 1], np.array(self.scan_poses[hi - 1:hi + 1]))
+        hi = min(max(bisect.bisect_left(stamps, stamp_ns), 1), len(stamps) - 1)
+        pair = PoseInterpolator(np.array(stamps[hi - 1:hi + 1], dtype=np.int64),
+                                np.array(self.scan_poses[hi - 1:hi + 1]))
         return invert(self.scan_poses[scan]) @ pair.at_stamp(stamp_ns)
 
     def _check_input(self, kind: str) -> None:
