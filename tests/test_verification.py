@@ -86,7 +86,9 @@ def orchard():
 
 def test_opposite_direction_revisit_is_recovered(orchard):
     """Two sweeps of one place driven both ways, from a guess 2.5 m off along the row and 3° off
-    in yaw: the ground truth comes back within 0.2 m and 1°, and the loop is accepted."""
+    in yaw: the ground truth comes back within 0.2 m and 1°, and the loop is accepted. (The
+    registration moved the guess by more than ``ambiguity_m``, but the guess registered on its
+    own does not fit: drift corrected is not an ambiguity.)"""
     poses, clouds, i, j, _ = orchard
     truth = invert(poses[i]) @ poses[j]
     along_row = poses[i][:3, :3].T @ np.array([1.0, 0.0, 0.0])  # world x, in the target frame
@@ -144,12 +146,13 @@ def test_corridor_is_rejected_as_degenerate_along_its_axis(yaw):
 
 @pytest.mark.parametrize("yaw, weak, strong", [(0.0, 0, 1), (90.0, 1, 0)])
 def test_corridor_information_along_the_axis_is_down_weighted_in_the_source_frame(yaw, weak, strong):
-    """With rejection off, the loop is accepted but its information along the corridor is at least
-    100x below that across it. The information is in the source frame (GTSAM's tangent of
+    """With rejection off (as degenerate, and as ambiguous: in a featureless corridor the guess
+    fits wherever it lands), the loop is accepted but its information along the corridor is at
+    least 100x below that across it. The information is in the source frame (GTSAM's tangent of
     T_target_source): with the source turned by 90°, the weak axis is the source's y."""
     rng = np.random.default_rng(4)
     truth = moved(rot_z(yaw), (0.4, 0.1, 0.0), 0.0)
-    params = PARAMS.model_copy(update={"reject_degeneracy": 0.0})
+    params = PARAMS.model_copy(update={"reject_degeneracy": 0.0, "ambiguity_m": 50.0})
     v = verify(corridor(rng, np.eye(4)), corridor(rng, truth), moved(truth, (1.0, 0.0, 0.0), 0.0), params)
     assert v.accepted, v.reason
     _, dr = pose_error(truth, v.T_target_source)
@@ -279,3 +282,40 @@ def test_a_turn_beyond_the_odometry_drift_is_rejected_when_the_path_is_known() -
     gated = verify(room, room, guess, p, path_distance=50.0)
     assert not gated.accepted and "turn" in gated.reason
     assert verify(room, room, guess, p, path_distance=400.0).accepted  # 3 + 0.02 * 400 = 11 deg
+
+
+def glasshouse_row(rng: np.random.Generator) -> np.ndarray:
+    """A glasshouse path, 120 m along world x: floor, two plant walls 3.2 m apart, and a truss
+    every 4 m (two columns and a cross beam), so that it looks the same shifted by 4 m."""
+    n = 40_000
+    parts = [np.column_stack([rng.uniform(-60, 60, n), rng.uniform(-1.6, 1.6, n), np.zeros(n)])]
+    for y in (-1.6, 1.6):
+        parts.append(np.column_stack([rng.uniform(-60, 60, n), y + rng.normal(0, 0.05, n), rng.uniform(0, 3, n)]))
+    for x in np.arange(-60.0, 60.0, 4.0):
+        for y in (-2.4, 2.4):
+            parts.append(np.column_stack([x + rng.normal(0, 0.05, 300), y + rng.normal(0, 0.05, 300),
+                                          rng.uniform(0, 4, 300)]))
+        parts.append(np.column_stack([x + rng.normal(0, 0.05, 400), rng.uniform(-2.4, 2.4, 400),
+                                      4 + rng.normal(0, 0.05, 400)]))
+    points = np.concatenate(parts)
+    return points + rng.normal(0, 0.01, points.shape)
+
+
+def test_sub_maps_that_fit_in_two_places_are_rejected_as_ambiguous() -> None:
+    """Two sub-maps 6 m apart along a glasshouse path, cropped to 10 m around each keypose, from
+    the true guess: the coarse stage pulls them onto each other and snaps one truss (4 m) off,
+    where they overlap more than at the truth. Registered on its own, the guess fits too, so the
+    loop is rejected as ambiguous; with the check off the false loop would be accepted."""
+    world = glasshouse_row(np.random.default_rng(0))
+    truth = np.eye(4)
+    truth[0, 3] = 6.0
+    target = world[np.linalg.norm(world[:, :2], axis=1) < 10.0]
+    source = transform_points(invert(truth), world)
+    source = source[np.linalg.norm(source[:, :2], axis=1) < 10.0]
+    unchecked = verify(target, source, truth, PARAMS.model_copy(update={"ambiguity_m": 50.0}))
+    assert unchecked.accepted, unchecked.reason  # the trap: a false loop one truss off
+    assert abs(pose_error(truth, unchecked.T_target_source)[0] - 4.0) < 0.1
+    v = verify(target, source, truth, PARAMS)
+    assert not v.accepted
+    assert re.fullmatch(r"ambiguous: the guess registered on its own fits 4\.0 m away \(overlap 0\.\d\d against 0\.\d\d\)",
+                        v.reason), v.reason

@@ -40,10 +40,20 @@ What comes back (:class:`Verification`):
   ``(ratio / min_degeneracy)^2`` of its information, so the pose graph takes the loop across the
   row and hardly along it.
 
+Ambiguity: where the registration moved the source origin more than ``ambiguity_m`` from the
+guess, the guess is also registered on its own (middle and fine stages from it). If that ends
+more than ``ambiguity_m`` from the winner and fits as well as a loop must (overlap and RMSE),
+the two sub-maps fit in two places: rows whose plants, posts or trusses repeat along them, and a
+coarse stage whose wide correspondences pull partly overlapping sub-maps onto each other.
+Measured in the simulated greenhouse (OS-64, ground thinned in the odometry): two sub-maps 9.9 m
+apart registered 5.9 m apart at overlap 0.83, where the odometry's guess, 2 cm from the truth,
+fits at 0.71. Overlap alone cannot choose, so such a loop is rejected. The check runs only for a
+loop that passes every other test.
+
 A loop is accepted unless it is degenerate, the overlap is below ``min_overlap``, the RMSE above
-``max_rmse``, the source origin moved more than ``max_correction`` from the guess, or (given the
-path between the keyposes) it turned the guess by more than the odometry can have drifted;
-``reason`` lists every failed test.
+``max_rmse``, the source origin moved more than ``max_correction`` from the guess, it is
+ambiguous, or (given the path between the keyposes) it turned the guess by more than the
+odometry can have drifted; ``reason`` lists every failed test.
 
 small_gicp runs on OpenMP: on cores busy with other processes, libgomp's spin-waiting makes two
 threads several times slower than one unless ``OMP_WAIT_POLICY=passive``.
@@ -86,6 +96,10 @@ class VerificationParams(StrictModel):
     rotation_floor: float = Field(3.0, gt=0.0, le=180.0, description="deg, heading correction always allowed")
     rotation_drift: float = Field(
         0.02, ge=0.0, le=10.0, description="deg per m of path between the two keyposes, allowed on top of the floor"
+    )
+    ambiguity_m: float = Field(
+        0.5, gt=0.0, le=50.0, description="m, a registration moving the guess further than this is checked against the "
+                                          "guess registered on its own: if that fits too, elsewhere, the loop is rejected",
     )
     min_degeneracy: float = Field(0.05, ge=0.0, le=1.0, description="λmin/λmax below this: weak directions down-weighted")
     reject_degeneracy: float = Field(0.01, ge=0.0, le=1.0, description="λmin/λmax below this: the loop is rejected")
@@ -154,6 +168,14 @@ def _distances(target: _Cloud, source: _Cloud, T: np.ndarray, threads: int) -> n
     """Distance of each source point, moved by T, to its nearest target point."""
     _, sq = target.tree.batch_nearest_neighbor_search(source.points() @ T[:3, :3].T + T[:3, 3], threads)
     return np.sqrt(np.asarray(sq, dtype=np.float64))
+
+
+def _fit(target: _Cloud, source: _Cloud, T: np.ndarray, p: VerificationParams) -> tuple[float, float]:
+    """Overlap (fraction of source points within ``inlier_distance`` of the target) and RMSE of
+    those inliers, with the source moved by T."""
+    d = _distances(target, source, T, p.num_threads)
+    inliers = d[d < p.inlier_distance]
+    return len(inliers) / len(d), float(np.sqrt(np.mean(inliers**2))) if len(inliers) else float("nan")
 
 
 def _align(target: _Cloud, source: _Cloud, init: np.ndarray, distance: float, iterations: int,
@@ -242,13 +264,10 @@ def verify(
         best = 0
     T = _align(*coarse, poses[best], p.coarse_max_correspondence, p.max_iterations, p).T_target_source
     T = _align(*mid, T, p.mid_max_correspondence, p.max_iterations, p).T_target_source
-    result = _align(*fine, T, p.fine_max_correspondence, p.max_iterations, p, "GICP" if p.method == "gicp" else "PLANE_ICP")
+    fine_kind = "GICP" if p.method == "gicp" else "PLANE_ICP"
+    result = _align(*fine, T, p.fine_max_correspondence, p.max_iterations, p, fine_kind)
     T = np.asarray(result.T_target_source, dtype=np.float64)
-
-    d = _distances(*fine, T, p.num_threads)
-    inliers = d[d < p.inlier_distance]
-    overlap = len(inliers) / len(d)
-    rmse = float(np.sqrt(np.mean(inliers**2))) if len(inliers) else float("nan")
+    overlap, rmse = _fit(*fine, T, p)
     information, degeneracy, weak = _information(result, p)
     correction = float(np.linalg.norm(T[:3, 3] - init[:3, 3]))
 
@@ -272,6 +291,15 @@ def verify(
         if turn > allowed:
             jumped = f" and {jump_deg:.1f} deg of odometry jumps" if jump_deg else ""
             failed.append(f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m{jumped}")
+    if not failed and correction > p.ambiguity_m:  # costs two registrations: only for an otherwise good loop
+        local = _align(*mid, init, p.mid_max_correspondence, p.max_iterations, p).T_target_source
+        local = _align(*fine, local, p.fine_max_correspondence, p.max_iterations, p, fine_kind).T_target_source
+        local = np.asarray(local, dtype=np.float64)
+        apart = float(np.linalg.norm(local[:3, 3] - T[:3, 3]))
+        local_overlap, local_rmse = _fit(*fine, local, p)
+        if apart > p.ambiguity_m and local_overlap >= p.min_overlap and local_rmse <= p.max_rmse:
+            failed.append(f"ambiguous: the guess registered on its own fits {apart:.1f} m away "
+                          f"(overlap {local_overlap:.2f} against {overlap:.2f})")
     return Verification(
         accepted=not failed, reason="; ".join(failed) or "accepted", T_target_source=T, rmse=rmse, overlap=overlap,
         fitness=overlap, information=information, degeneracy=degeneracy, hypothesis=best,
