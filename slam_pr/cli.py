@@ -245,13 +245,22 @@ def map_(
                                   f"({first_s:.1f} s) on is suspect; run.json lists them")
     _print_summary("mapped", {
         "scans": counts["scans"], **notes, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
-        "loops accepted": counts["accepted"], "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
+        "loops accepted": counts["accepted"], **_rejections(counts["rejected"], run.run["rejected_by"]),
+        "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
     _print_warnings(run.run["warnings"])
     if export_horto is not None:
         _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, gnss_topic=gnss_topic,
                 skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
+
+
+def _rejections(rejected: int, by_test: dict[str, int]) -> dict[str, str]:
+    """The summary's row of rejected loops: how many, and how many failed each test."""
+    if not rejected:
+        return {}
+    tests = ", ".join(f"{test} {n}" for test, n in sorted(by_test.items(), key=lambda kv: -kv[1]) if n)
+    return {"loops rejected": f"{rejected} ({tests}; a loop may fail several tests: loops.csv says why)"}
 
 
 @app.command()

@@ -20,6 +20,7 @@ from slam_pr.geometry import invert, rotation_angle_deg, rpy_to_matrix
 from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.loop_closure import LoopClosure
 from slam_pr.mapping.segment_source import FileSegments
+from slam_pr.mapping.verification import TESTS
 from slam_pr.sim.sequence import START_NS
 from conftest import ate, small_config
 
@@ -159,6 +160,21 @@ def test_the_segment_constraint_keeps_false_candidates_from_verification(sweeps,
     assert false_candidates(True) < false_candidates(False)
 
 
+def test_rejected_loops_are_counted_by_the_tests_they_failed(sweeps, small_sim) -> None:
+    """With an overlap no real loop reaches, every verified loop is rejected: each is counted
+    under "overlap", and under every other test its reason names."""
+    cfg = MapConfig()
+    cfg.descriptor.model = "scancontext"
+    cfg.verification.min_overlap = 0.99
+    lc, _ = run(sweeps, small_sim, cfg)
+    result = lc.finish()
+    reasons = [loop.reason for loop in lc.loops]
+    assert reasons and not any(loop.accepted for loop in lc.loops) and result.counts["rejected"] == len(reasons)
+    assert list(result.rejected_by) == list(TESTS) and result.rejected_by["overlap"] == len(reasons)
+    for test, message in (("rmse", "rmse "), ("turn", "turn "), ("correction", "correction "), ("ambiguous", "ambiguous")):
+        assert result.rejected_by[test] == sum(message in reason for reason in reasons), test
+
+
 def test_stage_timings_count_each_second_once(sweeps, small_sim) -> None:
     """The scan that finishes a sub-map describes, queries and verifies it inside the sub-map
     stage. Each second counts in one stage only, so the stages add up to no more than the run."""
@@ -210,6 +226,8 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     assert np.array_equal(stamps, truth_stamps)  # one pose per scan, at header.stamp, to the ns
     with open(out / "loops.csv") as f:
         assert next(csv.reader(f))[:4] == ["query", "match", "query_scan", "match_scan"]
+    with open(out / "loops.csv") as f:
+        rejected = [row["reason"] for row in csv.DictReader(f) if row["accepted"] == "0"]
     assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
     assert (out / "map.png").read_bytes().startswith(b"\x89PNG")
     run = json.loads((out / "run.json").read_text())
@@ -217,6 +235,9 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     assert "odometry jumps" not in res.output
     assert run["counts"]["scans_without_times"] == 0 and run["warnings"] == []
     assert run["smoothing"]["half_width_s"] == 0.3  # "auto" with KISS-ICP
+    # rejected loops are counted, and tallied by the tests they failed (each test in run.json)
+    assert run["counts"]["rejected"] == len(rejected) and list(run["rejected_by"]) == list(TESTS)
+    assert sum(run["rejected_by"].values()) >= len(rejected) and ("loops rejected" in res.output) == bool(rejected)
 
 
 def test_a_bag_without_per_point_times_is_mapped_with_a_warning_that_it_was_not_deskewed(small_sim, tmp_path) -> None:

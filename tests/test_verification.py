@@ -106,7 +106,7 @@ def test_a_correction_beyond_the_limit_is_rejected(orchard):
     params = PARAMS.model_copy(update={"max_correction": 1.0})
     v = verify(clouds[i], clouds[j], moved(truth, (1.5, 1.5, 0.0), 0.0), params)
     assert pose_error(truth, v.T_target_source)[0] < 0.2  # registered, but too far from the guess
-    assert not v.accepted and v.reason == "correction 2.1 m > 1.0 m"
+    assert not v.accepted and v.reason == "correction 2.1 m > 1.0 m" and v.failed == ("correction",)
 
 
 def test_different_places_are_not_a_loop(orchard):
@@ -115,7 +115,7 @@ def test_different_places_are_not_a_loop(orchard):
     _, clouds, i, _, far = orchard
     v = verify(clouds[i], clouds[far], np.eye(4), PARAMS)
     assert not v.accepted
-    assert "overlap" in v.reason and v.overlap < PARAMS.min_overlap
+    assert "overlap" in v.reason and v.overlap < PARAMS.min_overlap and "overlap" in v.failed
 
 
 # -- synthetic geometry -------------------------------------------------------------------
@@ -246,7 +246,7 @@ def test_too_few_points_is_a_rejection_not_an_error():
     rng = np.random.default_rng(7)
     cloud = rng.uniform(-10, 10, (5000, 3))
     v = verify(cloud, cloud[:40], np.eye(4), PARAMS)
-    assert not v.accepted and v.reason == "source has 40 points < 100"
+    assert not v.accepted and v.reason == "source has 40 points < 100" and v.failed == ("points",)
     assert np.array_equal(v.T_target_source, np.eye(4)) and not v.information.any()
     clump = rng.uniform(0.0, 0.1, (5000, 3))  # many points, one voxel
     v = verify(clump, cloud, np.eye(4), PARAMS)
@@ -316,6 +316,6 @@ def test_sub_maps_that_fit_in_two_places_are_rejected_as_ambiguous() -> None:
     assert unchecked.accepted, unchecked.reason  # the trap: a false loop one truss off
     assert abs(pose_error(truth, unchecked.T_target_source)[0] - 4.0) < 0.1
     v = verify(target, source, truth, PARAMS)
-    assert not v.accepted
+    assert not v.accepted and v.failed == ("ambiguous",)
     assert re.fullmatch(r"ambiguous: the guess registered on its own fits 4\.0 m away \(overlap 0\.\d\d against 0\.\d\d\)",
                         v.reason), v.reason

@@ -39,7 +39,7 @@ from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
 from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
-from slam_pr.mapping.verification import verify
+from slam_pr.mapping.verification import TESTS, verify
 from slam_pr.segments import Segments
 from slam_pr.trajectory import PoseInterpolator
 
@@ -74,6 +74,7 @@ class MapResult:
     keyposes: np.ndarray  # (K, 4, 4) optimised
     timings: dict[str, float]
     counts: dict[str, int]
+    rejected_by: dict[str, int] = field(default_factory=dict)  # loops failing each verification test (TESTS)
     gnss_check: GnssCheck | None = None  # the fixes against the odometry (clock, lever arm), where fixes were used
     warnings: list[str] = field(default_factory=list)  # what looks wrong, though the result is complete
 
@@ -137,6 +138,7 @@ class LoopClosure:
         self._pending: list[int] = []
         self.timer = _Timer()
         self.counts: dict[str, int] = defaultdict(int)
+        self.rejected_by: dict[str, int] = dict.fromkeys(TESTS, 0)  # a loop may fail several tests
         self._finished = False
         self._input: str | None = None  # "process_scan" or "add_pose": one odometry per run
         self._fixes: list[tuple[int, np.ndarray, np.ndarray]] = []  # GNSS fixes that may be a keypose's nearest
@@ -354,6 +356,8 @@ class LoopClosure:
                 overlap=v.overlap, rmse=v.rmse, degeneracy=v.degeneracy, T_match_query=v.T_target_source,
             )
             self.loops.append(loop)
+            for test in v.failed:
+                self.rejected_by[test] += 1
             if v.accepted:
                 self.graph.add_loop(c.match, c.query, v.T_target_source, v.information)
                 self.counts["accepted"] += 1
@@ -418,6 +422,7 @@ class LoopClosure:
             "submaps": len(self.submaps),
             "verified": len(self.loops),
             "accepted": self.num_accepted,
+            "rejected": len(self.loops) - self.num_accepted,
             "unregistered_scans": self.unregistered_scans,
             "gaps": self.clock.gaps,
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
@@ -438,7 +443,7 @@ class LoopClosure:
         return MapResult(
             stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=self._odometry_poses(), poses=poses,
             keyposes=self.graph.poses(),
-            timings=dict(self.timer.seconds), counts=counts, gnss_check=check,
+            timings=dict(self.timer.seconds), counts=counts, rejected_by=dict(self.rejected_by), gnss_check=check,
             warnings=[check.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong places, "
                                     "so map again once they are right")] if check is not None and check.disagrees else [],
         )

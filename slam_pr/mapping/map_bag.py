@@ -141,6 +141,7 @@ def map_bag(
         "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged),
                                    "scans_without_times": untimed,
                                    **({"scans_outside_odometry": given.outside} if given is not None else {})},
+        "rejected_by": result.rejected_by,
         "skipped": [m._asdict() for m in skipped.messages],
         "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),

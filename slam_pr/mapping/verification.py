@@ -53,7 +53,8 @@ loop that passes every other test.
 A loop is accepted unless it is degenerate, the overlap is below ``min_overlap``, the RMSE above
 ``max_rmse``, the source origin moved more than ``max_correction`` from the guess, it is
 ambiguous, or (given the path between the keyposes) it turned the guess by more than the
-odometry can have drifted; ``reason`` lists every failed test.
+odometry can have drifted; ``reason`` lists every failed test, and ``failed`` names them
+(:data:`TESTS`).
 
 small_gicp runs on OpenMP: on cores busy with other processes, libgomp's spin-waiting makes two
 threads several times slower than one unless ``OMP_WAIT_POLICY=passive``.
@@ -71,6 +72,10 @@ from pydantic import Field, model_validator
 
 from slam_pr.config_io import StrictModel
 from slam_pr.geometry import rotation_angle_deg, turn_z
+
+
+#: The tests a loop can fail, as :attr:`Verification.failed` names them.
+TESTS = ("points", "correspondences", "degenerate", "overlap", "rmse", "correction", "turn", "ambiguous")
 
 
 class VerificationParams(StrictModel):
@@ -127,6 +132,7 @@ class Verification:
 
     accepted: bool
     reason: str  # "accepted", or every failed test, "; "-separated
+    failed: tuple[str, ...] = ()  # the names of the failed tests (TESTS), in the order of ``reason``
     T_target_source: np.ndarray = field(default_factory=lambda: np.eye(4))  # (4, 4); the guess if unregistered
     rmse: float = float("nan")  # m
     overlap: float = 0.0  # 0..1
@@ -241,7 +247,7 @@ def verify(
         raise ValueError(f"init_T_target_source must be a finite 4x4 matrix, got shape {init.shape}")
 
     def rejected(reason: str) -> Verification:
-        return Verification(False, reason, init.copy(), seconds=time.perf_counter() - start)
+        return Verification(False, reason, ("points",), init.copy(), seconds=time.perf_counter() - start)
 
     for name, points in (("target", target), ("source", source)):
         if len(points) < p.min_points:
@@ -271,26 +277,26 @@ def verify(
     information, degeneracy, weak = _information(result, p)
     correction = float(np.linalg.norm(T[:3, 3] - init[:3, 3]))
 
-    failed = []
+    failed: list[tuple[str, str]] = []  # (test, message)
     if not information.any():
-        failed.append("the fine registration found no correspondences")
+        failed.append(("correspondences", "the fine registration found no correspondences"))
     elif degeneracy < p.reject_degeneracy:
         along = T[:3, :3] @ weak
         along = np.round(along * np.sign(along[np.argmax(np.abs(along))]), 2) + 0.0  # + 0.0: no "-0.00"
-        failed.append(f"degenerate along ({along[0]:.2f}, {along[1]:.2f}, {along[2]:.2f}) of the target frame: "
-                      f"eigenvalue ratio {degeneracy:.4f} < {p.reject_degeneracy}")
+        failed.append(("degenerate", f"degenerate along ({along[0]:.2f}, {along[1]:.2f}, {along[2]:.2f}) of the target "
+                                     f"frame: eigenvalue ratio {degeneracy:.4f} < {p.reject_degeneracy}"))
     if overlap < p.min_overlap:
-        failed.append(f"overlap {overlap:.2f} < {p.min_overlap:.2f}")
+        failed.append(("overlap", f"overlap {overlap:.2f} < {p.min_overlap:.2f}"))
     if not rmse <= p.max_rmse:
-        failed.append(f"rmse {rmse:.3f} m > {p.max_rmse} m")
+        failed.append(("rmse", f"rmse {rmse:.3f} m > {p.max_rmse} m"))
     if correction > p.max_correction + jump_m:
-        failed.append(f"correction {correction:.1f} m > {p.max_correction + jump_m:.1f} m")
+        failed.append(("correction", f"correction {correction:.1f} m > {p.max_correction + jump_m:.1f} m"))
     if path_distance is not None:
         turn = rotation_angle_deg(init[:3, :3].T @ T[:3, :3])
         allowed = p.rotation_floor + p.rotation_drift * path_distance + jump_deg
         if turn > allowed:
             jumped = f" and {jump_deg:.1f} deg of odometry jumps" if jump_deg else ""
-            failed.append(f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m{jumped}")
+            failed.append(("turn", f"turn {turn:.1f} deg > {allowed:.1f} deg allowed after {path_distance:.0f} m{jumped}"))
     if not failed and correction > p.ambiguity_m:  # costs two registrations: only for an otherwise good loop
         local = _align(*mid, init, p.mid_max_correspondence, p.max_iterations, p).T_target_source
         local = _align(*fine, local, p.fine_max_correspondence, p.max_iterations, p, fine_kind).T_target_source
@@ -298,10 +304,11 @@ def verify(
         apart = float(np.linalg.norm(local[:3, 3] - T[:3, 3]))
         local_overlap, local_rmse = _fit(*fine, local, p)
         if apart > p.ambiguity_m and local_overlap >= p.min_overlap and local_rmse <= p.max_rmse:
-            failed.append(f"ambiguous: the guess registered on its own fits {apart:.1f} m away "
-                          f"(overlap {local_overlap:.2f} against {overlap:.2f})")
+            failed.append(("ambiguous", f"ambiguous: the guess registered on its own fits {apart:.1f} m away "
+                                        f"(overlap {local_overlap:.2f} against {overlap:.2f})"))
     return Verification(
-        accepted=not failed, reason="; ".join(failed) or "accepted", T_target_source=T, rmse=rmse, overlap=overlap,
+        accepted=not failed, reason="; ".join(m for _, m in failed) or "accepted",
+        failed=tuple(t for t, _ in failed), T_target_source=T, rmse=rmse, overlap=overlap,
         fitness=overlap, information=information, degeneracy=degeneracy, hypothesis=best,
         seconds=time.perf_counter() - start,
     )
