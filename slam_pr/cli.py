@@ -245,7 +245,7 @@ def map_(
                                   f"({first_s:.1f} s) on is suspect; run.json lists them")
     _print_summary("mapped", {
         "scans": counts["scans"], **notes, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
-        "loops accepted": counts["accepted"], **_rejections(counts["rejected"], run.run["rejected_by"]),
+        "loops accepted": _accepted(counts["accepted"], counts["outlier_loops"]), **_rejections(counts["rejected"], run.run["rejected_by"]),
         "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
@@ -253,6 +253,16 @@ def map_(
     if export_horto is not None:
         _export(bag, out, export_horto, export_cloud.value, topic=topic, segments=segments, gnss_topic=gnss_topic,
                 skip_bad=skip_bad, overwrite=overwrite, quiet=quiet)
+
+
+def _accepted(accepted: int, outliers: int) -> str:
+    """The summary's row of accepted loops, with those the pose graph treated as outliers."""
+    from slam_pr.mapping.pose_graph import OUTLIER_WEIGHT
+
+    if not outliers:
+        return str(accepted)
+    return (f"{accepted}, of which {outliers} the pose graph treated as outlier(s) (robust weight < "
+            f"{OUTLIER_WEIGHT}: suspect, see the weight column of loops.csv)")
 
 
 def _rejections(rejected: int, by_test: dict[str, int]) -> dict[str, str]:

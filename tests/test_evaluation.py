@@ -241,14 +241,14 @@ def test_precision_and_recall_on_a_hand_built_run():
     rows = [
         loop_row(16, 4, ref),  # true, at a revisit query (x = 12 both)
         loop_row(12, 1, ref),  # true (21 m apart, registered right) but no revisit at sub-map 12
-        loop_row(17, 3, ref, error_x=1.0),  # accepted, 1 m off: false
+        dict(loop_row(17, 3, ref, error_x=1.0), weight="0.0200"),  # accepted, 1 m off: false; the graph's outlier
         loop_row(18, 2, ref, accepted=0),  # rejected, registered right
     ]
     lookup = L.StampLookup(s, ref, 50_000_000)
     kw = dict(submap_distance=3.0, submap_max_scans=100, exclude_recent=30.0)
     got = L.loop_metrics(rows, lookup, s, ref[:, :3, 3], **kw)
     assert (got.accepted, got.true_accepted, got.false_accepted) == (3, 2, 1)
-    assert got.precision == pytest.approx(2 / 3)
+    assert got.precision == pytest.approx(2 / 3) and got.false_weights == [0.02]
     # Revisit queries: sub-maps 15 .. 20 (x = 15 .. 0 on the way back, 1 m beside the sub-map
     # at the same x on the way out, which is 30 m or more of path earlier). Sub-map 14 (x = 18)
     # is 30 m after x = 4 at the most: no earlier keypose within 3 m.
@@ -384,6 +384,7 @@ def test_loop_precision_counts_a_wrong_row_as_false(mapped, evaluated, tmp_path)
     assert (got.true_accepted, got.false_accepted) == (base.true_accepted - 1, base.false_accepted + 1)
     assert got.precision == pytest.approx((base.true_accepted - 1) / base.accepted)
     assert got.accepted_loops[0]["false"] is True and got.accepted_loops[0]["dyaw_deg"] == pytest.approx(5.0, abs=0.1)
+    assert got.false_weights == sorted(base.false_weights + [float(rows[wrong]["weight"])])  # what the graph made of it
 
 
 def test_the_report_has_valid_figures_json_and_table(evaluated, mapped):

@@ -175,6 +175,32 @@ def test_rejected_loops_are_counted_by_the_tests_they_failed(sweeps, small_sim) 
         assert result.rejected_by[test] == sum(message in reason for reason in reasons), test
 
 
+def test_a_false_loop_that_passes_verification_is_counted_as_the_graphs_outlier(sweeps, small_sim, monkeypatch) -> None:
+    """Verification is made to pass one loop registered 12 m off across the rows. The Cauchy
+    kernel of the final optimisation gives it a weight under OUTLIER_WEIGHT, the true loops keep
+    theirs, and the counts say one accepted loop was treated as an outlier. (On this odometry,
+    drifting 0.1°/m, a loop planted 3 m off keeps a weight of 0.43, 6 m off 0.14: see
+    docs/mapping.md, stage 6.)"""
+    import slam_pr.mapping.loop_closure as lc_module
+    from slam_pr.mapping.pose_graph import OUTLIER_WEIGHT
+
+    real, planted = lc_module.verify, []
+
+    def verify_one_wrong(target, source, init, params, **kw):
+        v = real(target, source, init, params, **kw)
+        if v.accepted and not planted and kw["path_distance"] > 60.0:
+            planted.append(True)
+            v.T_target_source = v.T_target_source @ np.array([[1, 0, 0, 0], [0, 1, 0, 12.0], [0, 0, 1, 0], [0, 0, 0, 1]])
+        return v
+
+    monkeypatch.setattr(lc_module, "verify", verify_one_wrong)
+    lc, _ = run(sweeps, small_sim, MapConfig())
+    result = lc.finish()
+    weights = sorted(loop.weight for loop in lc.loops if loop.accepted)
+    assert planted and result.counts["outlier_loops"] == 1
+    assert weights[0] < OUTLIER_WEIGHT < weights[1], weights
+
+
 def test_stage_timings_count_each_second_once(sweeps, small_sim) -> None:
     """The scan that finishes a sub-map describes, queries and verifies it inside the sub-map
     stage. Each second counts in one stage only, so the stages add up to no more than the run."""

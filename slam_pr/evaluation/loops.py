@@ -89,7 +89,8 @@ def loop_errors(loops: list[dict], gt_by_stamp: Mapping[int, np.ndarray], accept
         rec = {k: row[k] for k in ("query", "match", "query_scan", "match_scan", "query_segment",
                                    "match_segment", "fitness", "overlap", "rmse", "descriptor_distance", "reason")
                if k in row}
-        rec |= {"x": float(row["x"]), "y": float(row["y"]), "z": float(row["z"]), "yaw_deg": float(row["yaw_deg"])}
+        rec |= {"x": float(row["x"]), "y": float(row["y"]), "z": float(row["z"]), "yaw_deg": float(row["yaw_deg"]),
+                "weight": float(row["weight"]) if row.get("weight") else None}  # the pose graph's robust weight
         if q not in gt_by_stamp or m not in gt_by_stamp:
             out.append(rec | {"dt_m": None, "dyaw_deg": None, "false": None})
             continue
@@ -192,11 +193,17 @@ class LoopMetrics:
     accepted_loops: list[dict] = field(default_factory=list, repr=False)
     rejected_loops: list[dict] = field(default_factory=list, repr=False)
 
+    @property
+    def false_weights(self) -> list[float]:
+        """The pose graph's robust weights of the false accepted loops, ascending (near 0: it
+        treated them as outliers; near 1: it trusted them)."""
+        return sorted(x["weight"] for x in self.accepted_loops if x["false"] and x.get("weight") is not None)
+
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in (
             "verified", "accepted", "accepted_with_reference", "true_accepted", "false_accepted", "precision", "recall",
             "revisit_queries", "revisit_queries_found", "true_loops_outside_revisits", "rejected_but_right",
-            "settings", "notes", "accepted_loops", "rejected_loops")}
+            "false_weights", "settings", "notes", "accepted_loops", "rejected_loops")}
 
 
 def loop_metrics(

@@ -119,6 +119,11 @@ def plot_errors(path: Path, ev) -> None:
     plt.close(fig)
 
 
+def _weights_of_false(lp) -> str:
+    """The pose graph's robust weights of the false accepted loops, after their count."""
+    return f" (robust weights {', '.join(f'{w:.2f}' for w in lp.false_weights)})" if lp.false_weights else ""
+
+
 def _f(x, fmt="{:.3f}") -> str:
     return "-" if x is None else fmt.format(x)
 
@@ -161,7 +166,7 @@ def markdown(ev) -> str:
         lines.append("| judged | no (see notes) |")
     else:
         lines += [f"| verified | {lp.verified} |", f"| accepted | {lp.accepted} |", f"| true | {lp.true_accepted} |",
-                  f"| false | {lp.false_accepted} |", f"| precision | {_f(lp.precision, '{:.3f}')} |",
+                  f"| false | {lp.false_accepted}{_weights_of_false(lp)} |", f"| precision | {_f(lp.precision, '{:.3f}')} |",
                   f"| recall | {_f(lp.recall, '{:.3f}')} ({_f(lp.revisit_queries_found, '{}')} of "
                   f"{_f(lp.revisit_queries, '{}')} revisit queries) |"]
     lines += ["", f"![top view]({TOP_VIEW})", "", f"![translation error]({ERROR_PLOT})", "", "## Definitions", ""]

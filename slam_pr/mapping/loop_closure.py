@@ -35,7 +35,7 @@ from slam_pr.mapping.config import MapConfig
 from slam_pr.mapping.descriptors import Describer
 from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 from slam_pr.mapping.odometry import Odometry
-from slam_pr.mapping.pose_graph import PoseGraph, spread_corrections
+from slam_pr.mapping.pose_graph import OUTLIER_WEIGHT, PoseGraph, spread_corrections
 from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
@@ -423,6 +423,8 @@ class LoopClosure:
             "verified": len(self.loops),
             "accepted": self.num_accepted,
             "rejected": len(self.loops) - self.num_accepted,
+            # accepted loops the final optimisation weighted below OUTLIER_WEIGHT: treated as outliers
+            "outlier_loops": sum(loop.accepted and loop.weight < OUTLIER_WEIGHT for loop in self.loops),
             "unregistered_scans": self.unregistered_scans,
             "gaps": self.clock.gaps,
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),

@@ -99,6 +99,9 @@ from slam_pr.config_io import StrictModel
 from slam_pr.geometry import fit_yaw_translation, invert, matrix_to_quat, spread
 
 Kernel = Literal["cauchy", "huber", "none"]
+#: A loop whose robust weight ends below this (with Cauchy of width 3: a residual over 9 sigmas)
+#: is one the back-end treated as an outlier (:meth:`PoseGraph.loop_weights`).
+OUTLIER_WEIGHT = 0.1
 #: GTSAM key of the ENU alignment ``T_enu_map``; keyposes use the integer keys 0..K-1.
 ALIGN_KEY = gtsam.symbol("a", 0)
 
@@ -464,7 +467,8 @@ class PoseGraph:
     def loop_weights(self) -> np.ndarray:
         """(L,) robust weight in [0, 1] of each loop at the current estimate (all 1 without a
         kernel). With Cauchy of width 3 a consistent loop has about 0.6 (residual ~2.4), so a
-        weight under ~0.1 (residual over 9) marks a loop the back-end treated as an outlier."""
+        weight under ``OUTLIER_WEIGHT`` (0.1: residual over 9) marks a loop the back-end treated
+        as an outlier."""
         m = _m_estimator(self.params.loop_kernel, self.params.loop_kernel_width)
         r = self.loop_residuals()
         return np.ones_like(r) if m is None else np.array([m.weight(x) for x in r])
