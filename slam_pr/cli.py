@@ -245,7 +245,8 @@ def map_(
                                   f"({first_s:.1f} s) on is suspect; run.json lists them")
     _print_summary("mapped", {
         "scans": counts["scans"], **notes, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
-        "loops accepted": _accepted(counts["accepted"], counts["outlier_loops"]), **_rejections(counts["rejected"], run.run["rejected_by"]),
+        "loops accepted": _accepted(counts["accepted"], counts["outlier_loops"]),
+        **_rejections(counts["rejected"], run.run["rejected_by"]),
         "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
