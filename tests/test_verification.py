@@ -301,17 +301,22 @@ def glasshouse_row(rng: np.random.Generator) -> np.ndarray:
     return points + rng.normal(0, 0.01, points.shape)
 
 
+def glasshouse_sub_maps(apart: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two sub-maps of :func:`glasshouse_row`, keyposes ``apart`` metres along it, each cropped to
+    10 m around its keypose: (target, source, T_target_source)."""
+    world = glasshouse_row(np.random.default_rng(0))
+    truth = np.eye(4)
+    truth[0, 3] = apart
+    source = transform_points(invert(truth), world)
+    return world[np.linalg.norm(world[:, :2], axis=1) < 10.0], source[np.linalg.norm(source[:, :2], axis=1) < 10.0], truth
+
+
 def test_sub_maps_that_fit_in_two_places_are_rejected_as_ambiguous() -> None:
     """Two sub-maps 6 m apart along a glasshouse path, cropped to 10 m around each keypose, from
     the true guess: the coarse stage pulls them onto each other and snaps one truss (4 m) off,
     where they overlap more than at the truth. Registered on its own, the guess fits too, so the
     loop is rejected as ambiguous; with the check off the false loop would be accepted."""
-    world = glasshouse_row(np.random.default_rng(0))
-    truth = np.eye(4)
-    truth[0, 3] = 6.0
-    target = world[np.linalg.norm(world[:, :2], axis=1) < 10.0]
-    source = transform_points(invert(truth), world)
-    source = source[np.linalg.norm(source[:, :2], axis=1) < 10.0]
+    target, source, truth = glasshouse_sub_maps(6.0)
     unchecked = verify(target, source, truth, PARAMS.model_copy(update={"ambiguity_m": 50.0}))
     assert unchecked.accepted, unchecked.reason  # the trap: a false loop one truss off
     assert abs(pose_error(truth, unchecked.T_target_source)[0] - 4.0) < 0.1
@@ -319,3 +324,14 @@ def test_sub_maps_that_fit_in_two_places_are_rejected_as_ambiguous() -> None:
     assert not v.accepted and v.failed == ("ambiguous",)
     assert re.fullmatch(r"ambiguous: the guess registered on its own fits 4\.0 m away \(overlap 0\.\d\d against 0\.\d\d\)",
                         v.reason), v.reason
+
+
+def test_a_drifted_guess_within_half_a_truss_period_is_a_correction_not_an_ambiguity() -> None:
+    """Two sub-maps 0.5 m apart on the same glasshouse path, from a guess 1.5 m off along it:
+    registered on its own the guess comes back to the truth, not to the next truss, so the loop
+    is accepted and right. (From 2.5 m off, past half the 4 m period, it would fit a truss away:
+    docs/mapping.md, stage 5.)"""
+    target, source, truth = glasshouse_sub_maps(0.5)
+    v = verify(target, source, moved(truth, (1.5, 0.0, 0.0), 0.0), PARAMS)
+    assert v.accepted, v.reason
+    assert pose_error(truth, v.T_target_source)[0] < 0.05
