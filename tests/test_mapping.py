@@ -251,9 +251,9 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     truth_stamps, _ = read_tum(small_bag.out_dir / "ground_truth.tum")
     assert np.array_equal(stamps, truth_stamps)  # one pose per scan, at header.stamp, to the ns
     with open(out / "loops.csv") as f:
-        assert next(csv.reader(f))[:4] == ["query", "match", "query_scan", "match_scan"]
-    with open(out / "loops.csv") as f:
-        rejected = [row["reason"] for row in csv.DictReader(f) if row["accepted"] == "0"]
+        reader = csv.DictReader(f)
+        assert reader.fieldnames[:4] == ["query", "match", "query_scan", "match_scan"]
+        rejected = [row["reason"] for row in reader if row["accepted"] == "0"]
     assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
     assert (out / "map.png").read_bytes().startswith(b"\x89PNG")
     run = json.loads((out / "run.json").read_text())
