@@ -476,8 +476,8 @@ def evaluate(name: str, res: dict, gt_stamps, gt_poses) -> dict:
 
 def gates(reason: str) -> str:
     """The verification gates a ``loops.csv`` reason names: ``overlap+rmse`` for
-    ``"overlap 0.26 < 0.50; rmse 0.158 m > 0.15 m"``."""
-    return "+".join(part.split()[0] for part in reason.split(";") if part.strip()) or "?"
+    ``"overlap 0.26 < 0.50; rmse 0.158 m > 0.15 m"``, ``ambiguous`` for ``"ambiguous: the guess ..."``."""
+    return "+".join(part.split()[0].rstrip(":") for part in reason.split(";") if part.strip()) or "?"
 
 
 def _count(items) -> dict:

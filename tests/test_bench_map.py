@@ -99,3 +99,4 @@ def test_rejected_rows_and_gate_names(bench):
     rejected = bench.loop_errors(rows, gt, accepted=False)
     assert len(rejected) == 1 and rejected[0]["false"] is False
     assert bench.gates(rejected[0]["reason"]) == "overlap+rmse"
+    assert bench.gates("ambiguous: the guess registered on its own fits 4.0 m away (overlap 0.71 against 0.83)") == "ambiguous"
