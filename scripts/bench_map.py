@@ -436,11 +436,11 @@ def evaluate(name: str, res: dict, gt_stamps, gt_poses) -> dict:
         m["loops_accepted"] = len(loops)
         m["false_loops"] = sum(1 for x in loops if x["false"])
         m["loops"] = loops
-        m["rejected_reasons"] = _count(gates(r["reason"]) for r in rows if int(r["accepted"]) != 1)
+        m["rejected_reasons"] = _count(r["failed"] for r in rows if int(r["accepted"]) != 1)
         rejected = loop_errors(rows, gt_by_stamp, accepted=False)
         right = [x for x in rejected if x["false"] is False]
         m["rejected_but_right"] = {"count": len(right), "of": len(rejected),
-                                   "by_gates": _count(gates(x["reason"]) for x in right)}
+                                   "by_gates": _count(x["failed"] for x in right)}
         if "_odometry" in m:  # did the odometry glitch around the loop's keyposes?
             o_stamps, o_poses = m["_odometry"]
             where = {int(s): i for i, s in enumerate(o_stamps)}
@@ -473,11 +473,6 @@ def evaluate(name: str, res: dict, gt_stamps, gt_poses) -> dict:
         m["detected_rejected"] = sum(1 for c in checks if not c["accepted"])
     return m
 
-
-def gates(reason: str) -> str:
-    """The verification gates a ``loops.csv`` reason names: ``overlap+rmse`` for
-    ``"overlap 0.26 < 0.50; rmse 0.158 m > 0.15 m"``, ``ambiguous`` for ``"ambiguous: the guess ..."``."""
-    return "+".join(part.split()[0].rstrip(":") for part in reason.split(";") if part.strip()) or "?"
 
 
 def _count(items) -> dict:

@@ -92,11 +92,10 @@ def test_local_odometry_error_flags_a_glitch(bench):
     assert bench.local_odometry_error(gt_by_stamp, stamps, odo, 3) == pytest.approx(0.0)
 
 
-def test_rejected_rows_and_gate_names(bench):
+def test_rejected_rows_keep_the_tests_they_failed(bench):
     gt = {10: pose(), 20: pose(3.0)}
-    rows = [loop_row(20, 10, pose(3.0), accepted=0) | {"reason": "overlap 0.26 < 0.50; rmse 0.158 m > 0.15 m"},
-            loop_row(20, 10, pose(3.0), accepted=1) | {"reason": "accepted"}]
+    rows = [loop_row(20, 10, pose(3.0), accepted=0) | {"failed": "overlap+rmse",
+                                                       "reason": "overlap 0.26 < 0.50; rmse 0.158 m > 0.15 m"},
+            loop_row(20, 10, pose(3.0), accepted=1) | {"failed": "", "reason": "accepted"}]
     rejected = bench.loop_errors(rows, gt, accepted=False)
-    assert len(rejected) == 1 and rejected[0]["false"] is False
-    assert bench.gates(rejected[0]["reason"]) == "overlap+rmse"
-    assert bench.gates("ambiguous: the guess registered on its own fits 4.0 m away (overlap 0.71 against 0.83)") == "ambiguous"
+    assert len(rejected) == 1 and rejected[0]["false"] is False and rejected[0]["failed"] == "overlap+rmse"

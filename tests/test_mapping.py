@@ -253,7 +253,9 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     with open(out / "loops.csv") as f:
         reader = csv.DictReader(f)
         assert reader.fieldnames[:4] == ["query", "match", "query_scan", "match_scan"]
-        rejected = [row["reason"] for row in reader if row["accepted"] == "0"]
+        rows = list(reader)
+    rejected = [row for row in rows if row["accepted"] == "0"]
+    assert all(row["failed"] == "" for row in rows if row["accepted"] == "1")
     assert (out / "map.ply").read_bytes().startswith(b"ply\nformat binary_little_endian")
     assert (out / "map.png").read_bytes().startswith(b"\x89PNG")
     run = json.loads((out / "run.json").read_text())
@@ -263,7 +265,10 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     assert run["smoothing"]["half_width_s"] == 0.3  # "auto" with KISS-ICP
     # rejected loops are counted, and tallied by the tests they failed (each test in run.json)
     assert run["counts"]["rejected"] == len(rejected) and list(run["rejected_by"]) == list(TESTS)
-    assert sum(run["rejected_by"].values()) >= len(rejected) and ("loops rejected" in res.output) == bool(rejected)
+    assert ("loops rejected" in res.output) == bool(rejected)
+    # loops.csv names each rejected loop's failed tests, and they add up to run.json's tally
+    failed = [test for row in rejected for test in row["failed"].split("+")]
+    assert all(failed) and {t: failed.count(t) for t in TESTS} == run["rejected_by"]
 
 
 def test_a_bag_without_per_point_times_is_mapped_with_a_warning_that_it_was_not_deskewed(small_sim, tmp_path) -> None:

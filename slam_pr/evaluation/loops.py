@@ -87,7 +87,7 @@ def loop_errors(loops: list[dict], gt_by_stamp: Mapping[int, np.ndarray], accept
             continue
         q, m = int(row["query_stamp"]), int(row["match_stamp"])
         rec = {k: row[k] for k in ("query", "match", "query_scan", "match_scan", "query_segment",
-                                   "match_segment", "fitness", "overlap", "rmse", "descriptor_distance", "reason")
+                                   "match_segment", "fitness", "overlap", "rmse", "descriptor_distance", "failed", "reason")
                if k in row}
         rec |= {"x": float(row["x"]), "y": float(row["y"]), "z": float(row["z"]), "yaw_deg": float(row["yaw_deg"]),
                 "weight": float(row["weight"]) if row.get("weight") else None}  # the pose graph's robust weight

@@ -57,13 +57,14 @@ class Loop:
     query_segment: int
     match_segment: int
     accepted: bool
-    reason: str
+    reason: str  # "accepted", or what each failed test found
     fitness: float
     overlap: float
     rmse: float
     degeneracy: float
     T_match_query: np.ndarray  # 4x4, the registered relative pose
     weight: float = float("nan")  # robust kernel weight after the final optimisation
+    failed: tuple[str, ...] = ()  # the verification tests it failed (``verification.TESTS``), in the order of ``reason``
 
 
 @dataclass
@@ -354,6 +355,7 @@ class LoopClosure:
                 descriptor_distance=float(c.distance), query_segment=int(c.query_segment),
                 match_segment=int(c.match_segment), accepted=v.accepted, reason=v.reason, fitness=v.fitness,
                 overlap=v.overlap, rmse=v.rmse, degeneracy=v.degeneracy, T_match_query=v.T_target_source,
+                failed=v.failed,
             )
             self.loops.append(loop)
             for test in v.failed:

@@ -9,7 +9,8 @@ the earlier run's as they were (see :func:`write_outputs`).
   and after loop closure; with ``refine.rounds``, after refinement too:
   :mod:`slam_pr.mapping.refinement`; then smoothed over ``output.smoothing_s``:
   :func:`slam_pr.trajectory.smoothed`).
-- ``loops.csv``: every verified candidate, accepted or not, and why.
+- ``loops.csv``: every verified candidate, accepted or not; the tests a rejected one failed
+  (``failed``: ``overlap+rmse``), and what they found (``reason``).
 - ``graph.g2o``: the pose graph. ``map.ply``: the optimised map, voxel-downsampled.
 - ``map.png``: a top view of it: the map's points, the segments, the odometry and the
   loop-closed trajectory, and the loops (accepted and rejected).
@@ -39,8 +40,8 @@ from slam_pr.plots import plot_map
 
 LOOP_COLUMNS = [
     "query", "match", "query_scan", "match_scan", "query_stamp", "match_stamp", "rank", "descriptor_distance",
-    "query_segment", "match_segment", "fitness", "overlap", "rmse", "degeneracy", "weight", "accepted", "reason",
-    "x", "y", "z", "yaw_deg",
+    "query_segment", "match_segment", "fitness", "overlap", "rmse", "degeneracy", "weight", "accepted", "failed",
+    "reason", "x", "y", "z", "yaw_deg",
 ]
 
 
@@ -60,7 +61,7 @@ def loops_csv(lc: LoopClosure) -> str:
             lc.stamps_ns[loop.match_scan], loop.rank, f"{loop.descriptor_distance:.6g}", loop.query_segment,
             loop.match_segment, f"{loop.fitness:.4f}", f"{loop.overlap:.4f}", f"{loop.rmse:.4f}",
             f"{loop.degeneracy:.4g}", "" if np.isnan(loop.weight) else f"{loop.weight:.4f}", int(loop.accepted),
-            loop.reason, f"{t[0, 3]:.4f}", f"{t[1, 3]:.4f}", f"{t[2, 3]:.4f}",
+            "+".join(loop.failed), loop.reason, f"{t[0, 3]:.4f}", f"{t[1, 3]:.4f}", f"{t[2, 3]:.4f}",
             f"{np.degrees(np.arctan2(t[1, 0], t[0, 0])):.3f}",
         ])
     return out.getvalue()
