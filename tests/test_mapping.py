@@ -263,6 +263,9 @@ def test_the_cli_maps_a_bag_and_writes_every_output(small_bag, tmp_path) -> None
     assert "odometry jumps" not in res.output
     assert run["counts"]["scans_without_times"] == 0 and run["warnings"] == []
     assert run["smoothing"]["half_width_s"] == 0.3  # "auto" with KISS-ICP
+    # driving straight from rest, no sweep turns away from its predicted motion (in turns some do:
+    # test_odometry_submaps), so none is deskewed again
+    assert run["counts"]["redeskewed_scans"] == 0
     # rejected loops are counted, and tallied by the tests they failed (each test in run.json)
     assert run["counts"]["rejected"] == len(rejected) and list(run["rejected_by"]) == list(TESTS)
     assert ("loops rejected" in res.output) == bool(rejected)

@@ -135,11 +135,6 @@ class TrainConfig(BaseModel):
         """A validated copy with ``changes`` (YAML key names allowed)."""
         return type(self).parse({**self.to_dict(), **changes}, "config")
 
-    def with_overrides(self, assignments: list[str]) -> TrainConfig:
-        """Apply ``key=value`` strings (``--set``); values are YAML (``lr=1e-3``, ``augment_rotation=false``),
-        dotted keys reach into ``model_config`` (``model_config.cr=0.32``)."""
-        return type(self).parse(apply_assignments(self.to_dict(), assignments), "--set")
-
 
 class CheckpointEntry(BaseModel):
     """A cross-validation entry evaluated as it is (no training): a saved checkpoint."""

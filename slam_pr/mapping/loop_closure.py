@@ -432,6 +432,8 @@ class LoopClosure:
             "longest_gap_ms": round(1000 * self.clock.longest_gap_s),
             "scan_rate_changes": self.clock.rate_changes,
             "bridged_scans": 0 if self._odometry is None else self._odometry.bridged,
+            # sweeps whose motion turned away from the predicted one, deskewed and registered again (odometry.redeskew_deg)
+            "redeskewed_scans": 0 if self._odometry is None else self._odometry.redeskewed,
             # of the returns within range, the share left out of registration as mixed pixels
             "mixed_pixels_pct": 0.0 if self._odometry is None else self._odometry.mixed_pixel_pct(),
             # whether registration kept only a few of the ground's returns (odometry.ground_thinning)
