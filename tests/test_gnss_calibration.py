@@ -107,10 +107,10 @@ def test_loop_closure_warns_of_an_offset_clock_and_places_right_once_told(drive)
         result = lc.finish()
         truth = sim.world.segments.label(sim.poses[[s.scans[0] for s in lc.submaps], :2, 3])
         wrong[told] = int(np.sum(lc.segments.labels() != truth))
-        warnings[told] = result.warnings
+        warnings[told] = result.gnss_warnings
         assert abs(result.gnss_check.estimated_s - 3.0) < 0.05
         if not told:
-            assert f"gnss.time_offset_s: {result.gnss_check.estimated_s:.2f}" in " ".join(result.warnings)
+            assert f"gnss.time_offset_s: {result.gnss_check.estimated_s:.2f}" in " ".join(result.gnss_warnings)
     assert len(warnings[0.0]) == 1 and warnings[3.0] == []
     assert wrong[0.0] >= 10 and wrong[3.0] <= 1, wrong  # measured: 24 of 82, and 0
 

@@ -100,7 +100,11 @@ def test_loop_closure_removes_most_of_the_drift(mapped, sweeps) -> None:
     truth = sweeps[1]
     before, after = ate(odometry, truth), ate(result.poses, truth)
     assert before > 0.25, before  # the injected drift is there
-    assert after < 0.5 * before, (before, after)
+    # The loops measure the heading drift (0.1 deg/m) and the final pass lets the odometry turn
+    # by it: with the configured rotation sigma the map kept about half of the drift.
+    assert result.odometry_rot_sigma["measured_from_loops"] >= 5
+    assert result.odometry_rot_sigma["deg_per_sqrt_m"] > 2 * result.odometry_rot_sigma["configured"]
+    assert after < 0.2 * before, (before, after)
     assert result.poses.shape == odometry.shape and np.isfinite(result.poses).all()
 
 
@@ -158,6 +162,31 @@ def test_the_segment_constraint_keeps_false_candidates_from_verification(sweeps,
         return sum(far)
 
     assert false_candidates(True) < false_candidates(False)
+
+
+def test_an_odometry_drifting_past_the_turn_test_is_warned_of_and_mapped_once_it_is_raised(sweeps, small_sim) -> None:
+    """A heading drift of 0.3 deg/m (ATE about 0.9 m) turns every revisit's guess further than
+    the turn test allows (3 deg + 0.02 deg/m): all loops are rejected, and the result warns that
+    they were rejected for their turn alone and names the setting. With
+    ``verification.rotation_drift`` raised to that drift the loops are accepted, they measure the
+    drift, and the map keeps under a tenth of the odometry's error."""
+    stamps, truth, clouds, first = sweeps
+    odometry = drifting_odometry(truth, np.radians(0.3))
+    results = {}
+    for allowed in (0.02, 0.3):
+        cfg = MapConfig()
+        cfg.verification.rotation_drift = allowed
+        lc = LoopClosure(cfg, FileSegments(small_sim.world.segments, first))
+        for stamp, pose, cloud in zip(stamps, odometry, clouds):
+            lc.add_pose(pose, cloud, int(stamp))
+        results[allowed] = lc.finish()
+    tight, raised = results[0.02], results[0.3]
+    assert tight.counts["accepted"] == 0 and tight.rejected_by["turn"] >= 5
+    assert len(tight.warnings) == 1 and "verification.rotation_drift" in tight.warnings[0]
+    assert raised.counts["accepted"] >= 5 and raised.warnings == []
+    assert raised.odometry_rot_sigma["deg_per_sqrt_m"] > 5 * raised.odometry_rot_sigma["configured"]
+    before, after = ate(odometry, truth), ate(raised.poses, truth)
+    assert before > 0.5 and after < 0.1 * before, (before, after)
 
 
 def test_rejected_loops_are_counted_by_the_tests_they_failed(sweeps, small_sim) -> None:

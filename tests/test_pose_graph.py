@@ -16,6 +16,7 @@ from conftest import ate
 from slam_pr.geometry import invert, matrix_to_quat, pose_matrix, rpy_to_matrix
 from slam_pr.mapping.pose_graph import (
     ALIGN_KEY,
+    OUTLIER_WEIGHT,
     GraphParams,
     PoseGraph,
     gnss_position_factor,
@@ -145,9 +146,48 @@ def test_ten_percent_false_loops_leave_the_robust_result_as_good_and_break_least
     assert np.all(robust.loop_residuals()[len(loops) :] > 10.0)
 
 
+def test_a_heading_drift_the_loops_measure_loosens_the_odometry_and_the_map_follows_the_loops() -> None:
+    """An odometry whose heading drifts 0.2 deg/m (ten times what the configured sigma of 0.1
+    deg per sqrt(m) allows over a 100 m revisit) with the scene's true loops: the loops measure
+    the sigma, the final pass uses it, and the map comes much closer to the truth than with the
+    configured sigma, which makes the loops bend the rows instead of turning them. With false
+    loops among them, the outliers of the second pass stay out of the third."""
+    rng = np.random.default_rng(1)
+    gt, segment, lap = ground_truth()
+    odom = drift(gt, rng, yaw_bias_deg_per_m=0.2)
+    loops = true_loops(gt, segment, lap, rng)
+    wrong = false_loops(gt, segment, round(0.1 * len(loops)), rng)
+    fixed = build(odom, loops, GraphParams(odom_rot_sigma_from_loops=False))
+    measured = build(odom, loops)
+    fixed_ate, measured_ate = ate(fixed.optimize(), gt), ate(measured.optimize(), gt)
+    sigma, n = measured.rot_sigma_from_loops()
+    assert n == len(loops) and sigma > 5 * GraphParams().odom_rot_sigma_deg_per_sqrt_m
+    assert measured.odom_rot_sigma_deg_per_sqrt_m == sigma and measured.rot_sigma_loops == n
+    assert fixed.odom_rot_sigma_deg_per_sqrt_m == GraphParams().odom_rot_sigma_deg_per_sqrt_m
+    assert measured_ate < 0.5 * fixed_ate, (fixed_ate, measured_ate)
+    robust = build(odom, loops + wrong)
+    robust_ate = ate(robust.optimize(), gt)
+    assert robust_ate <= 1.1 * measured_ate, (measured_ate, robust_ate)
+    assert robust.rot_sigma_loops == len(loops) and robust.loop_weights()[len(loops):].max() < OUTLIER_WEIGHT
+
+
+def test_an_odometry_without_drift_keeps_the_configured_rotation_sigma() -> None:
+    """Loops that agree with the odometry's heading (noise only) measure a sigma below the
+    configured one, which is then kept: the measurement only ever loosens the odometry."""
+    rng = np.random.default_rng(2)
+    gt, segment, lap = ground_truth()
+    odom = drift(gt, rng, yaw_bias_deg_per_m=0.0, scale=0.0)
+    g = build(odom, true_loops(gt, segment, lap, rng))
+    g.optimize()
+    sigma, n = g.rot_sigma_from_loops()
+    assert n > 40 and sigma < GraphParams().odom_rot_sigma_deg_per_sqrt_m
+    assert g.odom_rot_sigma_deg_per_sqrt_m == GraphParams().odom_rot_sigma_deg_per_sqrt_m and g.rot_sigma_loops == 0
+
+
 def test_isam2_after_every_keypose_and_loop_ends_near_batch_lm(scene) -> None:
     gt, odom, loops, wrong = scene["gt"], scene["odom"], scene["loops"], scene["wrong"]
-    inc = build(odom, loops, incremental=True)
+    same = GraphParams(odom_rot_sigma_from_loops=False)  # the final pass keeps the online noise model
+    inc = build(odom, loops, same, incremental=True)
     incremental = inc.poses()
     batch = inc.optimize()
     # Online (Huber) and final (Cauchy) kernels weigh residuals differently, so the two optima
@@ -156,7 +196,7 @@ def test_isam2_after_every_keypose_and_loop_ends_near_batch_lm(scene) -> None:
     assert ate(incremental, gt) < 0.2 * ate(odom, gt) and ate(incremental, gt) < 2.0 * ate(batch, gt)
     np.testing.assert_allclose(inc.poses(), batch)
     # With false loops the convex online kernel bends the map; the final pass straightens it.
-    inc = build(odom, loops + wrong, incremental=True)
+    inc = build(odom, loops + wrong, same, incremental=True)
     online = ate(inc.poses(), gt)
     assert ate(inc.optimize(), gt) < online
 

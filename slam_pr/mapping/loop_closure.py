@@ -39,7 +39,7 @@ from slam_pr.mapping.pose_graph import OUTLIER_WEIGHT, PoseGraph, spread_correct
 from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
-from slam_pr.mapping.verification import TESTS, verify
+from slam_pr.mapping.verification import TESTS, VerificationParams, verify
 from slam_pr.segments import Segments
 from slam_pr.trajectory import PoseInterpolator
 
@@ -77,7 +77,11 @@ class MapResult:
     counts: dict[str, int]
     rejected_by: dict[str, int] = field(default_factory=dict)  # loops failing each verification test (TESTS)
     gnss_check: GnssCheck | None = None  # the fixes against the odometry (clock, lever arm), where fixes were used
+    # the odometry's rotation sigma of the final pass (deg per sqrt(m)): the configured one, or
+    # the one the loops measured (graph.odom_rot_sigma_from_loops), and from how many loops
+    odometry_rot_sigma: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)  # what looks wrong, though the result is complete
+    gnss_warnings: list[str] = field(default_factory=list)  # the same, of the GNSS fixes
 
 
 @dataclass
@@ -97,6 +101,25 @@ class _Timer:
         nested = 0.0 if nested_since is None else self.total() - nested_since
         self.seconds[stage] += now - since - nested
         return now
+
+
+#: Loops rejected for their turn alone, at least, before :func:`turn_warning` speaks.
+TURN_WARNING_LOOPS = 3
+
+
+def turn_warning(loops: list[Loop], params: VerificationParams) -> str | None:
+    """A warning where more loops were rejected for their turn alone than were accepted (at
+    least ``TURN_WARNING_LOOPS``): the odometry's heading then likely drifts more than
+    ``rotation_drift`` allows, and loop closure gave up where it was needed most (on the tests'
+    orchard with a heading drift of 0.3 deg/m every loop was, all of them right)."""
+    turned = sum(loop.failed == ("turn",) for loop in loops)
+    accepted = sum(loop.accepted for loop in loops)
+    if turned < TURN_WARNING_LOOPS or turned <= accepted:
+        return None
+    return (f"{turned} loops were rejected only because they turned the odometry's heading further than it may "
+            f"drift ({params.rotation_floor:g} deg + verification.rotation_drift {params.rotation_drift:g} deg/m "
+            f"of path between the keyposes), against {accepted} accepted: if this odometry drifts more in heading, "
+            "raise verification.rotation_drift and map again")
 
 
 class LoopClosure:
@@ -450,8 +473,13 @@ class LoopClosure:
             stamps_ns=np.array(self.stamps_ns, dtype=np.int64), odometry=self._odometry_poses(), poses=poses,
             keyposes=self.graph.poses(),
             timings=dict(self.timer.seconds), counts=counts, rejected_by=dict(self.rejected_by), gnss_check=check,
-            warnings=[check.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong places, "
-                                    "so map again once they are right")] if check is not None and check.disagrees else [],
+            odometry_rot_sigma={"deg_per_sqrt_m": round(self.graph.odom_rot_sigma_deg_per_sqrt_m, 4),
+                                "configured": self.config.graph.odom_rot_sigma_deg_per_sqrt_m,
+                                "measured_from_loops": self.graph.rot_sigma_loops},
+            warnings=[] if (turned := turn_warning(self.loops, self.config.verification)) is None else [turned],
+            gnss_warnings=[check.warning("Keyposes were placed (and GNSS factors made) with fixes from the wrong "
+                                         "places, so map again once they are right")]
+            if check is not None and check.disagrees else [],
         )
 
     def _odometry_poses(self) -> np.ndarray:

@@ -142,11 +142,13 @@ def map_bag(
                                    "scans_without_times": untimed,
                                    **({"scans_outside_odometry": given.outside} if given is not None else {})},
         "rejected_by": result.rejected_by,
+        "odometry_rot_sigma": result.odometry_rot_sigma,
         "skipped": [m._asdict() for m in skipped.messages],
         "damaged": list(skipped.damaged),
         "odometry_jumps": lc.odometry_jumps(),
         **({"gnss_check": result.gnss_check.to_dict()} if result.gnss_check else {}),
-        "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.warnings]
+        "warnings": [f"{reader.name}: topic {gnss_topic}: {w}" for w in result.gnss_warnings]
+        + [f"{reader.name}: topic {scan_topic}: {w}" for w in result.warnings]
         + _untimed_warning(reader, scan_topic, untimed, read, config),
         **({"refinement": [r.to_dict() for r in refinement.rounds]} if refinement is not None else {}),
         **({"smoothing": smoothing} if smoothing is not None else {}),

@@ -74,7 +74,30 @@ factors added since the previous call (plus ``isam2_extra_updates`` iterations w
 arrived, as one step does not absorb a large correction). A new keypose starts at the current
 estimate of the previous one composed with the odometry delta, so it is consistent with the
 corrections so far. :meth:`PoseGraph.optimize` runs a final batch Levenberg-Marquardt over the
-whole graph from the current estimate.
+whole graph from the current estimate, in up to three passes: the online kernel on the loops,
+then the final one (Factors, above), then, where the loops show the odometry's heading drifting
+more than its configured rotation sigma allows, once more with the sigma they measure.
+
+The odometry's rotation sigma from the loops
+--------------------------------------------
+The rotation sigma (``odom_rot_sigma_deg_per_sqrt_m``, 0.1 deg per sqrt(m): 1 deg over 100 m)
+suits an odometry that holds its heading. One that drifts more, and the loops then bend the map
+the wrong way: its factors let a row slide sideways by metres (``odom_trans_sigma_frac``, 2 %)
+more readily than turn by a degree, so the loops' correction goes into the rows' positions
+rather than their heading. On the test orchard of ``tests/test_mapping.py`` with a heading
+drift of 0.1 deg/m (14 true loops) the map kept 0.15 m of the odometry's 0.32 m ATE; with the
+rotation sigma at 0.5, 0.026 m. So, with ``odom_rot_sigma_from_loops``, the loops the second
+pass kept as inliers (weight at least ``OUTLIER_WEIGHT``) measure the odometry's heading drift:
+each loop's yaw against the odometry's relative rotation between its keyposes, per metre of
+path between them; their median, matched by a random walk over ``ROT_SIGMA_LENGTH_M`` (25 m,
+about a row), is the sigma (:meth:`PoseGraph.rot_sigma_from_loops`). Where it is larger than the
+configured one, a third pass solves with it, without the second pass's outliers: a looser
+odometry would let a false loop pull again (on the scene of ``tests/test_pose_graph.py`` with
+10 % false loops, kept in, at a sigma of 1.0: ATE 0.35 m against 0.08 m). A smaller measurement
+leaves the configured sigma, so an odometry that holds its heading is solved as before.
+While mapping, iSAM2 keeps the configured sigma: the loops that arrive first would measure it
+over a few revisits, and a false one among them would have more pull online, where Huber
+cannot reject it.
 
 Spreading to scans
 ------------------
@@ -88,7 +111,7 @@ from __future__ import annotations
 
 import operator
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import gtsam
 import numpy as np
@@ -102,6 +125,12 @@ Kernel = Literal["cauchy", "huber", "none"]
 #: A loop whose robust weight ends below this (with Cauchy of width 3: a residual over 9 sigmas)
 #: is one the back-end treated as an outlier (:meth:`PoseGraph.loop_weights`).
 OUTLIER_WEIGHT = 0.1
+#: Inlier loops needed before the odometry's rotation sigma is measured from them
+#: (:meth:`PoseGraph.rot_sigma_from_loops`).
+ROT_SIGMA_MIN_LOOPS = 3
+#: The path over which a heading drift measured by the loops (deg/m) is matched by the random
+#: walk of the odometry's rotation sigma (deg per sqrt(m)): about a row.
+ROT_SIGMA_LENGTH_M = 25.0
 #: GTSAM key of the ENU alignment ``T_enu_map``; keyposes use the integer keys 0..K-1.
 ALIGN_KEY = gtsam.symbol("a", 0)
 
@@ -111,6 +140,10 @@ class GraphParams(StrictModel):
 
     odom_rot_sigma_deg_per_sqrt_m: float = Field(
         0.1, ge=0.0, le=10.0, description="odometry rotation sigma, deg per sqrt(m) travelled between keyposes"
+    )
+    odom_rot_sigma_from_loops: bool = Field(
+        True, description="raise odom_rot_sigma_deg_per_sqrt_m to the heading drift the accepted loops measure "
+                          "against the odometry (never lower it); see the module docstring",
     )
     odom_rot_sigma_floor_deg: float = Field(
         0.05, gt=0.0, le=10.0, description="odometry rotation sigma at least this, deg (keyposes close together)"
@@ -250,6 +283,14 @@ def gnss_position_factor(
     return gtsam.CustomFactor(noise, [align_key, pose_key], error)
 
 
+class _Loop(NamedTuple):
+    i: int
+    j: int
+    measured: gtsam.Pose3  # T_i_j
+    gaussian: object  # its Gaussian noise model
+    final: gtsam.BetweenFactorPose3  # with the final kernel (the online one is in the graph)
+
+
 class PoseGraph:
     """Keyposes, odometry, loop and GNSS factors; incremental (iSAM2) and batch (LM) solving.
 
@@ -262,14 +303,19 @@ class PoseGraph:
         self.lever_arm = np.asarray(lever_arm, dtype=np.float64).reshape(3).copy()
         self._graph = gtsam.NonlinearFactorGraph()  # every factor, loops with the online kernel
         self._fixed = gtsam.NonlinearFactorGraph()  # every factor but the loops
+        self._others: list = []  # the prior, GNSS and alignment factors: their noise never changes
+        # The odometry's rotation sigma in use: the configured one, or what the loops measure.
+        self._rot_sigma = self.params.odom_rot_sigma_deg_per_sqrt_m
+        self._rot_sigma_loops = 0  # loops that measurement came from (0: the configured value)
         self._estimate = gtsam.Values()  # current estimate of every variable
         self._new_graph = gtsam.NonlinearFactorGraph()  # factors not yet given to iSAM2
         self._new_values = gtsam.Values()
         self._new_corrections = False  # loops or GNSS among the new factors
         self._isam: gtsam.ISAM2 | None = None  # None: (re)build from the whole graph on update()
         self._odom: list[gtsam.Pose3] = []
-        self._edges: list[tuple[int, int, gtsam.Pose3, object]] = []  # Gaussian between factors, for g2o
-        self._loops: list[tuple[gtsam.BetweenFactorPose3, object]] = []  # factor, its Gaussian model
+        self._path = [0.0]  # metres between consecutive keyposes, summed: the path length at each
+        self._odometry: list[tuple[gtsam.Pose3, float, float, float, float]] = []  # delta, distance, gap_s, jump_m, jump_deg
+        self._loops: list[_Loop] = []
         self._gnss_buffer: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]] = []  # key, enu, cov, antenna
         self._num_gnss = 0
         self._aligned = False
@@ -289,10 +335,12 @@ class PoseGraph:
         """GNSS fixes in the graph (buffered ones, before the alignment exists, not counted)."""
         return self._num_gnss
 
-    def _add(self, factor, corrections: bool = False, loop: bool = False) -> None:
+    def _add(self, factor, corrections: bool = False, loop: bool = False, other: bool = False) -> None:
         self._graph.add(factor)
         if not loop:
             self._fixed.add(factor)
+        if other:
+            self._others.append(factor)
         self._new_graph.add(factor)
         self._new_corrections |= corrections
 
@@ -309,9 +357,14 @@ class PoseGraph:
             raise ValueError(f"{what}: keypose {k} does not exist (have {self.num_keyposes})")
         return k
 
+    def _odometry_factor(self, k: int) -> gtsam.BetweenFactorPose3:
+        """The odometry factor from keypose ``k`` to ``k + 1``, with the rotation sigma in use."""
+        delta, distance, gap_s, jump_m, jump_deg = self._odometry[k]
+        return gtsam.BetweenFactorPose3(k, k + 1, delta, self._odometry_noise(distance, gap_s, jump_m, jump_deg))
+
     def _odometry_noise(self, distance: float, gap_s: float, jump_m: float, jump_deg: float):
         p = self.params
-        rot = np.radians(np.linalg.norm([max(p.odom_rot_sigma_floor_deg, p.odom_rot_sigma_deg_per_sqrt_m * np.sqrt(distance)),
+        rot = np.radians(np.linalg.norm([max(p.odom_rot_sigma_floor_deg, self._rot_sigma * np.sqrt(distance)),
                                          p.odom_gap_rot_sigma_deg_per_s * gap_s, jump_deg]))
         trans = np.linalg.norm([max(p.odom_trans_sigma_floor_m, p.odom_trans_sigma_frac * distance),
                                 p.odom_gap_trans_sigma_m_per_s * gap_s, jump_m])
@@ -329,14 +382,14 @@ class PoseGraph:
         if k == 0:
             p = self.params
             sigmas = np.r_[np.full(3, np.radians(p.prior_rot_sigma_deg)), np.full(3, p.prior_trans_sigma_m)]
-            self._add(gtsam.PriorFactorPose3(0, pose, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+            self._add(gtsam.PriorFactorPose3(0, pose, gtsam.noiseModel.Diagonal.Sigmas(sigmas)), other=True)
             initial = pose
         else:
             delta = self._odom[-1].between(pose)
-            noise = self._odometry_noise(float(np.linalg.norm(delta.translation())), float(gap_s), float(jump_m),
-                                         float(jump_deg))
-            self._add(gtsam.BetweenFactorPose3(k - 1, k, delta, noise))
-            self._edges.append((k - 1, k, delta, noise))
+            distance = float(np.linalg.norm(delta.translation()))
+            self._odometry.append((delta, distance, float(gap_s), float(jump_m), float(jump_deg)))
+            self._path.append(self._path[-1] + distance)
+            self._add(self._odometry_factor(k - 1))
             initial = self._estimate.atPose3(k - 1).compose(delta)
         self._odom.append(pose)
         self._insert(k, initial)
@@ -351,12 +404,61 @@ class PoseGraph:
             raise ValueError(f"{what}: a loop needs two different keyposes")
         measured = _checked_pose(T_i_j, f"{what} relative pose")
         gaussian = gtsam.noiseModel.Gaussian.Information(_checked_psd(information, 6, f"{what} information"))
-        online = _robust(self.params.online_kernel, self.params.online_kernel_width, gaussian)
-        self._add(gtsam.BetweenFactorPose3(i, j, measured, online), corrections=True, loop=True)
+        online = gtsam.BetweenFactorPose3(i, j, measured, _robust(self.params.online_kernel,
+                                                                 self.params.online_kernel_width, gaussian))
+        self._add(online, corrections=True, loop=True)
         final = _robust(self.params.loop_kernel, self.params.loop_kernel_width, gaussian)
         factor = gtsam.BetweenFactorPose3(i, j, measured, final)
-        self._edges.append((i, j, measured, gaussian))
-        self._loops.append((factor, gaussian))
+        self._loops.append(_Loop(i, j, measured, gaussian, factor))
+
+    # -- the odometry's rotation sigma, from the loops ------------------------------------------
+
+    @property
+    def odom_rot_sigma_deg_per_sqrt_m(self) -> float:
+        """The odometry rotation sigma in use (deg per sqrt(m)): the configured one, or the larger
+        one the loops measured (:meth:`rot_sigma_from_loops`)."""
+        return self._rot_sigma
+
+    @property
+    def rot_sigma_loops(self) -> int:
+        """How many loops the rotation sigma in use was measured from (0: it is the configured one)."""
+        return self._rot_sigma_loops
+
+    def rot_sigma_from_loops(self, use: np.ndarray | None = None) -> tuple[float | None, int]:
+        """The odometry's rotation sigma (deg per sqrt(m)) that the loops (those ``use`` selects,
+        (L,) bool; default all) measure, and how many loops it comes from; None with fewer than
+        ``ROT_SIGMA_MIN_LOOPS`` of them.
+
+        A loop ``i-j`` says how far the odometry's heading drifted between its keyposes: the yaw
+        between the odometry's relative rotation and the loop's (about keypose ``i``'s z), whose
+        square is the heading random walk ``sigma^2 d`` over the ``d`` metres between them. Yaw
+        only: roll and pitch stay tied to the ground. Each loop gives ``(yaw^2 - variance) / d``,
+        ``variance`` being what gaps in the scans add to the odometry's factors on the way; the
+        median of those, over the median of a chi-square of one degree of freedom, is
+        ``sigma^2``. The loop's own error counts as drift: the yaw sigmas loops claim are
+        cautious (2-2.7 degrees where the tests' orchard loops are 0.02-0.07 degrees off, so
+        subtracting them would hide a drift of 0.05 deg/m), and a loop 0.5 degrees off over
+        100 m adds only 0.05 deg per sqrt(m). Jumps do not count either:
+        a turn taken for a jump would claim all of a loop's angle (the tests' 5 Hz orchard flags
+        one of 5.6 degrees), while a real jump counted as drift only loosens the odometry. This
+        uses the odometry and the loops only, not the solution."""
+        p = self.params
+        extra = np.cumsum([0.0] + [np.radians(p.odom_gap_rot_sigma_deg_per_s * gap) ** 2 for _, _, gap, _, _ in self._odometry])
+        values = []
+        for loop, used in zip(self._loops, np.ones(len(self._loops), bool) if use is None else use):
+            a, b = sorted((loop.i, loop.j))
+            if not used:
+                continue
+            d = self._path[b] - self._path[a]
+            if d <= 0.0:
+                continue
+            odometry = self._odom[loop.i].between(self._odom[loop.j]).rotation()
+            yaw = gtsam.Rot3.Logmap(odometry.between(loop.measured.rotation()))[2]
+            variance = extra[b] - extra[a]
+            values.append(np.sqrt(max(yaw**2 - variance, 0.0)) / d)
+        if len(values) < ROT_SIGMA_MIN_LOOPS:
+            return None, len(values)
+        return float(np.degrees(np.median(values) * np.sqrt(ROT_SIGMA_LENGTH_M))), len(values)
 
     def add_gnss(self, i: int, enu: np.ndarray, covariance: np.ndarray, motion: np.ndarray | None = None) -> None:
         """Add a GNSS fix of keypose ``i``: antenna position ``enu`` (3,) in metres with its 3x3
@@ -385,7 +487,7 @@ class PoseGraph:
     def _add_gnss_factor(self, i: int, enu: np.ndarray, cov: np.ndarray, antenna: np.ndarray) -> None:
         p = self.params
         noise = _robust(p.gnss_kernel, p.gnss_kernel_width, gtsam.noiseModel.Gaussian.Covariance(cov))
-        self._add(gnss_position_factor(ALIGN_KEY, i, enu, antenna, noise), corrections=True)
+        self._add(gnss_position_factor(ALIGN_KEY, i, enu, antenna, noise), corrections=True, other=True)
         self._num_gnss += 1
 
     def _try_align(self) -> None:
@@ -403,7 +505,7 @@ class PoseGraph:
         tilt = np.radians(p.gnss_tilt_sigma_deg)
         sigmas = np.array([tilt, tilt, 1e3, 1e6, 1e6, 1e6])  # roll, pitch; yaw and translation free
         self._insert(ALIGN_KEY, align)
-        self._add(gtsam.PriorFactorPose3(ALIGN_KEY, align, gtsam.noiseModel.Diagonal.Sigmas(sigmas)))
+        self._add(gtsam.PriorFactorPose3(ALIGN_KEY, align, gtsam.noiseModel.Diagonal.Sigmas(sigmas)), other=True)
         self._aligned = True
 
     # -- solving -----------------------------------------------------------------------------
@@ -426,7 +528,8 @@ class PoseGraph:
 
     def optimize(self) -> np.ndarray:
         """Batch Levenberg-Marquardt over the whole graph from the current estimate, first with
-        the online kernel on loops, then with the final one (module docstring); returns the
+        the online kernel on loops, then with the final one, then with the odometry's rotation
+        sigma the inlier loops measure where it is larger (module docstring); returns the
         (K, 4, 4) optimised keyposes, which :meth:`poses` returns from now on."""
         if self.num_keyposes == 0:
             raise ValueError("optimize: the graph has no keyposes")
@@ -435,13 +538,34 @@ class PoseGraph:
         self._estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params).optimize()
         if self._loops:
             final = gtsam.NonlinearFactorGraph(self._fixed)
-            for factor, _ in self._loops:
-                final.add(factor)
+            for loop in self._loops:
+                final.add(loop.final)
             self._estimate = gtsam.LevenbergMarquardtOptimizer(final, self._estimate, params).optimize()
             self._graph = final  # converged: later iSAM2 updates keep the final kernel on these loops
+            if self.params.odom_rot_sigma_from_loops:
+                self._recalibrate(params)
         self._isam = None  # a later update() restarts iSAM2 from this solution
         self._clear_new()
         return self.poses()
+
+    def _recalibrate(self, params: gtsam.LevenbergMarquardtParams) -> None:
+        """The third pass of :meth:`optimize`: where the inlier loops of the second measure a
+        larger odometry rotation sigma than the configured one, solve again with it and without
+        the outliers (module docstring)."""
+        inliers = self.loop_weights() >= OUTLIER_WEIGHT
+        measured, n = self.rot_sigma_from_loops(inliers)
+        if measured is None or measured <= self.params.odom_rot_sigma_deg_per_sqrt_m:
+            return
+        self._rot_sigma, self._rot_sigma_loops = measured, n
+        self._fixed = gtsam.NonlinearFactorGraph()
+        for factor in self._others + [self._odometry_factor(k) for k in range(len(self._odometry))]:
+            self._fixed.add(factor)
+        final = gtsam.NonlinearFactorGraph(self._fixed)
+        for loop, inlier in zip(self._loops, inliers):
+            if inlier:
+                final.add(loop.final)
+        self._estimate = gtsam.LevenbergMarquardtOptimizer(final, self._estimate, params).optimize()
+        self._graph = final
 
     def _clear_new(self) -> None:
         self._new_graph = gtsam.NonlinearFactorGraph()
@@ -460,9 +584,8 @@ class PoseGraph:
 
     def loop_residuals(self) -> np.ndarray:
         """(L,) whitened (Mahalanobis) error norm of each loop at the current estimate."""
-        return np.array(
-            [np.sqrt(g.squaredMahalanobisDistance(f.unwhitenedError(self._estimate))) for f, g in self._loops]
-        )
+        return np.array([np.sqrt(loop.gaussian.squaredMahalanobisDistance(loop.final.unwhitenedError(self._estimate)))
+                         for loop in self._loops])
 
     def loop_weights(self) -> np.ndarray:
         """(L,) robust weight in [0, 1] of each loop at the current estimate (all 1 without a
@@ -484,7 +607,8 @@ class PoseGraph:
             lines.append(f"VERTEX_SE3:QUAT {k} {_g2o_pose(self._estimate.atPose3(k))}")
         order = [3, 4, 5, 0, 1, 2]  # GTSAM rotation-first -> g2o translation-first
         upper = np.triu_indices(6)
-        for i, j, measured, gaussian in self._edges:
+        odometry = [(k, k + 1, e[0], self._odometry_noise(*e[1:])) for k, e in enumerate(self._odometry)]
+        for i, j, measured, gaussian in odometry + [(x.i, x.j, x.measured, x.gaussian) for x in self._loops]:
             info = gaussian.information()[np.ix_(order, order)][upper]
             lines.append(f"EDGE_SE3:QUAT {i} {j} {_g2o_pose(measured)} " + " ".join(f"{v:.17g}" for v in info))
         atomic_write_text(path, "\n".join(lines) + "\n")
