@@ -474,7 +474,6 @@ def evaluate(name: str, res: dict, gt_stamps, gt_poses) -> dict:
     return m
 
 
-
 def _count(items) -> dict:
     out: dict[str, int] = {}
     for x in items:

@@ -111,7 +111,7 @@ def turn_warning(loops: list[Loop], params: VerificationParams) -> str | None:
     """A warning where more loops were rejected for their turn alone than were accepted (at
     least ``TURN_WARNING_LOOPS``): the odometry's heading then likely drifts more than
     ``rotation_drift`` allows, and loop closure gave up where it was needed most (on the tests'
-    orchard with a heading drift of 0.3 deg/m every loop was, all of them right)."""
+    orchard drifting 0.3 deg/m in heading, every loop was rejected so, all of them right)."""
     turned = sum(loop.failed == ("turn",) for loop in loops)
     accepted = sum(loop.accepted for loop in loops)
     if turned < TURN_WARNING_LOOPS or turned <= accepted:
