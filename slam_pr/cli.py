@@ -247,6 +247,7 @@ def map_(
         "scans": counts["scans"], **notes, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
         "loops accepted": _accepted(counts["accepted"], counts["outlier_loops"]),
         **_rejections(counts["rejected"], run.run["rejected_by"]),
+        **_heading_drift(run.run["odometry_rot_sigma"]),
         "time": f"{run.run['total_s']:.1f} s ({run.run['scans_per_s']:.1f} scans/s)",
         "peak memory": f"{run.run['peak_memory_mb']:.0f} MB", "out": str(out),
     })
@@ -272,6 +273,15 @@ def _rejections(rejected: int, by_test: dict[str, int]) -> dict[str, str]:
         return {}
     tests = ", ".join(f"{test} {n}" for test, n in sorted(by_test.items(), key=lambda kv: -kv[1]) if n)
     return {"loops rejected": f"{rejected} ({tests}; a loop may fail several tests: loops.csv says why)"}
+
+
+def _heading_drift(sigma: dict) -> dict[str, str]:
+    """The summary's row of the odometry's rotation sigma, where the loops measured a larger one."""
+    if not sigma.get("measured_from_loops"):
+        return {}
+    return {"odometry heading drift": (
+        f"{sigma['deg_per_sqrt_m']:.2f}° per √m measured by {sigma['measured_from_loops']} loops, against the "
+        f"configured {sigma['configured']:g} (graph.odom_rot_sigma_deg_per_sqrt_m): the final pass used it")}
 
 
 @app.command()

@@ -183,3 +183,13 @@ def test_evaluate_takes_its_reference_from_tf_between_two_frames(tmp_path):
     lines = res.stderr.strip().splitlines()
     assert res.returncode == 1 and len(lines) == 1, res.stderr
     assert str(bag) in lines[0] and "no transform from map to odom" in lines[0] and "map -> base_link" in lines[0]
+
+
+def test_the_map_summary_names_a_heading_drift_the_loops_measured_and_is_silent_otherwise() -> None:
+    from slam_pr.cli import _heading_drift
+
+    assert _heading_drift({"deg_per_sqrt_m": 0.1, "configured": 0.1, "measured_from_loops": 0}) == {}
+    row = _heading_drift({"deg_per_sqrt_m": 0.5163, "configured": 0.1, "measured_from_loops": 14})
+    assert list(row) == ["odometry heading drift"]
+    text = row["odometry heading drift"]
+    assert "0.52° per √m" in text and "14 loops" in text and "graph.odom_rot_sigma_deg_per_sqrt_m" in text
