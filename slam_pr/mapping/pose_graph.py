@@ -302,7 +302,6 @@ class PoseGraph:
         self.params = params if params is not None else GraphParams()
         self.lever_arm = np.asarray(lever_arm, dtype=np.float64).reshape(3).copy()
         self._graph = gtsam.NonlinearFactorGraph()  # every factor, loops with the online kernel
-        self._fixed = gtsam.NonlinearFactorGraph()  # every factor but the loops
         self._others: list = []  # the prior, GNSS and alignment factors: their noise never changes
         # The odometry's rotation sigma in use: the configured one, or what the loops measure.
         self._rot_sigma = self.params.odom_rot_sigma_deg_per_sqrt_m
@@ -335,10 +334,8 @@ class PoseGraph:
         """GNSS fixes in the graph (buffered ones, before the alignment exists, not counted)."""
         return self._num_gnss
 
-    def _add(self, factor, corrections: bool = False, loop: bool = False, other: bool = False) -> None:
+    def _add(self, factor, corrections: bool = False, other: bool = False) -> None:
         self._graph.add(factor)
-        if not loop:
-            self._fixed.add(factor)
         if other:
             self._others.append(factor)
         self._new_graph.add(factor)
@@ -406,7 +403,7 @@ class PoseGraph:
         gaussian = gtsam.noiseModel.Gaussian.Information(_checked_psd(information, 6, f"{what} information"))
         online = gtsam.BetweenFactorPose3(i, j, measured, _robust(self.params.online_kernel,
                                                                  self.params.online_kernel_width, gaussian))
-        self._add(online, corrections=True, loop=True)
+        self._add(online, corrections=True)
         final = _robust(self.params.loop_kernel, self.params.loop_kernel_width, gaussian)
         factor = gtsam.BetweenFactorPose3(i, j, measured, final)
         self._loops.append(_Loop(i, j, measured, gaussian, factor))
@@ -446,9 +443,9 @@ class PoseGraph:
         extra = np.cumsum([0.0] + [np.radians(p.odom_gap_rot_sigma_deg_per_s * gap) ** 2 for _, _, gap, _, _ in self._odometry])
         values = []
         for loop, used in zip(self._loops, np.ones(len(self._loops), bool) if use is None else use):
-            a, b = sorted((loop.i, loop.j))
             if not used:
                 continue
+            a, b = sorted((loop.i, loop.j))
             d = self._path[b] - self._path[a]
             if d <= 0.0:
                 continue
@@ -537,9 +534,7 @@ class PoseGraph:
         params.setMaxIterations(self.params.lm_max_iterations)
         self._estimate = gtsam.LevenbergMarquardtOptimizer(self._graph, self._estimate, params).optimize()
         if self._loops:
-            final = gtsam.NonlinearFactorGraph(self._fixed)
-            for loop in self._loops:
-                final.add(loop.final)
+            final = self._final_graph(np.ones(len(self._loops), dtype=bool))
             self._estimate = gtsam.LevenbergMarquardtOptimizer(final, self._estimate, params).optimize()
             self._graph = final  # converged: later iSAM2 updates keep the final kernel on these loops
             if self.params.odom_rot_sigma_from_loops:
@@ -557,15 +552,20 @@ class PoseGraph:
         if measured is None or measured <= self.params.odom_rot_sigma_deg_per_sqrt_m:
             return
         self._rot_sigma, self._rot_sigma_loops = measured, n
-        self._fixed = gtsam.NonlinearFactorGraph()
-        for factor in self._others + [self._odometry_factor(k) for k in range(len(self._odometry))]:
-            self._fixed.add(factor)
-        final = gtsam.NonlinearFactorGraph(self._fixed)
-        for loop, inlier in zip(self._loops, inliers):
-            if inlier:
-                final.add(loop.final)
+        final = self._final_graph(inliers)
         self._estimate = gtsam.LevenbergMarquardtOptimizer(final, self._estimate, params).optimize()
         self._graph = final
+
+    def _final_graph(self, loops: np.ndarray) -> gtsam.NonlinearFactorGraph:
+        """The prior, GNSS and alignment factors, the odometry with the rotation sigma in use, and
+        the loops that ``loops`` (L,) bool selects, with the final kernel."""
+        graph = gtsam.NonlinearFactorGraph()
+        for factor in self._others + [self._odometry_factor(k) for k in range(len(self._odometry))]:
+            graph.add(factor)
+        for loop, keep in zip(self._loops, loops):
+            if keep:
+                graph.add(loop.final)
+        return graph
 
     def _clear_new(self) -> None:
         self._new_graph = gtsam.NonlinearFactorGraph()
