@@ -117,6 +117,11 @@ class Lidar:
         self._range_bias = np.tile(calib.normal(0, spec.range_bias, spec.beams), spec.columns)
         self._stamp_in_sweep_ns = spec.period_ns if spec.layout == "velodyne" else 0
         self._column_ns = np.round((np.arange(spec.columns) + 0.5) * spec.period_ns / spec.columns).astype(np.int64)
+        # Per ray, in firing order (column-major, as the directions are flattened).
+        shape = (spec.columns, spec.beams)
+        self._ray_beam = np.broadcast_to(np.arange(spec.beams)[None, :], shape).reshape(-1)
+        self._ray_column = np.broadcast_to(np.arange(spec.columns)[:, None], shape).reshape(-1)
+        self._ray_ns = np.broadcast_to(self._column_ns[:, None], shape).reshape(-1)
 
     def sweep(self, trajectory: Trajectory, index: int, start_ns: int) -> SimScan:
         """Sweep ``index`` (0-based), the sequence starting at epoch ``start_ns``."""
@@ -138,21 +143,21 @@ class Lidar:
             & (measured >= spec.min_range)
             & (self.rng.uniform(size=rng_true.shape) >= spec.dropout)
         )
-        xyz = (self._dirs.reshape(-1, 3) * np.where(ok, measured, 0.0)[:, None]).astype(np.float32)
-        shade = reflect * (0.3 + 0.7 * cos_inc)
-        beam = np.broadcast_to(np.arange(spec.beams)[None, :], (spec.columns, spec.beams)).reshape(-1)
-        column = np.broadcast_to(np.arange(spec.columns)[:, None], (spec.columns, spec.beams)).reshape(-1)
-        col_ns = np.broadcast_to(self._column_ns[:, None], (spec.columns, spec.beams)).reshape(-1)
+        dirs = self._dirs.reshape(-1, 3)
+        stamp_rel = sweep_start + self._stamp_in_sweep_ns  # velodyne: end of sweep; ouster: start
         if spec.layout == "velodyne":
-            stamp_rel = sweep_start + self._stamp_in_sweep_ns  # end of sweep
-            rec = np.zeros(int(ok.sum()), dtype=velodyne_dtype())
-            rec["x"], rec["y"], rec["z"] = xyz[ok, 0], xyz[ok, 1], xyz[ok, 2]
-            rec["intensity"] = np.clip(255 * shade[ok] + self.rng.normal(0, 3, ok.shape)[ok], 0, 255)
-            rec["ring"] = beam[ok]
-            rec["time"] = (col_ns[ok] - spec.period_ns) * 1e-9
-            column = column[ok]
+            idx = np.flatnonzero(ok)
+            xyz = (dirs[idx] * measured[idx, None]).astype(np.float32)
+            rec = np.zeros(len(idx), dtype=velodyne_dtype())
+            rec["x"], rec["y"], rec["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
+            shade = reflect[idx] * (0.3 + 0.7 * cos_inc[idx])
+            rec["intensity"] = np.clip(255 * shade + self.rng.normal(0, 3, ok.shape)[idx], 0, 255)
+            rec["ring"] = self._ray_beam[idx]
+            rec["time"] = (self._ray_ns[idx] - spec.period_ns) * 1e-9
+            column = self._ray_column[idx]
         else:
-            stamp_rel = sweep_start + self._stamp_in_sweep_ns  # start of sweep
+            xyz = (dirs * np.where(ok, measured, 0.0)[:, None]).astype(np.float32)
+            shade = reflect * (0.3 + 0.7 * cos_inc)
             # Organised: rows are beams from the top down, as the Ouster driver orders them.
             rec = np.zeros((spec.beams, spec.columns), dtype=ouster_dtype())
             grid = lambda a: a.reshape(spec.columns, spec.beams).T[::-1]  # noqa: E731
@@ -161,12 +166,12 @@ class Lidar:
                 rec[name] = np.where(okg, grid(xyz[:, axis]), np.nan)
             signal = shade * 3000.0 / (1.0 + (np.nan_to_num(measured, posinf=1e3) / 15.0) ** 2)
             rec["intensity"] = np.where(okg, grid(signal + self.rng.normal(0, 5, signal.shape)).clip(0), 0)
-            rec["t"] = grid(col_ns).astype(np.uint32)
+            rec["t"] = grid(self._ray_ns).astype(np.uint32)
             rec["reflectivity"] = np.where(okg, grid(np.clip(reflect * 255, 0, 255)), 0).astype(np.uint16)
             rec["ring"] = np.arange(spec.beams)[:, None]
             rec["ambient"] = self.rng.poisson(60, rec.shape).astype(np.uint16)
             rec["range"] = np.where(okg, grid(np.round(np.where(ok, measured, 0) * 1000)), 0).astype(np.uint32)
-            column = grid(column)
+            column = grid(self._ray_column)
         pose = trajectory.poses(np.array([stamp_rel * 1e-9]))[0]
         return SimScan(records=rec, stamp_ns=start_ns + stamp_rel, pose=pose, column_poses=poses, column=column)
 

@@ -175,13 +175,12 @@ class RayCaster:
 
     def cast(self, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(R, 3) origins and unit directions -> range (inf on miss), material id, |cos incidence|."""
-        rays = np.concatenate([origins, directions], axis=1).astype(np.float32)
-        hit = self._scene.cast_rays(self._o3d.core.Tensor(rays))
+        rays = np.empty((len(origins), 6), dtype=np.float32)
+        rays[:, :3], rays[:, 3:] = origins, directions
+        hit = self._scene.cast_rays(self._o3d.core.Tensor.from_numpy(rays))
         rng = hit["t_hit"].numpy().astype(np.float64)
-        ids = hit["primitive_ids"].numpy()
         ok = np.isfinite(rng)
         material = np.zeros(len(rng), dtype=np.uint8)
-        material[ok] = self.mesh.materials[ids[ok]]
-        normals = hit["primitive_normals"].numpy()
-        cos_inc = np.abs(np.einsum("ij,ij->i", normals, directions.astype(np.float32)))
+        material[ok] = self.mesh.materials[hit["primitive_ids"].numpy()[ok]]
+        cos_inc = np.abs(np.einsum("ij,ij->i", hit["primitive_normals"].numpy(), rays[:, 3:]))
         return rng, material, cos_inc

@@ -117,11 +117,12 @@ class Trajectory:
         y = np.interp(s, self.s, self.xy[:, 1])
         yaw = np.interp(s, self.s, self.yaw)
         c, si = np.cos(yaw), np.sin(yaw)
-        h = self.world.terrain.height
-        hf = h(x + c * WHEELBASE / 2, y + si * WHEELBASE / 2)
-        hr = h(x - c * WHEELBASE / 2, y - si * WHEELBASE / 2)
-        hl = h(x - si * TRACK / 2, y + c * TRACK / 2)
-        hri = h(x + si * TRACK / 2, y - c * TRACK / 2)
+        # The ground under the front, rear, left and right wheels, in one call.
+        along_x, along_y, across_x, across_y = c * WHEELBASE / 2, si * WHEELBASE / 2, si * TRACK / 2, c * TRACK / 2
+        hf, hr, hl, hri = self.world.terrain.height(
+            np.concatenate([x + along_x, x - along_x, x - across_x, x + across_x]),
+            np.concatenate([y + along_y, y - along_y, y + across_y, y - across_y]),
+        ).reshape(4, -1)
         # Ground roughness shakes the platform as a function of distance travelled.
         k, a, ph = self.vib
         shake = (a[None] * np.sin(s[:, None, None] * k[None] + ph[None])).sum(-1)  # (M, 4)
