@@ -125,6 +125,17 @@ def test_missing_file(tmp_path):
     assert res.returncode == 1 and "nope.bag" in res.stderr and "Traceback" not in res.stderr
 
 
+@pytest.mark.parametrize("command", ["map", "export"])
+def test_an_input_refused_before_work_starts_prints_no_progress_bar(tmp_path, slam_pr_cli, command):
+    """The progress bar is drawn from the first scan on: an input refused first (a missing bag;
+    for export, a folder that is no map) gives its error line alone, not below an empty bar."""
+    args = ["--map", tmp_path] if command == "export" else []
+    res = slam_pr_cli(command, tmp_path / "nope.bag", "--out", tmp_path / "out", *args)
+    assert res.returncode == 1
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {tmp_path}"), res.stderr
+
+
 def test_info_on_a_bag_without_messages_says_it_is_empty(tmp_path):
     """A bag with no message at all, or a point-cloud topic with none, is summarised (duration
     0 s, the empty topic named as such) with exit status 0: it is a readable bag, not an error."""
