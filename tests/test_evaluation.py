@@ -18,6 +18,7 @@ from slam_pr.errors import InputError
 from slam_pr.evaluation import evaluate_run, load_reference
 from slam_pr.evaluation import loops as L
 from slam_pr.evaluation import metrics as M
+from slam_pr.evaluation.report import markdown
 from slam_pr.geometry import invert, pose_matrix, rpy_to_matrix
 from slam_pr.io.tum import read_tum
 
@@ -379,12 +380,18 @@ def test_loop_precision_counts_a_wrong_row_as_false(mapped, evaluated, tmp_path)
         writer = csv.DictWriter(fh, columns)
         writer.writeheader()
         writer.writerows(rows)
-    got = evaluate_run(broken, mapped.gt, write_report=False).loops
+    ev = evaluate_run(broken, mapped.gt, write_report=False)
+    got = ev.loops
     assert got.accepted == base.accepted
     assert (got.true_accepted, got.false_accepted) == (base.true_accepted - 1, base.false_accepted + 1)
     assert got.precision == pytest.approx((base.true_accepted - 1) / base.accepted)
     assert got.accepted_loops[0]["false"] is True and got.accepted_loops[0]["dyaw_deg"] == pytest.approx(5.0, abs=0.1)
     assert got.false_weights == sorted(base.false_weights + [float(rows[wrong]["weight"])])  # what the graph made of it
+    # The summary and report.md name the false loop's weight, as the graph left it.
+    weight = f"{float(rows[wrong]['weight']):.2f}"
+    assert weight in got.false_weights_text.split(", ")
+    assert f"robust weights {got.false_weights_text})" in markdown(ev)
+    assert f"robust weights: {got.false_weights_text}" in ev.summary()["loops"]
 
 
 def test_the_report_has_valid_figures_json_and_table(evaluated, mapped):

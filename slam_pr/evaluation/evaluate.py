@@ -142,7 +142,7 @@ class Evaluation:
             out["loops"] = (f"{lp.accepted} accepted, {lp.true_accepted} true; precision {m(lp.precision, '{:.2f}')}, "
                             f"recall {m(lp.recall, '{:.2f}')}")
             if lp.false_weights:  # near 0: the pose graph treated them as outliers
-                out["loops"] += f"; the false ones' robust weights: {', '.join(f'{w:.2f}' for w in lp.false_weights)}"
+                out["loops"] += f"; the false ones' robust weights: {lp.false_weights_text}"
         if "report.md" in self.files:
             out["report"] = self.files["report.md"]
         return out

@@ -199,6 +199,11 @@ class LoopMetrics:
         treated them as outliers; near 1: it trusted them)."""
         return sorted(x["weight"] for x in self.accepted_loops if x["false"] and x.get("weight") is not None)
 
+    @property
+    def false_weights_text(self) -> str:
+        """:attr:`false_weights` as a person reads them: ``"0.03, 0.41"``."""
+        return ", ".join(f"{w:.2f}" for w in self.false_weights)
+
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in (
             "verified", "accepted", "accepted_with_reference", "true_accepted", "false_accepted", "precision", "recall",

@@ -121,7 +121,7 @@ def plot_errors(path: Path, ev) -> None:
 
 def _weights_of_false(lp) -> str:
     """The pose graph's robust weights of the false accepted loops, after their count."""
-    return f" (robust weights {', '.join(f'{w:.2f}' for w in lp.false_weights)})" if lp.false_weights else ""
+    return f" (robust weights {lp.false_weights_text})" if lp.false_weights else ""
 
 
 def _f(x, fmt="{:.3f}") -> str:
