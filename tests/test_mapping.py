@@ -718,3 +718,28 @@ def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path, slam_pr_cli) -> None:
     res = run("--out", tmp_path / "skipped", "--descriptor", "scancontext", "--skip-bad")
     assert res.returncode == 0, res.stderr
     assert json.loads((tmp_path / "skipped" / "run.json").read_text())["counts"]["skipped_messages"] == 1
+
+
+def test_sub_maps_are_prepared_for_verification_once_while_kept(monkeypatch) -> None:
+    """A query's candidates share its cloud and consecutive queries share their matches, so the
+    loop closure keeps the last PREPARED_SUBMAPS sub-maps' clouds prepared (downsampled, kd-trees,
+    covariances): about half of a verification. At most that many are kept, and a sub-map whose
+    cloud was replaced is prepared anew."""
+    from types import SimpleNamespace
+
+    import slam_pr.mapping.loop_closure as lc_module
+
+    made = []
+    monkeypatch.setattr(lc_module, "prepare", lambda cloud, params, name: made.append(name) or (name, cloud))
+    cfg = MapConfig()
+    cfg.descriptor.model = "scancontext"
+    lc = LoopClosure(cfg)
+    subs = [SimpleNamespace(index=k, cloud=np.zeros((1, 3))) for k in range(lc_module.PREPARED_SUBMAPS + 2)]
+    first = lc._prepared_cloud(subs[0])
+    assert lc._prepared_cloud(subs[0]) is first and made == ["sub-map 0"]
+    for sub in subs[1:]:
+        lc._prepared_cloud(sub)
+    assert len(lc._prepared) == lc_module.PREPARED_SUBMAPS and 0 not in lc._prepared  # the oldest left
+    assert lc._prepared_cloud(subs[-1]) is not None and len(made) == len(subs)  # kept: not made again
+    subs[-1].cloud = np.ones((1, 3))
+    assert lc._prepared_cloud(subs[-1])[1] is subs[-1].cloud and len(made) == len(subs) + 1

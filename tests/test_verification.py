@@ -12,7 +12,7 @@ import small_gicp
 from slam_pr.config_io import load_model
 from slam_pr.errors import ConfigError
 from slam_pr.geometry import invert, transform_points
-from slam_pr.mapping.verification import VerificationParams, verify
+from slam_pr.mapping.verification import VerificationParams, prepare, verify
 
 # The suite runs on shared cores, where libgomp's spin-waiting makes two threads several times
 # slower than one; results do not depend on the thread count.
@@ -228,6 +228,23 @@ def test_information_is_rotation_first_in_the_source_tangent_space():
 
 # -- inputs and settings ------------------------------------------------------------------
 
+def test_clouds_prepared_once_verify_as_the_points_do(orchard):
+    """A sub-map prepared once (downsampled, kd-trees, covariances) serves every loop it takes
+    part in: verifying the prepared clouds gives exactly what the points give, in either role.
+    A cloud prepared with other voxels is refused, not registered at the wrong scale."""
+    poses, clouds, i, j, far = orchard
+    truth = invert(poses[i]) @ poses[j]
+    prepared = {k: prepare(c, PARAMS) for k, c in clouds.items()}
+    for a, b, guess in ((i, j, moved(truth, [1.0, 0.5, 0.0], 3.0)), (j, i, invert(truth)), (i, far, np.eye(4))):
+        raw, ready = verify(clouds[a], clouds[b], guess, PARAMS), verify(prepared[a], prepared[b], guess, PARAMS)
+        assert (ready.accepted, ready.reason) == (raw.accepted, raw.reason)
+        assert np.array_equal(ready.T_target_source, raw.T_target_source)
+        assert np.array_equal(ready.information, raw.information) and ready.overlap == raw.overlap
+    coarse = PARAMS.model_copy(update={"fine_voxel": 0.5})
+    with pytest.raises(ValueError, match=r"target was prepared with voxels \(0.25, 0.75, 2.0\)"):
+        verify(prepared[i], clouds[j], truth, coarse)
+
+
 def test_non_finite_or_misshapen_points_raise():
     """NaNs and wrong shapes are the caller's bug: a ValueError that names the problem."""
     good = np.random.default_rng(6).uniform(-10, 10, (5000, 3))
@@ -251,6 +268,9 @@ def test_too_few_points_is_a_rejection_not_an_error():
     clump = rng.uniform(0.0, 0.1, (5000, 3))  # many points, one voxel
     v = verify(clump, cloud, np.eye(4), PARAMS)
     assert not v.accepted and re.fullmatch(r"target has \d points after 0.25 m downsampling < 100", v.reason)
+    for target, source, raw in ((cloud, cloud[:40], "source has 40 points < 100"), (clump, cloud, v.reason)):
+        ready = verify(prepare(target, PARAMS), prepare(source, PARAMS), np.eye(4), PARAMS)  # the same, prepared
+        assert not ready.accepted and ready.reason == raw and ready.failed == ("points",)
 
 
 def test_settings_are_strict_and_ordered():

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import bisect
 import time
-from collections import defaultdict
+from collections import OrderedDict, defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +39,7 @@ from slam_pr.mapping.pose_graph import OUTLIER_WEIGHT, PoseGraph, spread_correct
 from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
-from slam_pr.mapping.verification import TESTS, VerificationParams, verify
+from slam_pr.mapping.verification import TESTS, Prepared, VerificationParams, prepare, verify
 from slam_pr.segments import Segments
 from slam_pr.trajectory import PoseInterpolator
 
@@ -102,6 +102,11 @@ class _Timer:
         self.seconds[stage] += now - since - nested
         return now
 
+
+#: Sub-maps whose clouds are kept prepared for verification (:func:`prepare`), the ones used
+#: last: a query's candidates share its cloud, and consecutive queries of a revisit share their
+#: matches. One takes about 7 MB (the tests' orchard, 38 000 points a sub-map; 2026-12-25).
+PREPARED_SUBMAPS = 8
 
 #: Loops rejected for their turn alone, at least, before :func:`turn_warning` speaks.
 TURN_WARNING_LOOPS = 3
@@ -169,6 +174,7 @@ class LoopClosure:
         self._keyposes_fixed = 0  # finished keyposes given their nearest fix (or found to have none)
         self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
         self._gnss_check: GnssCheck | None = None  # made by the first finish()
+        self._prepared: OrderedDict[int, tuple[np.ndarray, Prepared]] = OrderedDict()  # sub-map: (its cloud, that prepared)
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -371,7 +377,7 @@ class LoopClosure:
             init = invert(estimates[c.match]) @ estimates[c.query]
             path = source.path_start - target.path_start
             between = self.submaps[min(c.match, c.query):max(c.match, c.query)]
-            v = verify(target.cloud, source.cloud, init, cfg.verification, path_distance=path,
+            v = verify(self._prepared_cloud(target), self._prepared_cloud(source), init, cfg.verification, path_distance=path,
                        jump_m=sum(s.jump_m for s in between), jump_deg=sum(s.jump_deg for s in between))
             loop = Loop(
                 query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
@@ -388,6 +394,17 @@ class LoopClosure:
                 self.counts["accepted"] += 1
                 break  # one loop per query; the graph update sharpens the next guesses
         self.timer.add("verification", t)
+
+    def _prepared_cloud(self, sub: Submap) -> Prepared:
+        """``sub``'s cloud prepared for verification; the ``PREPARED_SUBMAPS`` used last are kept."""
+        kept = self._prepared.get(sub.index)
+        if kept is None or kept[0] is not sub.cloud:
+            kept = (sub.cloud, prepare(sub.cloud, self.config.verification, f"sub-map {sub.index}"))
+            self._prepared[sub.index] = kept
+        self._prepared.move_to_end(sub.index)
+        while len(self._prepared) > PREPARED_SUBMAPS:
+            self._prepared.popitem(last=False)
+        return kept[1]
 
     # -- output --------------------------------------------------------------------------
     def odometry_jumps(self) -> list[dict]:

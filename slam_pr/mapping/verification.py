@@ -159,6 +159,36 @@ class _Cloud:
         return self.cloud.points()[:, :3]
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """A cloud as :func:`verify` registers it (:func:`prepare`): downsampled at the fine, mid and
+    coarse voxels, each with its kd-tree and GICP covariances; the coarser ones are None where
+    too few points are left for a loop. About half of a verification is this preparation, and a
+    sub-map takes part in several (as the query of each of its candidates, and as the match of
+    later queries), so the loop closure keeps the recent ones."""
+
+    points: int  # before downsampling
+    voxels: tuple[float, float, float]  # fine, mid, coarse
+    fine: _Cloud | None
+    mid: _Cloud | None
+    coarse: _Cloud | None
+
+
+def prepare(points: np.ndarray, params: VerificationParams = VerificationParams(), name: str = "points") -> Prepared:
+    """``points`` (N, 3) prepared for :func:`verify` with ``params``' voxels. Raises ValueError for
+    a wrong shape or non-finite values (naming the cloud ``name``)."""
+    p = params
+    points = _check(points, name)
+    voxels = (p.fine_voxel, p.mid_voxel, p.coarse_voxel)
+    if len(points) < p.min_points:
+        return Prepared(len(points), voxels, None, None, None)
+    fine = _Cloud.of(points, p.fine_voxel, p)
+    if fine.cloud.size() < p.min_points:
+        return Prepared(len(points), voxels, fine, None, None)
+    mid = _Cloud.of(fine.points(), p.mid_voxel, p)
+    return Prepared(len(points), voxels, fine, mid, _Cloud.of(mid.points(), p.coarse_voxel, p))
+
+
 def _check(points: np.ndarray, name: str) -> np.ndarray:
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
@@ -220,8 +250,8 @@ def _information(result: small_gicp.RegistrationResult, p: VerificationParams) -
 
 
 def verify(
-    target: np.ndarray,
-    source: np.ndarray,
+    target: np.ndarray | Prepared,
+    source: np.ndarray | Prepared,
     init_T_target_source: np.ndarray,
     params: VerificationParams = VerificationParams(),
     path_distance: float | None = None,
@@ -230,8 +260,9 @@ def verify(
 ) -> Verification:
     """Register ``source`` to ``target`` from ``init_T_target_source`` and judge the loop.
 
-    ``target``, ``source``: (N, 3) points, each in its own keypose frame. Raises ValueError for a
-    wrong shape or non-finite values; too few points is a rejection, not an error.
+    ``target``, ``source``: (N, 3) points, each in its own keypose frame, or either of them as
+    :func:`prepare` made it with the same voxels. Raises ValueError for a wrong shape or non-finite
+    values, or a cloud prepared with other voxels; too few points is a rejection, not an error.
     ``path_distance``: metres driven between the two keyposes. When given, the rotation the
     registration adds to the guess may be at most ``rotation_floor + rotation_drift * path``: an
     odometry does not lose more heading than that between revisits, and a sub-map distorted by an
@@ -241,7 +272,14 @@ def verify(
     and to the rotation allowed."""
     start = time.perf_counter()
     p = params
-    target, source = _check(target, "target"), _check(source, "source")
+    voxels = (p.fine_voxel, p.mid_voxel, p.coarse_voxel)
+    clouds = []
+    for name, cloud in (("target", target), ("source", source)):
+        if not isinstance(cloud, Prepared):
+            cloud = prepare(cloud, p, name)
+        elif cloud.voxels != voxels:
+            raise ValueError(f"{name} was prepared with voxels {cloud.voxels}, the parameters have {voxels}")
+        clouds.append(cloud)
     init = np.asarray(init_T_target_source, dtype=np.float64)
     if init.shape != (4, 4) or not np.isfinite(init).all():
         raise ValueError(f"init_T_target_source must be a finite 4x4 matrix, got shape {init.shape}")
@@ -249,15 +287,13 @@ def verify(
     def rejected(reason: str) -> Verification:
         return Verification(False, reason, ("points",), init.copy(), seconds=time.perf_counter() - start)
 
-    for name, points in (("target", target), ("source", source)):
-        if len(points) < p.min_points:
-            return rejected(f"{name} has {len(points)} points < {p.min_points}")
-    fine = [_Cloud.of(points, p.fine_voxel, p) for points in (target, source)]
-    for name, c in zip(("target", "source"), fine):
-        if c.cloud.size() < p.min_points:
-            return rejected(f"{name} has {c.cloud.size()} points after {p.fine_voxel} m downsampling < {p.min_points}")
-    mid = [_Cloud.of(c.points(), p.mid_voxel, p) for c in fine]
-    coarse = [_Cloud.of(c.points(), p.coarse_voxel, p) for c in mid]
+    for name, c in zip(("target", "source"), clouds):
+        if c.fine is None:
+            return rejected(f"{name} has {c.points} points < {p.min_points}")
+    for name, c in zip(("target", "source"), clouds):
+        if c.mid is None:
+            return rejected(f"{name} has {c.fine.cloud.size()} points after {p.fine_voxel} m downsampling < {p.min_points}")
+    fine, mid, coarse = ([c.fine for c in clouds], [c.mid for c in clouds], [c.coarse for c in clouds])
 
     scores, poses = [], []
     for h in range(p.yaw_hypotheses):
