@@ -722,24 +722,34 @@ def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path, slam_pr_cli) -> None:
 
 def test_sub_maps_are_prepared_for_verification_once_while_kept(monkeypatch) -> None:
     """A query's candidates share its cloud and consecutive queries share their matches, so the
-    loop closure keeps the last PREPARED_SUBMAPS sub-maps' clouds prepared (downsampled, kd-trees,
-    covariances): about half of a verification. At most that many are kept, and a sub-map whose
-    cloud was replaced is prepared anew."""
+    loop closure keeps the sub-map clouds it prepared last (downsampled, kd-trees, covariances:
+    about half of a verification), up to PREPARED_POINTS fine points in all but always a loop's
+    two. A sub-map whose cloud was replaced is prepared anew."""
     from types import SimpleNamespace
 
     import slam_pr.mapping.loop_closure as lc_module
 
     made = []
-    monkeypatch.setattr(lc_module, "prepare", lambda cloud, params, name: made.append(name) or (name, cloud))
+
+    def prepare(cloud, params, name):
+        made.append(name)
+        return SimpleNamespace(cloud=cloud, fine_points=len(cloud))
+
+    monkeypatch.setattr(lc_module, "prepare", prepare)
+    monkeypatch.setattr(lc_module, "PREPARED_POINTS", 1000)
     cfg = MapConfig()
     cfg.descriptor.model = "scancontext"
     lc = LoopClosure(cfg)
-    subs = [SimpleNamespace(index=k, cloud=np.zeros((1, 3))) for k in range(lc_module.PREPARED_SUBMAPS + 2)]
+    subs = [SimpleNamespace(index=k, cloud=np.zeros((300, 3))) for k in range(6)]
     first = lc._prepared_cloud(subs[0])
     assert lc._prepared_cloud(subs[0]) is first and made == ["sub-map 0"]
     for sub in subs[1:]:
         lc._prepared_cloud(sub)
-    assert len(lc._prepared) == lc_module.PREPARED_SUBMAPS and 0 not in lc._prepared  # the oldest left
-    assert lc._prepared_cloud(subs[-1]) is not None and len(made) == len(subs)  # kept: not made again
-    subs[-1].cloud = np.ones((1, 3))
-    assert lc._prepared_cloud(subs[-1])[1] is subs[-1].cloud and len(made) == len(subs) + 1
+    assert list(lc._prepared) == [3, 4, 5]  # 900 of the 1000 points; the oldest left
+    lc._prepared_cloud(subs[3])  # kept: not made again, and now the newest
+    assert len(made) == len(subs) and list(lc._prepared) == [4, 5, 3]
+    subs[5].cloud = np.ones((300, 3))
+    assert lc._prepared_cloud(subs[5]).cloud is subs[5].cloud and len(made) == len(subs) + 1
+    big = SimpleNamespace(index=9, cloud=np.zeros((5000, 3)))  # over the budget alone: kept with the last
+    lc._prepared_cloud(big)
+    assert list(lc._prepared) == [5, 9]

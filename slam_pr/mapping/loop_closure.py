@@ -103,10 +103,12 @@ class _Timer:
         return now
 
 
-#: Sub-maps whose clouds are kept prepared for verification (:func:`prepare`), the ones used
-#: last: a query's candidates share its cloud, and consecutive queries of a revisit share their
-#: matches. One takes about 7 MB (the tests' orchard, 38 000 points a sub-map; 2026-12-25).
-PREPARED_SUBMAPS = 8
+#: Fine-voxel points of the sub-map clouds kept prepared for verification (:func:`prepare`),
+#: the ones used last: a query's candidates share its cloud, and consecutive queries of a revisit
+#: share their matches. A prepared point takes about 320 bytes (kd-trees, covariances and the
+#: coarser voxels included; the tests' orchard, 2026-12-25), so this keeps about 65 MB: six
+#: sub-maps of the demo orchard (33 000 fine points each).
+PREPARED_POINTS = 200_000
 
 #: Loops rejected for their turn alone, at least, before :func:`turn_warning` speaks.
 TURN_WARNING_LOOPS = 3
@@ -396,14 +398,17 @@ class LoopClosure:
         self.timer.add("verification", t)
 
     def _prepared_cloud(self, sub: Submap) -> Prepared:
-        """``sub``'s cloud prepared for verification; the ``PREPARED_SUBMAPS`` used last are kept."""
+        """``sub``'s cloud prepared for verification; those used last are kept, up to
+        ``PREPARED_POINTS`` fine points in all (and at least the last two: a loop's)."""
         kept = self._prepared.get(sub.index)
         if kept is None or kept[0] is not sub.cloud:
             kept = (sub.cloud, prepare(sub.cloud, self.config.verification, f"sub-map {sub.index}"))
             self._prepared[sub.index] = kept
         self._prepared.move_to_end(sub.index)
-        while len(self._prepared) > PREPARED_SUBMAPS:
+        sizes = [prepared.fine_points for _, prepared in self._prepared.values()]
+        while len(sizes) > 2 and sum(sizes) > PREPARED_POINTS:
             self._prepared.popitem(last=False)
+            sizes.pop(0)
         return kept[1]
 
     # -- output --------------------------------------------------------------------------
@@ -445,6 +450,7 @@ class LoopClosure:
             self.builder.flush()
             self._attach_fixes(final=True)
             self._query_ready(final=True)
+            self._prepared.clear()  # no verification follows
             t = time.perf_counter()
             self.graph.update()
             self.graph.optimize()

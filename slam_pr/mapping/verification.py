@@ -173,6 +173,10 @@ class Prepared:
     mid: _Cloud | None
     coarse: _Cloud | None
 
+    @property
+    def fine_points(self) -> int:
+        return 0 if self.fine is None else self.fine.cloud.size()
+
 
 def prepare(points: np.ndarray, params: VerificationParams = VerificationParams(), name: str = "points") -> Prepared:
     """``points`` (N, 3) prepared for :func:`verify` with ``params``' voxels. Raises ValueError for
