@@ -231,7 +231,7 @@ def test_information_is_rotation_first_in_the_source_tangent_space():
 def test_clouds_prepared_once_verify_as_the_points_do(orchard):
     """A sub-map prepared once (downsampled, kd-trees, covariances) serves every loop it takes
     part in: verifying the prepared clouds gives exactly what the points give, in either role.
-    A cloud prepared with other voxels is refused, not registered at the wrong scale."""
+    A cloud prepared with other settings is refused, not registered at the wrong scale."""
     poses, clouds, i, j, far = orchard
     truth = invert(poses[i]) @ poses[j]
     prepared = {k: prepare(c, PARAMS) for k, c in clouds.items()}
@@ -241,8 +241,10 @@ def test_clouds_prepared_once_verify_as_the_points_do(orchard):
         assert np.array_equal(ready.T_target_source, raw.T_target_source)
         assert np.array_equal(ready.information, raw.information) and ready.overlap == raw.overlap
     coarse = PARAMS.model_copy(update={"fine_voxel": 0.5})
-    with pytest.raises(ValueError, match=r"target was prepared with voxels \(0.25, 0.75, 2.0\)"):
+    with pytest.raises(ValueError, match=r"target was prepared with other settings: .* \(0.25, 0.75, 2.0, 10, 100\)"):
         verify(prepared[i], clouds[j], truth, coarse)
+    with pytest.raises(ValueError, match="source was prepared with other settings"):
+        verify(clouds[i], prepared[j], truth, PARAMS.model_copy(update={"num_neighbors": 20}))
 
 
 def test_non_finite_or_misshapen_points_raise():

@@ -176,7 +176,8 @@ class LoopClosure:
         self._keyposes_fixed = 0  # finished keyposes given their nearest fix (or found to have none)
         self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
         self._gnss_check: GnssCheck | None = None  # made by the first finish()
-        self._prepared: OrderedDict[int, tuple[np.ndarray, Prepared]] = OrderedDict()  # sub-map: (its cloud, that prepared)
+        # Sub-map index: (its cloud, that cloud prepared for verification), the last used last.
+        self._prepared: OrderedDict[int, tuple[np.ndarray, Prepared]] = OrderedDict()
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -379,8 +380,9 @@ class LoopClosure:
             init = invert(estimates[c.match]) @ estimates[c.query]
             path = source.path_start - target.path_start
             between = self.submaps[min(c.match, c.query):max(c.match, c.query)]
-            v = verify(self._prepared_cloud(target), self._prepared_cloud(source), init, cfg.verification, path_distance=path,
-                       jump_m=sum(s.jump_m for s in between), jump_deg=sum(s.jump_deg for s in between))
+            v = verify(self._prepared_cloud(target), self._prepared_cloud(source), init, cfg.verification,
+                       path_distance=path, jump_m=sum(s.jump_m for s in between),
+                       jump_deg=sum(s.jump_deg for s in between))
             loop = Loop(
                 query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
                 descriptor_distance=float(c.distance), query_segment=int(c.query_segment),

@@ -168,7 +168,7 @@ class Prepared:
     later queries), so the loop closure keeps the recent ones."""
 
     points: int  # before downsampling
-    voxels: tuple[float, float, float]  # fine, mid, coarse
+    settings: tuple  # what made it: the three voxels, the covariances' neighbours, the least points
     fine: _Cloud | None
     mid: _Cloud | None
     coarse: _Cloud | None
@@ -183,14 +183,18 @@ def prepare(points: np.ndarray, params: VerificationParams = VerificationParams(
     a wrong shape or non-finite values (naming the cloud ``name``)."""
     p = params
     points = _check(points, name)
-    voxels = (p.fine_voxel, p.mid_voxel, p.coarse_voxel)
+    settings = _preparation(p)
     if len(points) < p.min_points:
-        return Prepared(len(points), voxels, None, None, None)
+        return Prepared(len(points), settings, None, None, None)
     fine = _Cloud.of(points, p.fine_voxel, p)
     if fine.cloud.size() < p.min_points:
-        return Prepared(len(points), voxels, fine, None, None)
+        return Prepared(len(points), settings, fine, None, None)
     mid = _Cloud.of(fine.points(), p.mid_voxel, p)
-    return Prepared(len(points), voxels, fine, mid, _Cloud.of(mid.points(), p.coarse_voxel, p))
+    return Prepared(len(points), settings, fine, mid, _Cloud.of(mid.points(), p.coarse_voxel, p))
+
+
+def _preparation(p: VerificationParams) -> tuple:
+    return p.fine_voxel, p.mid_voxel, p.coarse_voxel, p.num_neighbors, p.min_points
 
 
 def _check(points: np.ndarray, name: str) -> np.ndarray:
@@ -265,8 +269,9 @@ def verify(
     """Register ``source`` to ``target`` from ``init_T_target_source`` and judge the loop.
 
     ``target``, ``source``: (N, 3) points, each in its own keypose frame, or either of them as
-    :func:`prepare` made it with the same voxels. Raises ValueError for a wrong shape or non-finite
-    values, or a cloud prepared with other voxels; too few points is a rejection, not an error.
+    :func:`prepare` made it with the same settings. Raises ValueError for a wrong shape or
+    non-finite values, or a cloud prepared with other settings; too few points is a rejection,
+    not an error.
     ``path_distance``: metres driven between the two keyposes. When given, the rotation the
     registration adds to the guess may be at most ``rotation_floor + rotation_drift * path``: an
     odometry does not lose more heading than that between revisits, and a sub-map distorted by an
@@ -276,13 +281,13 @@ def verify(
     and to the rotation allowed."""
     start = time.perf_counter()
     p = params
-    voxels = (p.fine_voxel, p.mid_voxel, p.coarse_voxel)
     clouds = []
     for name, cloud in (("target", target), ("source", source)):
         if not isinstance(cloud, Prepared):
             cloud = prepare(cloud, p, name)
-        elif cloud.voxels != voxels:
-            raise ValueError(f"{name} was prepared with voxels {cloud.voxels}, the parameters have {voxels}")
+        elif cloud.settings != _preparation(p):
+            raise ValueError(f"{name} was prepared with other settings: (fine, mid, coarse voxel, neighbours, "
+                             f"least points) {cloud.settings}, the parameters have {_preparation(p)}")
         clouds.append(cloud)
     init = np.asarray(init_T_target_source, dtype=np.float64)
     if init.shape != (4, 4) or not np.isfinite(init).all():
