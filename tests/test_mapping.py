@@ -720,36 +720,23 @@ def test_a_folder_of_scan_files_maps_like_a_bag(tmp_path, slam_pr_cli) -> None:
     assert json.loads((tmp_path / "skipped" / "run.json").read_text())["counts"]["skipped_messages"] == 1
 
 
-def test_sub_maps_are_prepared_for_verification_once_while_kept(monkeypatch) -> None:
-    """A query's candidates share its cloud and consecutive queries share their matches, so the
-    loop closure keeps the sub-map clouds it prepared last (downsampled, kd-trees, covariances:
-    about half of a verification), up to PREPARED_POINTS fine points in all but always a loop's
-    two. A sub-map whose cloud was replaced is prepared anew."""
-    from types import SimpleNamespace
-
+def test_a_query_prepares_its_cloud_once_for_all_its_candidates(sweeps, small_sim, monkeypatch) -> None:
+    """Preparing a cloud (downsampling, kd-trees, covariances) is about half of a verification,
+    and a query verifies each of its candidates until one is accepted: its own cloud is prepared
+    once for all of them. (A heading drift past the turn test rejects every loop, so each query
+    verifies all its candidates.)"""
     import slam_pr.mapping.loop_closure as lc_module
+    from slam_pr.mapping.verification import prepare
 
     made = []
-
-    def prepare(cloud, params, name):
-        made.append(name)
-        return SimpleNamespace(cloud=cloud, fine_points=len(cloud))
-
-    monkeypatch.setattr(lc_module, "prepare", prepare)
-    monkeypatch.setattr(lc_module, "PREPARED_POINTS", 1000)
+    monkeypatch.setattr(lc_module, "prepare", lambda cloud, params, name: made.append(name) or prepare(cloud, params, name))
+    stamps, truth, clouds, first = sweeps
     cfg = MapConfig()
     cfg.descriptor.model = "scancontext"
-    lc = LoopClosure(cfg)
-    subs = [SimpleNamespace(index=k, cloud=np.zeros((300, 3))) for k in range(6)]
-    first = lc._prepared_cloud(subs[0])
-    assert lc._prepared_cloud(subs[0]) is first and made == ["sub-map 0"]
-    for sub in subs[1:]:
-        lc._prepared_cloud(sub)
-    assert list(lc._prepared) == [3, 4, 5]  # 900 of the 1000 points; the oldest left
-    lc._prepared_cloud(subs[3])  # kept: not made again, and now the newest
-    assert len(made) == len(subs) and list(lc._prepared) == [4, 5, 3]
-    subs[5].cloud = np.ones((300, 3))
-    assert lc._prepared_cloud(subs[5]).cloud is subs[5].cloud and len(made) == len(subs) + 1
-    big = SimpleNamespace(index=9, cloud=np.zeros((5000, 3)))  # over the budget alone: kept with the last
-    lc._prepared_cloud(big)
-    assert list(lc._prepared) == [5, 9]
+    lc = LoopClosure(cfg, FileSegments(small_sim.world.segments, first))
+    for stamp, pose, cloud in zip(stamps, drifting_odometry(truth, np.radians(0.3)), clouds):
+        lc.add_pose(pose, cloud, int(stamp))
+    lc.finish()
+    queries = {loop.query for loop in lc.loops}
+    assert len(lc.loops) >= 2 * len(queries) > 0  # several candidates a query
+    assert sorted(made) == sorted(f"sub-map {q}" for q in queries)  # one preparation a query

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import bisect
 import time
-from collections import OrderedDict, defaultdict
+from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,7 +39,7 @@ from slam_pr.mapping.pose_graph import OUTLIER_WEIGHT, PoseGraph, spread_correct
 from slam_pr.mapping.scan_clock import ScanClock, Step
 from slam_pr.mapping.segment_source import FileSegments, GnssSegments, TrajectorySegments
 from slam_pr.mapping.submaps import Submap, SubmapBuilder
-from slam_pr.mapping.verification import TESTS, Prepared, VerificationParams, prepare, verify
+from slam_pr.mapping.verification import TESTS, VerificationParams, prepare, verify
 from slam_pr.segments import Segments
 from slam_pr.trajectory import PoseInterpolator
 
@@ -102,13 +102,6 @@ class _Timer:
         self.seconds[stage] += now - since - nested
         return now
 
-
-#: Fine-voxel points of the sub-map clouds kept prepared for verification (:func:`prepare`),
-#: the ones used last: a query's candidates share its cloud, and consecutive queries of a revisit
-#: share their matches. A prepared point takes about 320 bytes (kd-trees, covariances and the
-#: coarser voxels included; the tests' orchard, 2026-12-25), so this keeps about 65 MB: six
-#: sub-maps of the demo orchard (33 000 fine points each).
-PREPARED_POINTS = 200_000
 
 #: Loops rejected for their turn alone, at least, before :func:`turn_warning` speaks.
 TURN_WARNING_LOOPS = 3
@@ -176,8 +169,6 @@ class LoopClosure:
         self._keyposes_fixed = 0  # finished keyposes given their nearest fix (or found to have none)
         self._fix_log: list[tuple[int, np.ndarray]] = []  # every fix used: stamp (GNSS clock), ENU xy
         self._gnss_check: GnssCheck | None = None  # made by the first finish()
-        # Sub-map index: (its cloud, that cloud prepared for verification), the last used last.
-        self._prepared: OrderedDict[int, tuple[np.ndarray, Prepared]] = OrderedDict()
 
     # -- input ---------------------------------------------------------------------------
     def process_scan(self, points: np.ndarray, timestamps: np.ndarray | None, stamp_ns: int,
@@ -375,14 +366,18 @@ class LoopClosure:
         self.counts["candidates"] += len(candidates)
         self.counts["removed_by_segment"] += removed
         estimates = self.graph.poses()
+        # The query's cloud is prepared for verification once for all its candidates: preparing
+        # the two clouds is about half of a verification (verification.prepare).
+        ready = {}
         for c in candidates:
             target, source = self.submaps[c.match], self.submaps[c.query]
+            if c.query not in ready:
+                ready[c.query] = prepare(source.cloud, cfg.verification, f"sub-map {c.query}")
             init = invert(estimates[c.match]) @ estimates[c.query]
             path = source.path_start - target.path_start
             between = self.submaps[min(c.match, c.query):max(c.match, c.query)]
-            v = verify(self._prepared_cloud(target), self._prepared_cloud(source), init, cfg.verification,
-                       path_distance=path, jump_m=sum(s.jump_m for s in between),
-                       jump_deg=sum(s.jump_deg for s in between))
+            v = verify(target.cloud, ready[c.query], init, cfg.verification, path_distance=path,
+                       jump_m=sum(s.jump_m for s in between), jump_deg=sum(s.jump_deg for s in between))
             loop = Loop(
                 query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
                 descriptor_distance=float(c.distance), query_segment=int(c.query_segment),
@@ -398,20 +393,6 @@ class LoopClosure:
                 self.counts["accepted"] += 1
                 break  # one loop per query; the graph update sharpens the next guesses
         self.timer.add("verification", t)
-
-    def _prepared_cloud(self, sub: Submap) -> Prepared:
-        """``sub``'s cloud prepared for verification; those used last are kept, up to
-        ``PREPARED_POINTS`` fine points in all (and at least the last two: a loop's)."""
-        kept = self._prepared.get(sub.index)
-        if kept is None or kept[0] is not sub.cloud:
-            kept = (sub.cloud, prepare(sub.cloud, self.config.verification, f"sub-map {sub.index}"))
-            self._prepared[sub.index] = kept
-        self._prepared.move_to_end(sub.index)
-        sizes = [prepared.fine_points for _, prepared in self._prepared.values()]
-        while len(sizes) > 2 and sum(sizes) > PREPARED_POINTS:
-            self._prepared.popitem(last=False)
-            sizes.pop(0)
-        return kept[1]
 
     # -- output --------------------------------------------------------------------------
     def odometry_jumps(self) -> list[dict]:
@@ -452,7 +433,6 @@ class LoopClosure:
             self.builder.flush()
             self._attach_fixes(final=True)
             self._query_ready(final=True)
-            self._prepared.clear()  # no verification follows
             t = time.perf_counter()
             self.graph.update()
             self.graph.optimize()

@@ -164,18 +164,13 @@ class Prepared:
     """A cloud as :func:`verify` registers it (:func:`prepare`): downsampled at the fine, mid and
     coarse voxels, each with its kd-tree and GICP covariances; the coarser ones are None where
     too few points are left for a loop. About half of a verification is this preparation, and a
-    sub-map takes part in several (as the query of each of its candidates, and as the match of
-    later queries), so the loop closure keeps the recent ones."""
+    query verifies several candidates with the same cloud, so the loop closure prepares it once."""
 
     points: int  # before downsampling
     settings: tuple  # what made it: the three voxels, the covariances' neighbours, the least points
     fine: _Cloud | None
     mid: _Cloud | None
     coarse: _Cloud | None
-
-    @property
-    def fine_points(self) -> int:
-        return 0 if self.fine is None else self.fine.cloud.size()
 
 
 def prepare(points: np.ndarray, params: VerificationParams = VerificationParams(), name: str = "points") -> Prepared:
