@@ -366,17 +366,15 @@ class LoopClosure:
         self.counts["candidates"] += len(candidates)
         self.counts["removed_by_segment"] += removed
         estimates = self.graph.poses()
-        # The query's cloud is prepared for verification once for all its candidates: preparing
-        # the two clouds is about half of a verification (verification.prepare).
-        ready = {}
+        # The query's cloud (every candidate's source), prepared for verification once for all of
+        # them: preparing the two clouds is about half of a verification (verification.prepare).
+        query = prepare(self.submaps[k].cloud, cfg.verification, f"sub-map {k}") if candidates else None
         for c in candidates:
             target, source = self.submaps[c.match], self.submaps[c.query]
-            if c.query not in ready:
-                ready[c.query] = prepare(source.cloud, cfg.verification, f"sub-map {c.query}")
             init = invert(estimates[c.match]) @ estimates[c.query]
             path = source.path_start - target.path_start
             between = self.submaps[min(c.match, c.query):max(c.match, c.query)]
-            v = verify(target.cloud, ready[c.query], init, cfg.verification, path_distance=path,
+            v = verify(target.cloud, query, init, cfg.verification, path_distance=path,
                        jump_m=sum(s.jump_m for s in between), jump_deg=sum(s.jump_deg for s in between))
             loop = Loop(
                 query=c.query, match=c.match, query_scan=source.scans[0], match_scan=target.scans[0], rank=c.rank,
