@@ -359,6 +359,10 @@ class PoseGraph:
         delta, distance, gap_s, jump_m, jump_deg = self._odometry[k]
         return gtsam.BetweenFactorPose3(k, k + 1, delta, self._odometry_noise(distance, gap_s, jump_m, jump_deg))
 
+    def _odometry_factors(self) -> list[gtsam.BetweenFactorPose3]:
+        """Every odometry factor, in keypose order, with the rotation sigma in use."""
+        return [self._odometry_factor(k) for k in range(len(self._odometry))]
+
     def _odometry_noise(self, distance: float, gap_s: float, jump_m: float, jump_deg: float):
         p = self.params
         rot = np.radians(np.linalg.norm([max(p.odom_rot_sigma_floor_deg, self._rot_sigma * np.sqrt(distance)),
@@ -560,7 +564,7 @@ class PoseGraph:
         """The prior, GNSS and alignment factors, the odometry with the rotation sigma in use, and
         the loops that ``loops`` (L,) bool selects, with the final kernel."""
         graph = gtsam.NonlinearFactorGraph()
-        for factor in self._others + [self._odometry_factor(k) for k in range(len(self._odometry))]:
+        for factor in self._others + self._odometry_factors():
             graph.add(factor)
         for loop, keep in zip(self._loops, loops):
             if keep:
@@ -607,7 +611,7 @@ class PoseGraph:
             lines.append(f"VERTEX_SE3:QUAT {k} {_g2o_pose(self._estimate.atPose3(k))}")
         order = [3, 4, 5, 0, 1, 2]  # GTSAM rotation-first -> g2o translation-first
         upper = np.triu_indices(6)
-        odometry = [(k, k + 1, e[0], self._odometry_noise(*e[1:])) for k, e in enumerate(self._odometry)]
+        odometry = [(k, k + 1, f.measured(), f.noiseModel()) for k, f in enumerate(self._odometry_factors())]
         for i, j, measured, gaussian in odometry + [(x.i, x.j, x.measured, x.gaussian) for x in self._loops]:
             info = gaussian.information()[np.ix_(order, order)][upper]
             lines.append(f"EDGE_SE3:QUAT {i} {j} {_g2o_pose(measured)} " + " ".join(f"{v:.17g}" for v in info))
