@@ -55,6 +55,7 @@ class Gnss(str, Enum):
 
 
 class ExportCloud(str, Enum):
+    auto = "auto"
     scan = "scan"
     merged = "merged"
 
@@ -168,7 +169,7 @@ def map_(
         None, "--export-horto", help="Then export the bag as a HORTO-3DLM sequence here (see slam-pr export)."
     ),
     export_cloud: ExportCloud = typer.Option(
-        ExportCloud.scan, "--export-cloud", help="With --export-horto: one deskewed scan per pose, or merged clouds."
+        ExportCloud.auto, "--export-cloud", help="With --export-horto: as for slam-pr export --cloud."
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -330,7 +331,8 @@ def export(
     map_dir: Path = typer.Option(..., "--map", "-m", help="Output folder of slam-pr map (trajectory.tum)."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder of the HORTO-3DLM sequence (must be empty or new)."),
     cloud: ExportCloud = typer.Option(
-        ExportCloud.scan, "--cloud", help="scan: one deskewed scan per pose; merged: ON23-style merged clouds (16 beams)."
+        ExportCloud.auto, "--cloud", help="scan: one deskewed scan per pose; merged: ON23-style merged clouds (16 beams); "
+                                          "auto: the kind the map described (its run.json)."
     ),
     topic: Optional[str] = typer.Option(None, "--topic", "-t", help="PointCloud2 topic; default: the only one."),
     segments: Optional[Path] = typer.Option(
@@ -358,7 +360,7 @@ def _export(bag, map_dir: Path, out: Path, cloud: str, *, topic: Optional[str], 
     from slam_pr.horto_export import MERGE_DISTANCE, export_horto, read_export_info
     from slam_pr.progress import progress_bar
 
-    with progress_bar(f"export {cloud}", enabled=not quiet) as update:
+    with progress_bar("export", enabled=not quiet) as update:
         seq = export_horto(
             bag, map_dir, out, cloud=cloud, topic=topic, segments_file=segments, gnss_topic=gnss_topic, skip_bad=skip_bad,
             merge_distance=MERGE_DISTANCE if merge_distance is None else merge_distance, progress=update,
@@ -367,7 +369,8 @@ def _export(bag, map_dir: Path, out: Path, cloud: str, *, topic: Optional[str], 
     info = read_export_info(seq)
     counts = info["counts"]
     _print_summary("exported", {
-        "scans": counts["scans"], "cloud": cloud, "labels": info["labels"],
+        "scans": counts["scans"], "cloud": info["cloud"] + (" (as the map described)" if cloud == "auto" else ""),
+        "labels": info["labels"],
         "segments": f"{counts['segments']} ({counts['outside_segments']} scans outside)",
         "triplet anchors": counts["triplet_anchors"], "eval queries": counts["eval_queries"],
         "gps": "ENU at the first fix" if info["gps"] else "none (no fixes)", "time": f"{info['seconds']:.1f} s",

@@ -40,14 +40,21 @@ points: for each scan, the deskewed scans within ``merge_distance`` metres of pa
 most :attr:`MergeParams.max_window` scans either side, so a robot at rest does not gather
 hundreds), nearest in path first, are moved into its frame with the optimised poses, cropped to
 :attr:`MergeParams.radius`, voxel-downsampled (the first point of each voxel is kept, so the
-scan's own points win) and cut to :attr:`MergeParams.max_points`. The defaults are the mapping
-pipeline's ON23 numbers (:class:`slam_pr.mapping.submaps.SubmapParams`: 100k points, 40 m). Only
-the scans of one window are held in memory.
+scan's own points win) and cut to :attr:`MergeParams.max_points`. The point count and the radius
+are by default the map's own (``submaps.merge_points`` and ``submaps.radius`` of its
+``config.yaml``: ON23's 100k points and 40 m unless changed). Only the scans of one window are
+held in memory.
+
+**Which kind** (``cloud="auto"``, the default): the kind the map's descriptors were made from, as
+its ``run.json`` records it (``descriptor_input``: merged sub-maps for a 16-beam sensor, the
+keyframe scan for a dense one; :mod:`slam_pr.mapping.submaps`). A model trained on the export then
+sees in ``slam-pr map`` the kind of cloud it was trained on.
 """
 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -71,6 +78,7 @@ from slam_pr.trajectory import PoseInterpolator, deskew_scan
 TRAJECTORY = "trajectory.tum"
 SEGMENTS = "segments.json"
 CONFIG = "config.yaml"
+RUN_INFO = "run.json"
 EXPORT_INFO = "export.json"
 GNSS_TOPIC = "/gnss"
 MERGE_DISTANCE = 1.0
@@ -78,7 +86,7 @@ MERGE_DISTANCE = 1.0
 robot in a row moves 0.13 m a scan, so this gathers about 16 scans: past 100k points after the
 voxel filter, which :attr:`MergeParams.max_points` then cuts to."""
 
-Cloud = Literal["scan", "merged"]
+Cloud = Literal["auto", "scan", "merged"]
 Progress = Callable[..., None]
 
 
@@ -222,6 +230,20 @@ def _matched_scans(reader, stamps_ns: np.ndarray, bag_name: str, trajectory_file
         )
 
 
+def _described_cloud(map_dir: Path, first_scan_points: int) -> Literal["scan", "merged"]:
+    """The kind of cloud the map described: ``descriptor_input`` of its ``run.json``; for a map
+    that does not record it, ``submaps.descriptor_input`` of its config, applying ``auto``'s rule
+    (:class:`slam_pr.mapping.submaps.SubmapParams`) to the first scan."""
+    run_file = map_dir / RUN_INFO
+    kind = json.loads(run_file.read_text(encoding="utf-8")).get("descriptor_input") if run_file.is_file() else None
+    if kind in ("scan", "merged"):
+        return kind
+    submaps = _map_config(map_dir).submaps
+    if submaps.descriptor_input != "auto":
+        return submaps.descriptor_input
+    return "merged" if first_scan_points < submaps.sparse_scan_points else "scan"
+
+
 def _deskewed(scans: Iterator, poses: np.ndarray, trajectory: PoseInterpolator) -> Iterator[np.ndarray]:
     """(N, 4) float32 x y z intensity per scan, deskewed into its stamp's frame."""
     for k, scan in enumerate(scans):
@@ -316,11 +338,11 @@ def export_horto(
     map_dir: str | Path,
     out_dir: str | Path,
     *,
-    cloud: Cloud = "scan",
+    cloud: Cloud = "auto",
     topic: str | None = None,
     segments_file: str | Path | None = None,
     merge_distance: float = MERGE_DISTANCE,
-    merge: MergeParams = MergeParams(),
+    merge: MergeParams | None = None,
     tuples: TupleParams = TupleParams(),
     loop_range: float = 10.0,
     gnss_topic: str = GNSS_TOPIC,
@@ -334,13 +356,16 @@ def export_horto(
         bag: the bag (or split bags) given to ``slam-pr map``.
         map_dir: that run's output folder (``trajectory.tum``; ``segments.json`` and ``config.yaml``
             when present).
-        cloud: ``"scan"`` (one deskewed scan per pose) or ``"merged"`` (ON23-style merged clouds).
+        cloud: ``"scan"`` (one deskewed scan per pose), ``"merged"`` (ON23-style merged clouds), or
+            ``"auto"``: the kind of cloud the map's descriptors were made from (its ``run.json``), so
+            that a model trained on the export describes what ``slam-pr map`` gives it.
         topic: PointCloud2 topic; default the bag's only one.
         segments_file: ``segments.json`` (any frame; ``world`` is placed with the bag's
             ``/ground_truth``) or HORTO row boxes; default ``map_dir/segments.json``, else segments
             derived from the trajectory.
         merge_distance: m of path either side of a scan merged into its cloud (``"merged"``).
-        merge: the other settings of merged clouds.
+        merge: the other settings of merged clouds; None: the map's ``submaps.merge_points`` and
+            ``submaps.radius``, with the :class:`MergeParams` defaults for the rest.
         tuples: radii and spacing of ``triplet/`` (its file name follows them); ``revisit_gap`` also
             applies to ``eval/``.
         loop_range: m; positives of ``eval/ground_truth_loop_range_{loop_range}m.pkl``.
@@ -354,13 +379,16 @@ def export_horto(
         ConfigError: bad settings, or a non-empty ``out_dir`` without ``overwrite``.
     """
     start = time.perf_counter()
-    if cloud not in ("scan", "merged"):
-        raise ConfigError(f"cloud must be 'scan' or 'merged', not {cloud!r}")
+    if cloud not in ("auto", "scan", "merged"):
+        raise ConfigError(f"cloud must be 'auto', 'scan' or 'merged', not {cloud!r}")
+    map_dir, out = Path(map_dir), Path(out_dir)
+    if merge is None:
+        submaps = _map_config(map_dir).submaps if map_dir.is_dir() else SubmapParams()
+        merge = MergeParams(max_points=submaps.merge_points, radius=submaps.radius)
     if not merge_distance >= 0 or merge.max_points < 1 or merge.radius <= 0 or merge.voxel < 0 or merge.max_window < 0:
         raise ConfigError(f"invalid merge settings: merge_distance={merge_distance}, {merge}")
     if not loop_range > 0:
         raise ConfigError(f"loop_range must be > 0 m, not {loop_range}")
-    map_dir, out = Path(map_dir), Path(out_dir)
     bag_paths = [Path(bag)] if isinstance(bag, (str, Path)) else [Path(p) for p in bag]
     if not map_dir.is_dir():
         raise InputError("no such map folder (the output folder of slam-pr map)", file=map_dir)
@@ -383,6 +411,10 @@ def export_horto(
 
         interpolator = PoseInterpolator(stamps, poses)
         scans = _matched_scans(reader, stamps, reader.name, trajectory_file, skip_bad, skipped)
+        if cloud == "auto":
+            first = next(scans)  # the bag ends before the first pose: an InputError
+            cloud = _described_cloud(map_dir, len(first.points))
+            scans = itertools.chain([first], scans)
         clouds = _deskewed(scans, poses, interpolator)
         if cloud == "merged":
             clouds = _merged(clouds, poses, path, merge_distance, merge)

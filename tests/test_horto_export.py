@@ -40,7 +40,8 @@ def exported(tmp_path_factory):
     sim = simulate(cfg, base / "sim", horto=True)
     map_dir, export_dir = base / "map", base / "export"
     res = CliRunner().invoke(app, ["map", str(sim.bag), "--out", str(map_dir), "-q", "--segments",
-                                   str(sim.out_dir / "segments.json"), "--export-horto", str(export_dir)])
+                                   str(sim.out_dir / "segments.json"), "--export-horto", str(export_dir),
+                                   "--export-cloud", "scan"])
     assert res.exit_code == 0, res.output
     return sim, map_dir, export_dir
 
@@ -184,6 +185,47 @@ def test_merged_clouds_hold_the_scan_and_its_neighbours(exported, tmp_path) -> N
     assert all(len_merged > 1.5 * len_own for len_merged, len_own in sizes), sizes
 
 
+def test_the_default_export_holds_the_kind_of_cloud_the_map_described(exported, tmp_path) -> None:
+    """``cloud="auto"``: what the map's run.json says its descriptors were made from (an OS-16's
+    merged sub-maps here, or a dense sensor's scans), else the map config's rule on the first scan;
+    merged clouds follow the map's ``submaps.merge_points``, so a model trained on the export is
+    given in ``slam-pr map`` the clouds it was trained on."""
+    import json
+
+    import yaml
+
+    from slam_pr.horto_export import export_horto, read_export_info
+    from slam_pr.mapping.config import MapConfig
+
+    sim, map_dir, export_dir = exported
+    run = json.loads((map_dir / "run.json").read_text())
+    assert run["descriptor_input"] == "merged"  # auto: an OS-16 scan holds under submaps.sparse_scan_points
+    stamps, poses = read_tum(map_dir / "trajectory.tum")
+
+    def export(name: str, run_json: dict | None, config: MapConfig | None):
+        part = tmp_path / name
+        part.mkdir()
+        write_tum(part / "trajectory.tum", stamps[:8], poses[:8])
+        shutil.copy(map_dir / "segments.json", part)
+        if run_json is not None:
+            (part / "run.json").write_text(json.dumps(run_json))
+        if config is not None:
+            (part / "config.yaml").write_text(yaml.safe_dump(config.model_dump(mode="json")))
+        seq = export_horto(sim.bag, part, tmp_path / f"{name}_export", skip_bad=True)
+        return read_export_info(seq), seq
+
+    info, seq = export("as_run", run, MapConfig(submaps={"merge_points": 20_000}))
+    assert info["cloud"] == "merged" and info["merge"]["max_points"] == 20_000
+    own = read_sequence(export_dir)
+    assert all(len(own.read_scan(k)) < len(seq.read_scan(k)) <= 20_000 for k in range(8))
+    assert export("scan_run", {**run, "descriptor_input": "scan"}, None)[0]["cloud"] == "scan"
+    # a map that does not record it (older runs): its config, then auto's rule on the first scan
+    assert export("config", {}, MapConfig(submaps={"descriptor_input": "scan"}))[0]["cloud"] == "scan"
+    assert export("rule", None, None)[0]["cloud"] == "merged"
+    dense = MapConfig(submaps={"sparse_scan_points": 5_000})  # an OS-16 scan counts as dense under it
+    assert export("dense_rule", None, dense)[0]["cloud"] == "scan"
+
+
 def test_geojson_segments_label_the_export_by_the_bags_gnss(exported, tmp_path) -> None:
     """The same rows drawn in WGS84 and placed by the bag's RTK fixes label the scans as the
     simulator's true poses do, but for a scan at a boundary: closer than the world polygons
@@ -192,7 +234,8 @@ def test_geojson_segments_label_the_export_by_the_bags_gnss(exported, tmp_path) 
     from slam_pr.horto_export import export_horto, read_export_info
 
     sim, map_dir, export_dir = exported
-    seq = export_horto(sim.bag, map_dir, tmp_path / "export", segments_file=sim.out_dir / "segments.geojson")
+    seq = export_horto(sim.bag, map_dir, tmp_path / "export", cloud="scan",
+                       segments_file=sim.out_dir / "segments.geojson")
     assert read_export_info(seq)["labels"].endswith("segments.geojson, placed by /gnss")
     true = read_sequence(sim.out_dir / "horto").labels
     wrong, wrong_by_first_pose = np.sum(seq.labels != true), np.sum(read_sequence(export_dir).labels != true)
@@ -213,13 +256,13 @@ def test_the_export_takes_the_gnss_fixes_on_the_maps_clock(exported, tmp_path) -
     sim, map_dir, _ = exported
     late = shifted_gnss_bag(sim.bag, tmp_path / "late.bag", 2.0)
     geojson = sim.out_dir / "segments.geojson"
-    as_recorded = export_horto(sim.bag, map_dir, tmp_path / "as_recorded", segments_file=geojson)
+    as_recorded = export_horto(sim.bag, map_dir, tmp_path / "as_recorded", cloud="scan", segments_file=geojson)
     told_map = shutil.copytree(map_dir, tmp_path / "map")
     config = yaml.safe_load((told_map / "config.yaml").read_text())
     config["gnss"]["time_offset_s"] = 2.0
     (told_map / "config.yaml").write_text(yaml.safe_dump(config))
-    told = export_horto(late, told_map, tmp_path / "told", segments_file=geojson)
-    untold = export_horto(late, map_dir, tmp_path / "untold", segments_file=geojson)
+    told = export_horto(late, told_map, tmp_path / "told", cloud="scan", segments_file=geojson)
+    untold = export_horto(late, map_dir, tmp_path / "untold", cloud="scan", segments_file=geojson)
     assert np.array_equal(told.labels, as_recorded.labels)
     assert np.allclose(told.gps, as_recorded.gps, equal_nan=True)
     assert np.sum(untold.labels != as_recorded.labels) >= 5
@@ -273,7 +316,8 @@ def test_the_export_command_derives_segments_from_the_trajectory_without_a_file(
     bare.mkdir()
     for name in ("trajectory.tum", "config.yaml"):
         shutil.copy(map_dir / name, bare)
-    res = CliRunner().invoke(app, ["export", str(sim.bag), "--map", str(bare), "--out", str(tmp_path / "out"), "-q"])
+    res = CliRunner().invoke(app, ["export", str(sim.bag), "--map", str(bare), "--out", str(tmp_path / "out"), "-q",
+                                   "--cloud", "scan"])
     assert res.exit_code == 0, res.output
     seq = read_sequence(tmp_path / "out")
     assert read_export_info(seq)["labels"] == "derived from the trajectory"

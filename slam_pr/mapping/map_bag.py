@@ -138,6 +138,7 @@ def map_bag(
         "topic": scan_topic,
         "odometry": "KISS-ICP" if given is None else str(given.path),
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
+        "descriptor_input": lc.builder.descriptor_input,  # slam-pr export --cloud auto exports the same kind
         "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged),
                                    "scans_without_times": untimed,
                                    **({"scans_outside_odometry": given.outside} if given is not None else {})},

@@ -144,6 +144,12 @@ class SubmapBuilder:
         self._merge: bool | None = None if params.descriptor_input == "auto" else params.descriptor_input == "merged"
 
     @property
+    def descriptor_input(self) -> Literal["scan", "merged"] | None:
+        """What the model describes: ``descriptor_input``, or what ``auto`` chose at the first
+        scan (None before it)."""
+        return None if self._merge is None else ("merged" if self._merge else "scan")
+
+    @property
     def current(self) -> Submap | None:
         return self.submaps[-1] if self.submaps and not self.submaps[-1].finished else None
 
