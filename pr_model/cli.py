@@ -87,19 +87,27 @@ def train(
     _echo(f"trained {cfg.model} for {result.epochs} epochs; best validation recall@1 {best}; checkpoint {result.checkpoint}")
 
 
-def _load(checkpoint: Optional[Path], model: Optional[str], device: str):
+PRETRAINED_HELP = "The default SPVSoAP3D shipped with pr_model (pr_model.load_pretrained())."
+
+
+def _load(checkpoint: Optional[Path], model: Optional[str], pretrained: bool, device: str):
     from pr_model.device import resolve_device
     from pr_model.models import build_model, model_class
 
-    if (checkpoint is None) == (model is None):
-        raise _error("give exactly one of --checkpoint CKPT or --model NAME")
+    if (checkpoint is not None) + (model is not None) + pretrained != 1:
+        raise _error("give exactly one of --checkpoint CKPT, --pretrained or --model NAME")
     target = resolve_device(device)  # checked even for a hand-crafted model, which runs on the CPU
+    if pretrained:
+        from pr_model.checkpoint import load_pretrained
+
+        return load_pretrained(target)
     if checkpoint is not None:
         from pr_model.checkpoint import load_model
 
         return load_model(checkpoint, target)
     if model_class(model).trainable:
-        raise _error(f"model {model!r} is learned: evaluate a trained --checkpoint (only hand-crafted models run untrained)")
+        raise _error(f"model {model!r} is learned: give a trained --checkpoint, or --pretrained for the shipped "
+                     "SPVSoAP3D (only hand-crafted models run untrained)")
     return build_model(model)
 
 
@@ -114,6 +122,7 @@ def evaluate(
     data: list[Path] = typer.Argument(..., help="Sequence folders to evaluate on."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for evaluation.json and the sweep PNGs."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-k", help="A trained checkpoint (.pt)."),
+    pretrained: bool = typer.Option(False, "--pretrained", help=PRETRAINED_HELP),
     model: Optional[str] = typer.Option(None, "--model", "-m", help="A hand-crafted model instead (scancontext)."),
     r_th: float = typer.Option(10.0, "--r-th", help="m; a retrieved scan within r_th in the same segment is a hit."),
     window: int = typer.Option(100, "--window", help="scans; the database of query q is scans < q - window."),
@@ -130,12 +139,14 @@ def evaluate(
     from pr_model.train.data import sequence_names
 
     check_protocol(r_th, window)
-    net = _load(checkpoint, model, device)
+    net = _load(checkpoint, model, pretrained, device)
     names = sequence_names(data)
     figures = _sweep_figures(out, names) if sweep else {}
     sequences = [read_sequence(path) for path in data]
     for seq in sequences:  # a sequence without queries fails before any is described
         protocol_queries(seq, r_th, window)
+    if pretrained:
+        from pr_model.checkpoint import PRETRAINED as checkpoint
     label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
               "r_th": r_th, "window": window, "sequences": {}}
@@ -190,6 +201,7 @@ def describe(
     data: Path = typer.Argument(..., help="One sequence folder."),
     out: Path = typer.Option(..., "--out", "-o", help="Output .npy: (N, d) float32, one row per scan."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-k", help="A trained checkpoint (.pt)."),
+    pretrained: bool = typer.Option(False, "--pretrained", help=PRETRAINED_HELP),
     model: Optional[str] = typer.Option(None, "--model", "-m", help="A hand-crafted model instead (scancontext)."),
     batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass."),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:1, ..."),
@@ -200,7 +212,7 @@ def describe(
     from pr_model.atomic import atomic_path
     from pr_model.eval.protocol import describe_sequence
 
-    net = _load(checkpoint, model, device)
+    net = _load(checkpoint, model, pretrained, device)
     desc = describe_sequence(net, data, batch_size, progress=True)
     with atomic_path(out) as tmp, open(tmp, "wb") as f:
         np.save(f, desc)

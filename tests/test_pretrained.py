@@ -5,6 +5,8 @@ layout) it recognises places far better than chance and than the paper's network
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -79,3 +81,26 @@ def test_default_model_recognises_unseen_places(unseen_sequence):
     # they do without the small initial gain), recall@1 would fall by about half, below this.
     assert recall["trained"] > chance + 0.6, (recall, chance)
     assert recall["trained"] > recall["plain"] + 0.5, recall
+
+
+def test_the_cli_describes_and_evaluates_with_the_shipped_weights(unseen_sequence, tmp_path):
+    """``pr-model describe/evaluate --pretrained``: the shipped weights by name, wherever the
+    package is installed; with a model name as well it is one clear error."""
+    from typer.testing import CliRunner
+
+    from pr_model.cli import app
+
+    seq, runner = unseen_sequence, CliRunner()
+    res = runner.invoke(app, ["describe", str(seq.root), "--pretrained", "--device", "cpu", "-o", str(tmp_path / "d.npy")])
+    assert res.exit_code == 0, res.output
+    np.testing.assert_allclose(np.load(tmp_path / "d.npy"), describe_sequence(pr_model.load_pretrained(), seq),
+                               atol=1e-6)
+    res = runner.invoke(app, ["evaluate", str(seq.root), "--pretrained", "--device", "cpu", "--r-th", str(R_TH),
+                              "--window", str(WINDOW), "-o", str(tmp_path / "e")])
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "e" / "evaluation.json").read_text())
+    assert report["checkpoint"] == str(PRETRAINED) and report["model"] == "spvsoap3d"
+    for args in (["--pretrained", "-m", "scancontext"], ["-m", "spvsoap3d"]):
+        res = runner.invoke(app, ["describe", str(seq.root), *args, "-o", str(tmp_path / "x.npy")])
+        assert res.exit_code != 0 and "--pretrained" in str(res.exception), args
+    assert not (tmp_path / "x.npy").exists()
