@@ -129,13 +129,16 @@ def simulate(
 
 @app.command()
 def info(
-    bag: list[Path] = typer.Argument(..., help="Bag file(s) (ROS 1 .bag, split bags) or a ROS 2 / mcap bag."),
+    bag: list[Path] = typer.Argument(
+        ..., help="Bag file(s) (ROS 1 .bag, split bags), a ROS 2 / mcap bag, or a folder of .bin/.ply/.pcd scans."
+    ),
     skip_bad: bool = typer.Option(False, "--skip-bad", help="Summarise what can be read of a damaged bag."),
 ) -> None:
     """Topics, types, counts, duration, the detected point-cloud topic of a bag and its fields."""
     from slam_pr.io.bag import bag_info
+    from slam_pr.io.scan_folder import folder_info, is_scan_folder
 
-    typer.echo(bag_info(bag, skip_bad=skip_bad).format())
+    typer.echo(folder_info(bag[0]) if is_scan_folder(bag) else bag_info(bag, skip_bad=skip_bad).format())
 
 
 @app.command("map")

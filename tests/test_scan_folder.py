@@ -173,6 +173,29 @@ def test_horto_point_cloud_folder_uses_the_sequence_stamps(tmp_path: Path) -> No
     assert ScanFolder(tmp_path / "point_cloud")[0].stamp_ns == 12_500_000_000
 
 
+def test_info_summarises_a_folder_of_scans_as_map_would_read_it(tmp_path: Path) -> None:
+    """``slam-pr info FOLDER`` (which ``slam-pr map`` accepts): the scans by kind, where their
+    stamps come from and their span, and the first scan's points; a bad first file is named."""
+    from typer.testing import CliRunner
+
+    from slam_pr.cli import app
+
+    for name in ("1.pcd", "2.pcd"):
+        _pcd(tmp_path / name, "ascii", b"".join(b"%g %g %g %g\n" % (*p, i) for p, i in zip(XYZ, INTENSITY)))
+    _ply(tmp_path / "3.ply", "ascii", [("x", "float"), ("y", "float"), ("z", "float")], XYZ)
+    res = CliRunner().invoke(app, ["info", str(tmp_path)])
+    assert res.exit_code == 0, res.output
+    assert "3 (2 .pcd, 1 .ply)" in res.output and "no timestamps.txt" in res.output
+    assert "0.000 .. 0.200 s (0.200 s)" in res.output
+    assert "1.pcd, 4 points, x y z intensity" in res.output and "not deskewed" in res.output
+    (tmp_path / "timestamps.txt").write_text("10.0\n10.1\n10.3\n")
+    res = CliRunner().invoke(app, ["info", str(tmp_path)])
+    assert f"from {tmp_path / 'timestamps.txt'}" in res.output and "(0.300 s)" in res.output
+    (tmp_path / "1.pcd").write_bytes(b"not a pcd")
+    res = CliRunner().invoke(app, ["info", str(tmp_path)])
+    assert res.exit_code != 0 and "1.pcd" in str(res.exception) and "malformed header" in str(res.exception)
+
+
 def test_bad_files_are_reported_by_name(tmp_path: Path) -> None:
     (tmp_path / "a.xyz").write_text("1 2 3\n")
     with pytest.raises(InputError, match=r"a.xyz: unknown scan file extension"):

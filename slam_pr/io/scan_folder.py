@@ -336,6 +336,30 @@ class ScanFolder:
             yield self[i]
 
 
+def folder_info(path: str | Path) -> str:
+    """``slam-pr info`` of a folder of scans: how many of each kind, where the stamps come from, the
+    time span, and the first scan's points (a scan file has no per-point time: no deskewing)."""
+    folder = ScanFolder(path)
+    if not len(folder):
+        raise InputError(f"no scan files ({', '.join(EXTENSIONS)})", file=path)
+    kinds = {}
+    for f in folder.files:
+        kinds[f.suffix.lower()] = kinds.get(f.suffix.lower(), 0) + 1
+    stamps = (f"from {folder.timestamps_file}" if folder.timestamps_file is not None else
+              f"none (no timestamps.txt): scan i at i x {DEFAULT_PERIOD_NS / 1e9:g} s")
+    first = folder[0]
+    span = (folder.stamps_ns[-1] - folder.stamps_ns[0]) * 1e-9
+    return "\n".join([
+        f"folder:   {folder.path}",
+        f"scans:    {len(folder)} ({', '.join(f'{n} {k}' for k, n in sorted(kinds.items()))})",
+        f"stamps:   {stamps}",
+        f"time:     {folder.stamps_ns[0] * 1e-9:.3f} .. {folder.stamps_ns[-1] * 1e-9:.3f} s ({span:.3f} s)",
+        f"first scan: {folder.files[0].name}, {len(first.points)} points, "
+        f"{'x y z intensity' if first.intensity is not None else 'x y z (no intensity)'} "
+        "(no per-point time: the scans are not deskewed)",
+    ])
+
+
 def is_scan_folder(paths) -> bool:
     """``paths`` is one folder of scan files (not a ROS 2 bag folder)."""
     if isinstance(paths, (list, tuple)):
