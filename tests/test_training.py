@@ -231,6 +231,20 @@ def test_resume_continues_from_the_last_epoch(sequences, tmp_path):
     assert 0.0 <= first.history["initial"]["val"]["recall@1"] <= 1.0
     assert history["initial"] == json.loads(json.dumps(first.history["initial"]))
     assert load_checkpoint(run / "last.pt")["epoch"] == 2 and second.epochs == 2
+    # training.png is redrawn from the whole history: epoch 0 (before training), 1 and 2
+    from pr_model.train.curves import history_figure
+
+    loss_ax, recall_ax = history_figure(history).axes
+    (loss_line,) = loss_ax.get_lines()
+    assert list(loss_line.get_xdata()) == [1, 2]
+    np.testing.assert_allclose(loss_line.get_ydata(), [e["loss"] for e in history["epochs"]])
+    r1 = next(line for line in recall_ax.get_lines() if line.get_label() == "recall@1")
+    assert list(r1.get_xdata()) == [0, 1, 2]
+    np.testing.assert_allclose(r1.get_ydata(), [history["initial"]["val"]["recall@1"],
+                                                *(e["val"]["recall@1"] for e in history["epochs"])])
+    (best,) = [line for line in recall_ax.get_lines() if line.get_label().startswith("best.pt")]
+    assert list(best.get_xdata()) == [history["best"]["epoch"]]
+    assert (run / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_an_interrupted_run_resumes_to_the_history_of_an_uninterrupted_one(sequences, tmp_path):
@@ -398,7 +412,7 @@ def test_torchrun_trains_on_two_cpu_ranks_splitting_the_tuples_and_writing_once(
     assert load_checkpoint(tmp_path / "ddp" / "last.pt")["epoch"] == 2
     # one set of files, no partial or per-rank leftovers
     assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["best.pt", "history.json", "last.pt",
-                                                                     "train_config.yaml"]
+                                                                     "train_config.yaml", "training.png"]
 
 
 def test_sequence_names_tell_same_named_folders_apart(tmp_path):

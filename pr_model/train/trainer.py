@@ -18,6 +18,7 @@ tuple, but the negatives are whatever else the batch holds, not 20 chosen per tu
 
 Output folder: ``train_config.yaml`` (the full config), ``history.json`` (the validation recalls
 of the initial model, then per epoch: loss, the validation recalls, seconds, tuples/s),
+``training.png`` (the loss and validation recalls by epoch, :mod:`pr_model.train.curves`),
 ``last.pt`` (every ``checkpoint_every`` epochs and after the last, with the optimiser state, for
 ``resume=True``) and ``best.pt``; all written atomically.
 
@@ -224,6 +225,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
     from torch.utils.data import DataLoader
 
     from pr_model.models import model_class
+    from pr_model.train.curves import plot_history
     from pr_model.train.data import TupleBatchSampler, TupleCollate, TupleDataset, load_training_data, negative_mask
     from pr_model.train.loss import batch_hard_triplet, lazy_triplet
 
@@ -385,6 +387,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                     if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
                         save_checkpoint(last_path, model, optimizer=optimizer, epoch=epoch + 1, meta=meta)
                     _write_json(history_path, history)
+                    plot_history(history, out_dir / "training.png")
                     display.epoch_end(entry)
                 if ctx.world > 1:
                     import torch.distributed as dist
