@@ -307,13 +307,18 @@ def evaluate(
              "published directly between the two).",
     ),
     tolerance: float = typer.Option(0.05, "--tolerance", min=0.0, help="s, largest stamp difference of a pose pair."),
+    max_fix_sigma: float = typer.Option(
+        0.1, "--max-fix-sigma", min=0.0,
+        help="m; a GNSS reference keeps the fixes whose reported horizontal sigma is at most this (RTK fixed, not "
+             "float); 0 keeps every fix.",
+    ),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the report; default MAP_DIR."),
 ) -> None:
     """Drift (ATE, RPE, KITTI %) before and after loop closure, and loop precision/recall, against a reference."""
     from slam_pr.evaluation import evaluate_run
 
     ev = evaluate_run(map_dir, reference, topic=reference_topic, tf_frames=reference_tf, tolerance_s=tolerance,
-                      out_dir=out)
+                      max_fix_sigma=max_fix_sigma or None, out_dir=out)
     _print_summary("evaluated", ev.summary())
     _print_warnings(ev.warnings)
 

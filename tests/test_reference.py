@@ -220,3 +220,26 @@ def test_an_evaluation_reference_leaves_out_fixes_without_altitude(tmp_path):
     assert len(ref.stamps_ns) == 8 and np.isfinite(ref.positions).all()
     with pytest.raises(InputError, match=r"only 0 usable fixes \(0 without a fix, 3 without an altitude left out\)"):
         load_reference(_fix_bag(tmp_path / "h.bag", [rows[0]] * 3), "/gnss")
+
+
+def test_a_gnss_reference_keeps_the_fixes_reported_good_enough_to_judge_a_map(tmp_path):
+    """RTK fixed solutions (σ 2 cm) are kept and float ones (σ 0.25 m, here 0.4 m off) left out by
+    default, so the reference's own error does not swamp a map's; a fix of unknown covariance
+    cannot be judged and is kept; ``None`` keeps every fix; too few left is one clear error."""
+    from slam_pr.evaluation import load_reference
+
+    fixed, floating, unknown = np.eye(3) * 0.02**2, np.eye(3) * 0.25**2, np.zeros((3, 3))
+    rows = [(44.1 + 1e-5 * k, 7.9 + (4e-6 if k % 2 else 0.0), 300.0, 2 if k % 2 == 0 else 0,
+             fixed if k % 2 == 0 else floating, 2) for k in range(10)]
+    rows.append((44.1 + 1e-4, 7.9, 300.0, 0, unknown, 0))
+    path = _fix_bag(tmp_path / "g.bag", rows)
+    ref = load_reference(path, "/gnss")
+    assert len(ref) == 6 and ref.stamps_ns.tolist() == [T0 + k * DT for k in (0, 2, 4, 6, 8, 10)]
+    assert ref.fix_quality == {"max_fix_sigma_m": 0.1, "fixes": 11, "without_a_fix": 0, "coarser_left_out": 5,
+                               "unknown_covariance": 1, "used": 6, "median_sigma_used_m": 0.02}
+    everything = load_reference(path, "/gnss", max_fix_sigma=None)
+    assert len(everything) == 11 and everything.fix_quality["coarser_left_out"] == 0
+    assert len(load_reference(path, "/gnss", max_fix_sigma=0.3)) == 11
+    with pytest.raises(InputError, match=r"g.bag: topic /gnss: only 1 of its 11 fixes report a horizontal sigma of "
+                                         r"at most 0.01 m \(the median is 0.14 m\).*--max-fix-sigma"):
+        load_reference(path, "/gnss", max_fix_sigma=0.01)

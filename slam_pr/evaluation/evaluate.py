@@ -25,7 +25,7 @@ import numpy as np
 from slam_pr.errors import InputError
 from slam_pr.evaluation import loops as loops_mod
 from slam_pr.evaluation import metrics
-from slam_pr.evaluation.reference import GNSS_SOURCE, Reference, load_reference
+from slam_pr.evaluation.reference import GNSS_SOURCE, MAX_FIX_SIGMA_M, Reference, load_reference
 from slam_pr.geometry import invert
 from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 
@@ -114,6 +114,15 @@ class Evaluation:
             "files": self.files,
         }
 
+    def _fix_quality_row(self) -> dict:
+        q = self.reference.fix_quality
+        if not q:
+            return {}
+        limit = "every fix" if q["max_fix_sigma_m"] is None else f"reported sigma <= {q['max_fix_sigma_m']:g} m"
+        median = "" if q["median_sigma_used_m"] is None else f", median {q['median_sigma_used_m']:.3f} m"
+        coarser = f"; {q['coarser_left_out']} coarser left out (--max-fix-sigma)" if q["coarser_left_out"] else ""
+        return {"fixes used": f"{q['used']} of {q['fixes']} ({limit}{median}){coarser}"}
+
     def summary(self) -> dict:
         """A few lines for a person (the CLI prints them)."""
 
@@ -121,8 +130,11 @@ class Evaluation:
             return "-" if x is None else fmt.format(x)
 
         opt, odo = self.optimised, self.odometry
-        out = {"reference": f"{self.reference.source} ({len(self.reference)} records, {self.alignment} alignment)",
+        alignment = ("SE(3) alignment" if self.alignment == "SE(3)" else
+                     "rigid alignment on positions, translation errors only")
+        out = {"reference": f"{self.reference.source} ({len(self.reference)} records, {alignment})",
                "after": f"trajectory.tum: {self.after}",
+               **self._fix_quality_row(),
                "matched": f"{len(opt.association)} of {opt.association.estimate_records} poses "
                           f"(within {opt.association.tolerance_s} s)",
                "ATE before -> after": f"{m(self.ate_before)} -> {m(self.ate_after)}"}
@@ -155,6 +167,7 @@ def evaluate_run(
     topic: str | None = None,
     tf_frames: tuple[str, str] | None = None,
     tolerance_s: float = metrics.DEFAULT_TOLERANCE_S,
+    max_fix_sigma: float | None = MAX_FIX_SIGMA_M,
     out_dir: str | Path | None = None,
     rpe_deltas: Sequence[float] = metrics.RPE_DELTAS_M,
     drift_lengths: Sequence[float] = metrics.DRIFT_LENGTHS_M,
@@ -164,7 +177,8 @@ def evaluate_run(
 ) -> Evaluation:
     """Evaluate the output folder ``map_dir`` of ``slam-pr map`` against ``reference`` (a TUM
     file, a bag, read from ``topic`` or, with ``tf_frames`` ``(parent, child)``, from TF, or a
-    loaded :class:`Reference`; see :func:`~slam_pr.evaluation.reference.load_reference`).
+    loaded :class:`Reference`; see :func:`~slam_pr.evaluation.reference.load_reference`, which
+    also says why a GNSS reference keeps only the fixes reported within ``max_fix_sigma``).
 
     Writes ``evaluation.json``, ``report.md`` and PNG figures into ``out_dir`` (default
     ``map_dir``) unless ``write_report`` is False.
@@ -183,8 +197,12 @@ def evaluate_run(
     trajectory = map_dir / "trajectory.tum"
     if not trajectory.is_file():
         raise InputError("no trajectory.tum here: not an output folder of slam-pr map", file=map_dir)
-    ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames)
+    ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames, max_fix_sigma)
     notes: list[str] = []
+    quality = ref.fix_quality
+    if quality and quality["coarser_left_out"]:
+        notes.append(f"{quality['coarser_left_out']} of the {quality['fixes']} GNSS fixes reported a horizontal sigma "
+                     f"over {quality['max_fix_sigma_m']:g} m (max_fix_sigma) and were left out")
     cfg = _map_config(map_dir, notes)
     after = _after_stages(map_dir)
     if after != "loop closure":

@@ -9,7 +9,15 @@
 - A bag with a ``sensor_msgs/NavSatFix`` topic (``/gnss``): positions only, in a local
   East-North-Up frame at the first usable fix (:func:`slam_pr.io.gnss.geodetic_to_enu`). Which
   datum does not matter: every metric aligns the estimate onto the reference first. Fixes
-  without a fix (status < 0) are left out by the reader, and those without an altitude here.
+  without a fix (status < 0) are left out by the reader, and here those without an altitude and
+  those whose reported horizontal standard deviation exceeds ``max_fix_sigma`` (0.1 m by default:
+  an RTK receiver's fixed solutions, 1-3 cm, are kept, and its float ones, decimetres, are not).
+  A map held to centimetres is judged against fixes of centimetres: on a simulated polytunnel
+  with RTK float episodes (263 of 560 fixes at a reported 0.25 m) the map's ATE against every fix
+  is 0.174 m, which is the fixes' own error, and 0.041 m against the 297 fixed ones (against the
+  true poses: 0.017 m; the fixed fixes themselves are off by 2.6 cm horizontally and 3 cm in
+  height, RMS). Fixes with an unknown covariance (``COVARIANCE_TYPE_UNKNOWN``) cannot be judged and
+  are kept. ``max_fix_sigma=None`` keeps every fix.
 
 Without ``topic`` and TF frames a bag's reference is, in this order: ``/ground_truth``
 (Odometry), the only Odometry topic, ``/gnss`` (NavSatFix), the only NavSatFix topic. Anything
@@ -31,6 +39,7 @@ DEFAULT_ODOMETRY_TOPIC = "/ground_truth"
 DEFAULT_GNSS_TOPIC = "/gnss"
 DEFAULT_TF_TOPIC = "/tf"
 MIN_RECORDS = 3  # an alignment needs three positions
+MAX_FIX_SIGMA_M = 0.1  # a GNSS reference keeps fixes reported this good or better (horizontal 1-sigma)
 GNSS_SOURCE = "sensor_msgs/NavSatFix"  # Reference.source of GNSS fixes
 
 
@@ -46,6 +55,7 @@ class Reference:
         source: what was read, in words (``"TUM file"``, ``"nav_msgs/Odometry"``, ...).
         frame: the reference frame in words (for plots and the report).
         datum: the ENU origin (lat, lon, alt) of a GNSS reference, else None.
+        fix_quality: of a GNSS reference, the fixes read and those left out, with the limit.
     """
 
     stamps_ns: np.ndarray
@@ -56,6 +66,7 @@ class Reference:
     source: str
     frame: str
     datum: dict | None = None
+    fix_quality: dict | None = None
 
     @property
     def has_orientation(self) -> bool:
@@ -69,18 +80,23 @@ class Reference:
             "path": self.path, "topic": self.topic, "source": self.source, "frame": self.frame,
             "kind": "poses" if self.has_orientation else "positions only", "records": len(self),
             **({"datum": self.datum} if self.datum is not None else {}),
+            **({"fix_quality": self.fix_quality} if self.fix_quality is not None else {}),
         }
 
 
-def load_reference(path: str | Path, topic: str | None = None, tf_frames: tuple[str, str] | None = None) -> Reference:
+def load_reference(path: str | Path, topic: str | None = None, tf_frames: tuple[str, str] | None = None,
+                   max_fix_sigma: float | None = MAX_FIX_SIGMA_M) -> Reference:
     """Read the reference at ``path`` (TUM file or bag), from ``topic`` for a bag. With
     ``tf_frames`` ``(parent, child)`` a bag's reference is the poses of ``child`` in ``parent``
-    on the TF topic ``topic`` (default ``/tf``)."""
+    on the TF topic ``topic`` (default ``/tf``). ``max_fix_sigma``: m, the largest reported
+    horizontal standard deviation of a GNSS fix kept (None: every fix)."""
+    if max_fix_sigma is not None and not max_fix_sigma > 0:
+        raise ValueError(f"max_fix_sigma must be > 0 m or None, not {max_fix_sigma}")
     path = Path(path)
     if not path.exists():
         raise InputError("reference not found", file=path)
     if path.is_dir() or path.suffix.lower() in BAG_SUFFIXES:
-        return _from_bag(path, topic, tf_frames)
+        return _from_bag(path, topic, tf_frames, max_fix_sigma)
     if topic is not None or tf_frames is not None:
         given = f"topic ({topic})" if topic is not None else f"TF ({' -> '.join(tf_frames)})"
         raise InputError(f"a reference {given} applies to a bag, not to a TUM file", file=path)
@@ -91,7 +107,8 @@ def load_reference(path: str | Path, topic: str | None = None, tf_frames: tuple[
     return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), None, "TUM file", "reference")
 
 
-def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None) -> Reference:
+def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None,
+              max_fix_sigma: float | None) -> Reference:
     from slam_pr.io.bag import open_bag
     from slam_pr.io.reference import NAVSATFIX, ODOMETRY, TFMESSAGE, read_navsatfix, read_odometry, read_tf
 
@@ -118,9 +135,33 @@ def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None) 
         usable = fixes.has_altitude
         _enough(int(usable.sum()), f"fixes ({fixes.dropped} without a fix, {int((~usable).sum())} without an "
                 "altitude left out)", reader.name, topic)
+        sigma = fix_sigma(fixes)
+        coarse = usable & (sigma > max_fix_sigma) if max_fix_sigma is not None else np.zeros(len(fixes), bool)
+        if np.sum(usable & ~coarse) < MIN_RECORDS:
+            raise InputError(f"only {int(np.sum(usable & ~coarse))} of its {int(usable.sum())} fixes report a "
+                             f"horizontal sigma of at most {max_fix_sigma:g} m (the median is "
+                             f"{np.nanmedian(sigma[usable]):.2g} m): too coarse to judge a map by; pass a larger "
+                             "--max-fix-sigma (API: max_fix_sigma) to evaluate against them anyway",
+                             file=reader.name, topic=topic)
+        usable &= ~coarse
     enu, datum = fixes.enu()
+    quality = {"max_fix_sigma_m": max_fix_sigma, "fixes": len(fixes), "without_a_fix": fixes.dropped,
+               "coarser_left_out": int(coarse.sum()), "unknown_covariance": int(np.sum(np.isnan(sigma) & usable)),
+               "used": int(usable.sum()), "median_sigma_used_m": _median(sigma[usable])}
     return Reference(fixes.stamps_ns[usable], enu[usable], None, str(path), topic, GNSS_SOURCE,
-                     "ENU at the first fix", datum=datum.to_dict())
+                     "ENU at the first fix", datum=datum.to_dict(), fix_quality=quality)
+
+
+def fix_sigma(fixes) -> np.ndarray:
+    """(N,) m: each fix's reported horizontal standard deviation, the larger of east and north;
+    NaN where the covariance type is unknown."""
+    sigma = np.sqrt(np.maximum(fixes.covariance[:, 0, 0], fixes.covariance[:, 1, 1]))
+    return np.where(fixes.covariance_type > 0, sigma, np.nan)
+
+
+def _median(values: np.ndarray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return round(float(np.median(finite)), 4) if len(finite) else None
 
 
 def _default_topic(topics: dict[str, str], name: str, odometry: str, navsatfix: str, tf: str) -> str:
