@@ -312,13 +312,20 @@ def evaluate(
         help="m; a GNSS reference keeps the fixes whose reported horizontal sigma is at most this (RTK fixed, not "
              "float); 0 keeps every fix.",
     ),
+    extrinsic: Optional[str] = typer.Option(
+        None, "--extrinsic", metavar="'X Y Z QX QY QZ QW'",
+        help="The LiDAR's pose in the body frame of the reference's poses (e.g. base_link), or 'X Y Z ROLL PITCH "
+             "YAW' in degrees: the reference is moved to the LiDAR before comparing.",
+    ),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder of the report; default MAP_DIR."),
 ) -> None:
     """Drift (ATE, RPE, KITTI %) before and after loop closure, and loop precision/recall, against a reference."""
     from slam_pr.evaluation import evaluate_run
+    from slam_pr.evaluation.reference import parse_extrinsic
 
     ev = evaluate_run(map_dir, reference, topic=reference_topic, tf_frames=reference_tf, tolerance_s=tolerance,
-                      max_fix_sigma=max_fix_sigma or None, out_dir=out)
+                      max_fix_sigma=max_fix_sigma or None, out_dir=out,
+                      extrinsic=None if extrinsic is None else parse_extrinsic(extrinsic))
     _print_summary("evaluated", ev.summary())
     _print_warnings(ev.warnings)
 

@@ -450,6 +450,43 @@ def test_a_bag_reference_by_odometry_or_by_gnss(mapped, evaluated, reference_bag
     assert json.loads((mapped.root / "gnss_report" / "evaluation.json").read_text())["alignment"] == "translation only"
 
 
+def test_a_reference_of_a_body_frame_is_moved_to_the_lidar_by_the_extrinsic(mapped, evaluated, tmp_path, slam_pr_cli,
+                                                                           reference_bag):
+    """Reference poses of a base_link 0.8 m behind and 0.6 m below the LiDAR, turned by 90° about
+    z: compared as they are, the lever arm shows as metres of error where the robot turns;
+    moved to the LiDAR with the extrinsic (either form), the figures are the LiDAR truth's."""
+    from slam_pr.errors import ConfigError
+    from slam_pr.evaluation.reference import parse_extrinsic
+    from slam_pr.geometry import matrix_to_quat
+    from slam_pr.io.tum import write_tum
+
+    T_body_lidar = pose(0.8, 0.0, 0.6, yaw_deg=90.0)
+    body = tmp_path / "base_link.tum"
+    write_tum(body, mapped.stamps, mapped.world @ invert(T_body_lidar))
+    raw = evaluate_run(mapped.dir, body, write_report=False)
+    assert raw.ate_after > evaluated.ate_after + 0.1
+    q = matrix_to_quat(T_body_lidar[:3, :3])
+    for text in ("0.8 0 0.6 0 0 90", "0.8 0 0.6 " + " ".join(f"{v:.12f}" for v in q)):
+        moved = evaluate_run(mapped.dir, body, extrinsic=parse_extrinsic(text), write_report=False)
+        assert moved.ate_after == pytest.approx(evaluated.ate_after, abs=1e-6)
+        assert moved.ate_before == pytest.approx(evaluated.ate_before, abs=1e-6)
+        assert moved.loops.true_accepted == evaluated.loops.true_accepted
+        assert any("moved to the LiDAR" in n for n in moved.notes)
+    res = slam_pr_cli("evaluate", str(mapped.dir), "-r", str(body), "--extrinsic", "0.8 0 0.6 0 0 90",
+                      "-o", str(tmp_path / "report"), cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    report = json.loads((tmp_path / "report" / "evaluation.json").read_text())
+    assert report["headline"]["ate_after_m"] == pytest.approx(evaluated.ate_after, abs=1e-6)
+    assert report["settings"]["extrinsic"][0][3] == pytest.approx(0.8)
+    for bad in ("0.8 0 0.6", "a b c d e f", "0 0 0 0 0 0 0"):
+        with pytest.raises(ConfigError, match="extrinsic"):
+            parse_extrinsic(bad)
+    res = slam_pr_cli("evaluate", str(mapped.dir), "-r", str(body), "--extrinsic", "1 2", cwd=tmp_path)
+    assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    with pytest.raises(ConfigError, match="positions only.*gnss.lever_arm_m"):  # fixes have no body frame
+        evaluate_run(mapped.dir, reference_bag, topic="/gnss", extrinsic=T_body_lidar, write_report=False)
+
+
 def test_references_with_nothing_usable_are_clear_errors(tmp_path, mapped):
     from slam_pr.io.bag_writer import BagWriter
     from slam_pr.io.tum import write_tum

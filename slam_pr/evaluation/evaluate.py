@@ -25,7 +25,7 @@ import numpy as np
 from slam_pr.errors import InputError
 from slam_pr.evaluation import loops as loops_mod
 from slam_pr.evaluation import metrics
-from slam_pr.evaluation.reference import GNSS_SOURCE, MAX_FIX_SIGMA_M, Reference, load_reference
+from slam_pr.evaluation.reference import GNSS_SOURCE, MAX_FIX_SIGMA_M, Reference, in_sensor_frame, load_reference
 from slam_pr.geometry import invert
 from slam_pr.mapping.gnss_calibration import GnssCheck, check_gnss
 
@@ -168,6 +168,7 @@ def evaluate_run(
     tf_frames: tuple[str, str] | None = None,
     tolerance_s: float = metrics.DEFAULT_TOLERANCE_S,
     max_fix_sigma: float | None = MAX_FIX_SIGMA_M,
+    extrinsic: np.ndarray | None = None,
     out_dir: str | Path | None = None,
     rpe_deltas: Sequence[float] = metrics.RPE_DELTAS_M,
     drift_lengths: Sequence[float] = metrics.DRIFT_LENGTHS_M,
@@ -179,6 +180,8 @@ def evaluate_run(
     file, a bag, read from ``topic`` or, with ``tf_frames`` ``(parent, child)``, from TF, or a
     loaded :class:`Reference`; see :func:`~slam_pr.evaluation.reference.load_reference`, which
     also says why a GNSS reference keeps only the fixes reported within ``max_fix_sigma``).
+    ``extrinsic``: the LiDAR's pose (4 x 4) in the body frame of a reference of poses, which are
+    moved to the LiDAR before comparing (:func:`~slam_pr.evaluation.reference.in_sensor_frame`).
 
     Writes ``evaluation.json``, ``report.md`` and PNG figures into ``out_dir`` (default
     ``map_dir``) unless ``write_report`` is False.
@@ -199,6 +202,9 @@ def evaluate_run(
         raise InputError("no trajectory.tum here: not an output folder of slam-pr map", file=map_dir)
     ref = reference if isinstance(reference, Reference) else load_reference(reference, topic, tf_frames, max_fix_sigma)
     notes: list[str] = []
+    if extrinsic is not None:
+        ref = in_sensor_frame(ref, extrinsic)
+        notes.append(f"the reference's poses moved to the LiDAR by the extrinsic {_pose_text(extrinsic)}")
     quality = ref.fix_quality
     if quality and quality["coarser_left_out"]:
         notes.append(f"{quality['coarser_left_out']} of the {quality['fixes']} GNSS fixes reported a horizontal sigma "
@@ -276,6 +282,7 @@ def evaluate_run(
         settings={"tolerance_s": tolerance_s, "rpe_deltas_m": [float(d) for d in rpe_deltas],
                   "rpe_relative_tolerance": metrics.RPE_REL_TOL, "drift_lengths_m": [float(x) for x in drift_lengths],
                   "drift_step_m": drift_step_m, "revisit_radius_m": revisit_radius_m,
+                  "extrinsic": None if extrinsic is None else np.asarray(extrinsic, dtype=float).round(9).tolist(),
                   "loop_true_within": {"translation_m": loops_mod.FALSE_TRANSLATION_M,
                                        "yaw_deg": loops_mod.FALSE_YAW_DEG}},
         notes=notes, loop_rows=loop_rows, segments=segments, gnss_check=check,
@@ -286,6 +293,14 @@ def evaluate_run(
 
         ev.files = write(ev, Path(out_dir) if out_dir is not None else map_dir)
     return ev
+
+
+def _pose_text(T: np.ndarray) -> str:
+    from slam_pr.geometry import rotation_angle_deg
+
+    T = np.asarray(T, dtype=np.float64)
+    return (f"(x y z {' '.join(f'{v:g}' for v in np.round(T[:3, 3], 4))} m, "
+            f"turned {rotation_angle_deg(T[:3, :3]):.2f} deg)")
 
 
 def _as_mapped(ref: Reference, gnss, notes: list[str]) -> Reference:

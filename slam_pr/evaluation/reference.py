@@ -152,6 +152,43 @@ def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None,
                      "ENU at the first fix", datum=datum.to_dict(), fix_quality=quality)
 
 
+def parse_extrinsic(text: str) -> np.ndarray:
+    """The LiDAR's pose in the reference's body frame, 4 x 4, from ``"x y z qx qy qz qw"`` (a TUM
+    pose, as ``tf2_ros static_transform_publisher`` takes it) or ``"x y z roll pitch yaw"``
+    (degrees, Z-Y-X). Anything else is a :class:`~slam_pr.errors.ConfigError`."""
+    from slam_pr.errors import ConfigError
+    from slam_pr.geometry import pose_matrix, quat_to_matrix, rpy_to_matrix
+
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        values = []
+    if len(values) not in (6, 7) or not np.isfinite(values).all():
+        raise ConfigError(f"extrinsic {text!r}: expected 'x y z qx qy qz qw' or 'x y z roll pitch yaw' (degrees)")
+    if len(values) == 7:
+        if np.linalg.norm(values[3:]) < 1e-9:
+            raise ConfigError(f"extrinsic {text!r}: the quaternion is zero")
+        return pose_matrix(np.array(values[:3]), quat_to_matrix(np.array(values[3:])))
+    return pose_matrix(np.array(values[:3]), rpy_to_matrix(*np.radians(values[3:])))
+
+
+def in_sensor_frame(ref: Reference, T_body_sensor: np.ndarray) -> Reference:
+    """A reference of poses of some body (a robot's ``base_link``, an INS, a tracked marker) moved
+    to the LiDAR that ``T_body_sensor`` puts in that body: each pose Q becomes Q T_body_sensor, so
+    the trajectories compare like with like. Without it, the lever arm between the two shows as
+    error wherever the robot turns. A GNSS reference has no body frame: it is compared at the
+    antenna (the map's ``gnss.lever_arm_m``)."""
+    from dataclasses import replace
+
+    from slam_pr.errors import ConfigError
+
+    if not ref.has_orientation:
+        raise ConfigError(f"{ref.path}: an extrinsic moves reference poses, and this {ref.source} reference has "
+                          "positions only; GNSS fixes are compared at the antenna (the map's gnss.lever_arm_m)")
+    poses = ref.poses @ np.asarray(T_body_sensor, dtype=np.float64)
+    return replace(ref, poses=poses, positions=poses[:, :3, 3].copy(), frame=f"{ref.frame} (moved to the LiDAR)")
+
+
 def fix_sigma(fixes) -> np.ndarray:
     """(N,) m: each fix's reported horizontal standard deviation, the larger of east and north;
     NaN where the covariance type is unknown."""
