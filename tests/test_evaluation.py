@@ -486,6 +486,20 @@ def test_a_reference_of_a_body_frame_is_moved_to_the_lidar_by_the_extrinsic(mapp
     with pytest.raises(ConfigError, match="positions only.*gnss.lever_arm_m"):  # fixes have no body frame
         evaluate_run(mapped.dir, reference_bag, topic="/gnss", extrinsic=T_body_lidar, write_report=False)
 
+    # A bag's reference names its body frame; where it is not the LiDAR's (run.json), a warning says so.
+    from slam_pr.io.bag_writer import BagWriter
+
+    named = shutil.copytree(mapped.dir, tmp_path / "named")
+    (named / "run.json").write_text(json.dumps({"frame_id": "lidar"}))
+    body_bag = tmp_path / "body.bag"
+    with BagWriter(body_bag, "ros1") as bag:
+        for k, st in enumerate(mapped.stamps):
+            bag.write_odometry("/ground_truth", int(st), "world", "base_link", mapped.world[k] @ invert(T_body_lidar))
+    (warning,) = evaluate_run(named, body_bag, write_report=False).warnings
+    assert "poses of base_link, the map of the LiDAR (lidar)" in warning and "--extrinsic" in warning
+    assert not evaluate_run(named, body_bag, extrinsic=T_body_lidar, write_report=False).warnings
+    assert not evaluate_run(named, reference_bag, write_report=False).warnings  # its Odometry is of "lidar"
+
 
 def test_references_with_nothing_usable_are_clear_errors(tmp_path, mapped):
     from slam_pr.io.bag_writer import BagWriter

@@ -239,6 +239,11 @@ def evaluate_run(
         odom_stamps, odom_poses = read_tum(odometry_file)
         odom_positions = odom_poses[:, :3, 3]
     check, warnings = None, []
+    lidar_frame = _run_info(map_dir).get("frame_id", "").lstrip("/")
+    if ref.body_frame and lidar_frame and ref.body_frame != lidar_frame:
+        warnings.append(f"{ref.path}: topic {ref.topic}: the reference holds poses of {ref.body_frame}, the map of "
+                        f"the LiDAR ({lidar_frame}); unless the two coincide, give the LiDAR's pose in "
+                        f"{ref.body_frame} (--extrinsic, API extrinsic=), or the lever arm between them reads as error")
     if ref.source == GNSS_SOURCE and odometry is not None:
         check = check_gnss(odom_stamps, odom_poses, fixes.stamps_ns, fixes.positions, cfg.gnss.time_offset_s,
                            cfg.gnss.lever_arm_m)
@@ -314,13 +319,19 @@ def _as_mapped(ref: Reference, gnss, notes: list[str]) -> Reference:
     return replace(ref, stamps_ns=ref.stamps_ns - round(gnss.time_offset_s * 1e9))
 
 
-def _after_stages(map_dir: Path) -> str:
-    """What trajectory.tum holds besides the odometry: loop closure, and from the map's run.json
-    the rounds of refinement and the smoothing, which the "after" figures measure too."""
+def _run_info(map_dir: Path) -> dict:
+    """The map's run.json, or {} where it is missing or unreadable."""
     try:
         run = json.loads((map_dir / "run.json").read_text())
     except (OSError, ValueError):
-        run = {}
+        return {}
+    return run if isinstance(run, dict) else {}
+
+
+def _after_stages(map_dir: Path) -> str:
+    """What trajectory.tum holds besides the odometry: loop closure, and from the map's run.json
+    the rounds of refinement and the smoothing, which the "after" figures measure too."""
+    run = _run_info(map_dir)
     stages = ["loop closure"]
     if run.get("refinement"):
         stages.append(f"{len(run['refinement'])} round(s) of refinement")

@@ -56,6 +56,8 @@ class Reference:
         frame: the reference frame in words (for plots and the report).
         datum: the ENU origin (lat, lon, alt) of a GNSS reference, else None.
         fix_quality: of a GNSS reference, the fixes read and those left out, with the limit.
+        body_frame: the frame whose poses a bag's reference holds (Odometry ``child_frame_id``, the
+            TF child), or None (a TUM file; GNSS).
     """
 
     stamps_ns: np.ndarray
@@ -67,6 +69,7 @@ class Reference:
     frame: str
     datum: dict | None = None
     fix_quality: dict | None = None
+    body_frame: str | None = None
 
     @property
     def has_orientation(self) -> bool:
@@ -119,7 +122,7 @@ def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None,
             stamps, poses = read_tf(reader, parent, child, topic)
             _enough(len(stamps), f"poses of {child} in {parent}", reader.name, topic)
             return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), topic,
-                             f"tf2_msgs/TFMessage {parent} -> {child}", parent)
+                             f"tf2_msgs/TFMessage {parent} -> {child}", parent, body_frame=child)
         if topic is None:
             topic = _default_topic(reader.topics, reader.name, ODOMETRY, NAVSATFIX, TFMESSAGE)
         if reader.topics.get(topic) == TFMESSAGE:
@@ -129,7 +132,9 @@ def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None,
         if kind == ODOMETRY:
             stamps, poses = read_odometry(reader, topic)
             _enough(len(stamps), "poses", reader.name, topic)
-            return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), topic, "nav_msgs/Odometry", "reference")
+            _, _, first = next(reader.messages(topic))
+            return Reference(stamps, poses[:, :3, 3].copy(), poses, str(path), topic, "nav_msgs/Odometry", "reference",
+                             body_frame=str(first.child_frame_id).lstrip("/"))
         fixes = read_navsatfix(reader, topic)
         # positions are compared in 3-D, so a fix without altitude is left out
         usable = fixes.has_altitude
@@ -186,7 +191,8 @@ def in_sensor_frame(ref: Reference, T_body_sensor: np.ndarray) -> Reference:
         raise ConfigError(f"{ref.path}: an extrinsic moves reference poses, and this {ref.source} reference has "
                           "positions only; GNSS fixes are compared at the antenna (the map's gnss.lever_arm_m)")
     poses = ref.poses @ np.asarray(T_body_sensor, dtype=np.float64)
-    return replace(ref, poses=poses, positions=poses[:, :3, 3].copy(), frame=f"{ref.frame} (moved to the LiDAR)")
+    return replace(ref, poses=poses, positions=poses[:, :3, 3].copy(), frame=f"{ref.frame} (moved to the LiDAR)",
+                   body_frame=None)
 
 
 def fix_sigma(fixes) -> np.ndarray:

@@ -95,9 +95,10 @@ def map_bag(
             check_fixes_near(segments.segments, fixes, segments_file, reader, gnss_topic)
         fix_span = (len(fixes), fixes[-1][0], fixes[0][0]) if fixes else None
         offset_ns = round(config.gnss.time_offset_s * 1e9)
-        total, read, untimed = len(reader), 0, 0
+        total, read, untimed, frame_id = len(reader), 0, 0, None
         for i, scan in enumerate(reader):
             read, untimed = read + 1, untimed + (scan.times is None)
+            frame_id = scan.frame_id if frame_id is None else frame_id
             while fixes and fixes[-1][0] - offset_ns <= scan.stamp_ns:
                 lc.add_gnss(*fixes.pop())
             if given is None:
@@ -139,6 +140,7 @@ def map_bag(
         "odometry": "KISS-ICP" if given is None else str(given.path),
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
         "descriptor_input": lc.builder.descriptor_input,  # slam-pr export --cloud auto exports the same kind
+        "frame_id": frame_id or "",  # the LiDAR's (the scans' header.frame_id): what the trajectories are poses of
         "counts": result.counts | {"skipped_messages": skipped.count, "damaged_files": len(skipped.damaged),
                                    "scans_without_times": untimed,
                                    **({"scans_outside_odometry": given.outside} if given is not None else {})},
