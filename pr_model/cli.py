@@ -145,8 +145,10 @@ def evaluate(
     sequences = [read_sequence(path) for path in data]
     for seq in sequences:  # a sequence without queries fails before any is described
         protocol_queries(seq, r_th, window)
-    if pretrained:
-        from pr_model.checkpoint import PRETRAINED as checkpoint
+    if pretrained:  # reported as the checkpoint it is
+        from pr_model.checkpoint import PRETRAINED
+
+        checkpoint = PRETRAINED
     label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
               "r_th": r_th, "window": window, "sequences": {}}
