@@ -158,6 +158,11 @@ def map_(
         None, "--odometry", help="Poses of another odometry (TUM: stamp x y z qx qy qz qw, the LiDAR's pose) instead "
                                  "of KISS-ICP; scans are deskewed along them, those outside them left out."
     ),
+    odometry_extrinsic: Optional[str] = typer.Option(
+        None, "--odometry-extrinsic", metavar="'X Y Z QX QY QZ QW'",
+        help="With --odometry of another body (an IMU, base_link): the LiDAR's pose in it, or 'X Y Z ROLL PITCH YAW' "
+             "in degrees.",
+    ),
     descriptor: Optional[str] = typer.Option(None, "--descriptor", "-d", help="pr_model model name (overrides the config)."),
     weights: Optional[Path] = typer.Option(None, "--weights", help="Checkpoint of the descriptor model."),
     no_segment_constraint: bool = typer.Option(
@@ -178,6 +183,7 @@ def map_(
 ) -> None:
     """Map a bag: KISS-ICP odometry, segment-constrained loop closures, GTSAM pose graph."""
     from slam_pr.config_io import load_model
+    from slam_pr.io.tum import parse_pose
     from slam_pr.mapping.config import MapConfig
     from slam_pr.mapping.descriptors import Describer
     from slam_pr.mapping.map_bag import map_bag
@@ -200,9 +206,11 @@ def map_(
             raise ConfigError(f"{bag[0]}: --export-horto exports from a bag, not from a folder of scan files")
 
         check_export_dir(export_horto, overwrite=overwrite, protect=[out, *bag])
+    extrinsic = None if odometry_extrinsic is None else parse_pose(odometry_extrinsic, "--odometry-extrinsic")
     describer = Describer(cfg.descriptor)  # a bad model or checkpoint fails here, before the bag is read
     with progress_bar("map", enabled=not quiet) as update:
         run = map_bag(bag, out, cfg, topic=topic, gnss_topic=gnss_topic, segments_file=segments, odometry_file=odometry,
+                      odometry_extrinsic=extrinsic,
                       skip_bad=skip_bad, overwrite=overwrite, describer=describer, progress=update)
     counts = run.run["counts"]
     notes = {"gaps in the scans": f"{counts['gaps']} (longest {counts['longest_gap_ms'] / 1000:.1f} s), "
@@ -321,11 +329,11 @@ def evaluate(
 ) -> None:
     """Drift (ATE, RPE, KITTI %) before and after loop closure, and loop precision/recall, against a reference."""
     from slam_pr.evaluation import evaluate_run
-    from slam_pr.evaluation.reference import parse_extrinsic
+    from slam_pr.io.tum import parse_pose
 
     ev = evaluate_run(map_dir, reference, topic=reference_topic, tf_frames=reference_tf, tolerance_s=tolerance,
                       max_fix_sigma=max_fix_sigma or None, out_dir=out,
-                      extrinsic=None if extrinsic is None else parse_extrinsic(extrinsic))
+                      extrinsic=None if extrinsic is None else parse_pose(extrinsic, "--extrinsic"))
     _print_summary("evaluated", ev.summary())
     _print_warnings(ev.warnings)
 

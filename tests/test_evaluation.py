@@ -456,7 +456,7 @@ def test_a_reference_of_a_body_frame_is_moved_to_the_lidar_by_the_extrinsic(mapp
     z: compared as they are, the lever arm shows as metres of error where the robot turns;
     moved to the LiDAR with the extrinsic (either form), the figures are the LiDAR truth's."""
     from slam_pr.errors import ConfigError
-    from slam_pr.evaluation.reference import parse_extrinsic
+    from slam_pr.io.tum import parse_pose
     from slam_pr.geometry import matrix_to_quat
     from slam_pr.io.tum import write_tum
 
@@ -467,7 +467,7 @@ def test_a_reference_of_a_body_frame_is_moved_to_the_lidar_by_the_extrinsic(mapp
     assert raw.ate_after > evaluated.ate_after + 0.1
     q = matrix_to_quat(T_body_lidar[:3, :3])
     for text in ("0.8 0 0.6 0 0 90", "0.8 0 0.6 " + " ".join(f"{v:.12f}" for v in q)):
-        moved = evaluate_run(mapped.dir, body, extrinsic=parse_extrinsic(text), write_report=False)
+        moved = evaluate_run(mapped.dir, body, extrinsic=parse_pose(text), write_report=False)
         assert moved.ate_after == pytest.approx(evaluated.ate_after, abs=1e-6)
         assert moved.ate_before == pytest.approx(evaluated.ate_before, abs=1e-6)
         assert moved.loops.true_accepted == evaluated.loops.true_accepted
@@ -479,8 +479,8 @@ def test_a_reference_of_a_body_frame_is_moved_to_the_lidar_by_the_extrinsic(mapp
     assert report["headline"]["ate_after_m"] == pytest.approx(evaluated.ate_after, abs=1e-6)
     assert report["settings"]["extrinsic"][0][3] == pytest.approx(0.8)
     for bad in ("0.8 0 0.6", "a b c d e f", "0 0 0 0 0 0 0"):
-        with pytest.raises(ConfigError, match="extrinsic"):
-            parse_extrinsic(bad)
+        with pytest.raises(ConfigError, match="--extrinsic"):
+            parse_pose(bad, "--extrinsic")
     res = slam_pr_cli("evaluate", str(mapped.dir), "-r", str(body), "--extrinsic", "1 2", cwd=tmp_path)
     assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
     with pytest.raises(ConfigError, match="positions only.*gnss.lever_arm_m"):  # fixes have no body frame

@@ -73,3 +73,31 @@ def test_the_cli_names_a_missing_odometry_file_in_one_line(small_bag, tmp_path, 
     assert res.returncode == 1 and "Traceback" not in res.stderr and len(res.stderr.strip().splitlines()) == 1
     assert "none.tum: no such odometry file" in res.stderr
 
+
+
+def test_an_odometry_of_another_body_is_taken_to_the_lidar_by_its_extrinsic(small_bag, truth, tmp_path, slam_pr_cli):
+    """Poses of an IMU 0.3 m below and 0.1 m behind the LiDAR, turned 180° about z (as a LiDAR
+    mounted backwards): with ``--odometry-extrinsic`` the map's odometry is the LiDAR's, as when
+    given the LiDAR's own poses; an extrinsic without ``--odometry`` is refused."""
+    from slam_pr.errors import ConfigError
+    from slam_pr.geometry import invert, pose_matrix
+
+    stamps, poses = truth
+    T_imu_lidar = pose_matrix(np.array([0.1, 0.0, 0.3]), rpy_to_matrix(0.0, 0.0, np.pi))
+    imu = tmp_path / "imu.tum"
+    write_tum(imu, stamps, _moved(poses) @ invert(T_imu_lidar))
+    res = slam_pr_cli("map", small_bag.bag, "--out", tmp_path / "m", "-q", "--odometry", imu,
+                      "--odometry-extrinsic", "0.1 0 0.3 0 0 180")
+    assert res.returncode == 0, res.stderr
+    _, out = read_tum(tmp_path / "m" / "odometry.tum")
+    assert np.allclose(out, _moved(poses), atol=1e-6)
+    import json
+
+    run = json.loads((tmp_path / "m" / "run.json").read_text())
+    assert np.allclose(run["odometry_extrinsic"], T_imu_lidar, atol=1e-9)
+    with pytest.raises(ConfigError, match="given odometry"):
+        map_bag(small_bag.bag, tmp_path / "k", odometry_extrinsic=T_imu_lidar)
+    res = slam_pr_cli("map", small_bag.bag, "--out", tmp_path / "b", "-q", "--odometry", imu,
+                      "--odometry-extrinsic", "0.1 0 0.3")
+    assert res.returncode == 1 and "--odometry-extrinsic '0.1 0 0.3': expected" in res.stderr
+    assert not (tmp_path / "b").exists()

@@ -157,26 +157,6 @@ def _from_bag(path: Path, topic: str | None, tf_frames: tuple[str, str] | None,
                      "ENU at the first fix", datum=datum.to_dict(), fix_quality=quality)
 
 
-def parse_extrinsic(text: str) -> np.ndarray:
-    """The LiDAR's pose in the reference's body frame, 4 x 4, from ``"x y z qx qy qz qw"`` (a TUM
-    pose, as ``tf2_ros static_transform_publisher`` takes it) or ``"x y z roll pitch yaw"``
-    (degrees, Z-Y-X). Anything else is a :class:`~slam_pr.errors.ConfigError`."""
-    from slam_pr.errors import ConfigError
-    from slam_pr.geometry import pose_matrix, quat_to_matrix, rpy_to_matrix
-
-    try:
-        values = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        values = []
-    if len(values) not in (6, 7) or not np.isfinite(values).all():
-        raise ConfigError(f"extrinsic {text!r}: expected 'x y z qx qy qz qw' or 'x y z roll pitch yaw' (degrees)")
-    if len(values) == 7:
-        if np.linalg.norm(values[3:]) < 1e-9:
-            raise ConfigError(f"extrinsic {text!r}: the quaternion is zero")
-        return pose_matrix(np.array(values[:3]), quat_to_matrix(np.array(values[3:])))
-    return pose_matrix(np.array(values[:3]), rpy_to_matrix(*np.radians(values[3:])))
-
-
 def in_sensor_frame(ref: Reference, T_body_sensor: np.ndarray) -> Reference:
     """A reference of poses of some body (a robot's ``base_link``, an INS, a tracked marker) moved
     to the LiDAR that ``T_body_sensor`` puts in that body: each pose Q becomes Q T_body_sensor, so

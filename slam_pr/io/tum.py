@@ -41,6 +41,27 @@ def format_seconds_ns(ns: int) -> str:
     return f"{'-' if ns < 0 else ''}{whole}.{frac:09d}"
 
 
+def parse_pose(text: str, what: str = "pose") -> np.ndarray:
+    """One pose, 4 x 4, from ``"x y z qx qy qz qw"`` (a TUM line without its stamp, as
+    ``tf2_ros static_transform_publisher`` takes it) or ``"x y z roll pitch yaw"`` (degrees,
+    Z-Y-X): a sensor's extrinsic on the command line. Anything else is a
+    :class:`~slam_pr.errors.ConfigError` naming ``what``."""
+    from slam_pr.errors import ConfigError
+    from slam_pr.geometry import rpy_to_matrix
+
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        values = []
+    if len(values) not in (6, 7) or not np.isfinite(values).all():
+        raise ConfigError(f"{what} {text!r}: expected 'x y z qx qy qz qw' or 'x y z roll pitch yaw' (degrees)")
+    if len(values) == 7:
+        if np.linalg.norm(values[3:]) < 1e-9:
+            raise ConfigError(f"{what} {text!r}: the quaternion is zero")
+        return pose_matrix(np.array(values[:3]), quat_to_matrix(np.array(values[3:])))
+    return pose_matrix(np.array(values[:3]), rpy_to_matrix(*np.radians(values[3:])))
+
+
 def read_tum(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM file.
 

@@ -55,6 +55,7 @@ def map_bag(
     segments_file: str | Path | None = None,
     T_frame_map: np.ndarray | None = None,
     odometry_file: str | Path | None = None,
+    odometry_extrinsic: np.ndarray | None = None,
     skip_bad: bool = False,
     overwrite: bool = False,
     describer: Describer | None = None,
@@ -66,10 +67,13 @@ def map_bag(
     under the outputs' names that no run wrote are an error unless ``overwrite``. ``describer``:
     a ready :class:`Describer` (the CLI builds it first, so a bad model or checkpoint fails
     before the bag is read); None builds the one the config names. ``odometry_file``: the poses of
-    another odometry (:class:`GivenOdometry`) instead of KISS-ICP."""
+    another odometry (:class:`GivenOdometry`) instead of KISS-ICP; ``odometry_extrinsic``: the
+    LiDAR's pose in that odometry's body frame, where its poses are not the LiDAR's."""
     config = config or MapConfig()
     start = time.perf_counter()
-    given = GivenOdometry(odometry_file) if odometry_file is not None else None
+    if odometry_extrinsic is not None and odometry_file is None:
+        raise ConfigError("an odometry extrinsic applies to the poses of a given odometry (odometry_file / --odometry)")
+    given = GivenOdometry(odometry_file, odometry_extrinsic) if odometry_file is not None else None
     with _open_input(bag, topic, skip_bad) as reader:
         _check_out_dir(out_dir, reader.paths, overwrite)
         scan_topic = reader.pointcloud_topic
@@ -138,6 +142,8 @@ def map_bag(
         "bag": [str(p) for p in reader.paths],
         "topic": scan_topic,
         "odometry": "KISS-ICP" if given is None else str(given.path),
+        **({"odometry_extrinsic": given.extrinsic.round(9).tolist()} if given is not None and given.extrinsic is not None
+           else {}),
         "segments": str(segments_file) if segments_file else "derived from the trajectory",
         "descriptor_input": lc.builder.descriptor_input,  # slam-pr export --cloud auto exports the same kind
         "frame_id": frame_id or "",  # the LiDAR's (the scans' header.frame_id): what the trajectories are poses of
@@ -206,11 +212,15 @@ class GivenOdometry:
     """The poses of another odometry (a TUM file: ``stamp x y z qx qy qz qw``, the LiDAR's pose in
     the odometry's frame, any rate) at the scans' stamps, slerped and lerped between its own
     (:class:`slam_pr.trajectory.PoseInterpolator`); the scans are deskewed along them. Scans
-    more than ``REACH_S`` outside its first and last stamps are left out and counted."""
+    more than ``REACH_S`` outside its first and last stamps are left out and counted.
+
+    An odometry of another body (FAST-LIO's IMU frame, a robot's ``base_link``) is taken to the
+    LiDAR by ``extrinsic``, the LiDAR's pose in that body (4 x 4): each pose Q becomes
+    Q ``extrinsic``. Without it the scans would be placed at the body and turned with its axes."""
 
     REACH_S = 0.2
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, extrinsic: np.ndarray | None = None) -> None:
         from slam_pr.io.tum import read_tum
 
         self.path = Path(path)
@@ -219,6 +229,9 @@ class GivenOdometry:
         stamps, poses = read_tum(self.path)
         if len(stamps) < 2:
             raise InputError(f"holds {len(stamps)} pose(s); an odometry needs at least 2", file=self.path)
+        self.extrinsic = None if extrinsic is None else np.asarray(extrinsic, dtype=np.float64)
+        if self.extrinsic is not None:
+            poses = poses @ self.extrinsic
         self.trajectory = PoseInterpolator(stamps, poses)
         reach = round(self.REACH_S * 1e9)
         self.first, self.last = int(stamps[0]) - reach, int(stamps[-1]) + reach
