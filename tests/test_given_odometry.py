@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -91,8 +93,6 @@ def test_an_odometry_of_another_body_is_taken_to_the_lidar_by_its_extrinsic(smal
     assert res.returncode == 0, res.stderr
     _, out = read_tum(tmp_path / "m" / "odometry.tum")
     assert np.allclose(out, _moved(poses), atol=1e-6)
-    import json
-
     run = json.loads((tmp_path / "m" / "run.json").read_text())
     assert np.allclose(run["odometry_extrinsic"], T_imu_lidar, atol=1e-9)
     with pytest.raises(ConfigError, match="given odometry"):
