@@ -85,6 +85,7 @@ def test_round_trip_every_format(tmp_path, fmt, compress):
     assert TOPIC in info.format() and "nav_msgs/msg/Odometry" in str(info)
     assert info.pointcloud_fields[:3] == ["x", "y", "z"] and "t" in info.pointcloud_fields
     assert "(per-point time: t)" in info.format()
+    assert info.pointcloud_frame == "os_sensor" and "point frame: os_sensor" in info.format()  # for extrinsics
     assert info.storage == {"ros1": "ros1", "ros2": "ros2 sqlite3", "mcap": "ros2 mcap"}[fmt]
 
 

@@ -102,6 +102,7 @@ class BagInfo:
     damaged: list[str]
     pointcloud_fields: list[str] | None = None  # of the point-cloud topic's first message
     pointcloud_fields_error: str | None = None  # why that message could not be read
+    pointcloud_frame: str | None = None  # header.frame_id of that message: the LiDAR's frame
 
     @property
     def duration(self) -> float:
@@ -135,6 +136,8 @@ class BagInfo:
                 deskew = (f"per-point time: {time_name}" if time_name else
                           f"no per-point time ({', '.join(TIME_FIELDS)}): the scans cannot be deskewed")
                 lines.append(f"point fields: {' '.join(self.pointcloud_fields)} ({deskew})")
+                lines.append(f"point frame: {self.pointcloud_frame or '(empty frame_id)'} (the LiDAR's: what "
+                             "slam-pr map's poses are of)")
             elif self.pointcloud_fields_error is not None:
                 lines.append(f"point fields: unknown, the first message is unreadable ({self.pointcloud_fields_error})")
         elif self.pointcloud_candidates:
@@ -157,11 +160,12 @@ def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
     (from the first message of the point-cloud topic, the only message read)."""
     with BagReader(paths, skip_bad=skip_bad) as reader:
         candidates = _pointcloud_topics(reader.topics)
-        fields = error = None
+        fields = error = frame = None
         if len(candidates) == 1 and reader.counts[candidates[0]]:
             try:
                 first = next(reader.messages(candidates[0]), None)
                 fields = None if first is None else [f.name for f in first[2].fields]
+                frame = None if first is None else str(first[2].header.frame_id)
             except InputError as e:  # a summary of a damaged bag is what info is for
                 error = str(e)
         return BagInfo(
@@ -175,6 +179,7 @@ def bag_info(paths: PathsLike, *, skip_bad: bool = False) -> BagInfo:
             damaged=list(reader.skipped.damaged),
             pointcloud_fields=fields,
             pointcloud_fields_error=error,
+            pointcloud_frame=frame,
         )
 
 
