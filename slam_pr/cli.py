@@ -256,7 +256,10 @@ def map_(
                                   f"{worst['rotation_deg']:.1f}°): the trajectory from scan {jumps[0]['scan']} "
                                   f"({first_s:.1f} s) on is suspect; run.json lists them")
     _print_summary("mapped", {
-        "scans": counts["scans"], **notes, "sub-maps": counts["submaps"], "loops verified": counts["verified"],
+        "scans": counts["scans"], **notes, "sub-maps": counts["submaps"],
+        "descriptors": f"{cfg.descriptor.model} ({describer.source}) on "
+                       + {"scan": "keyframe scans", "merged": "merged sub-maps"}.get(run.run["descriptor_input"], "nothing"),
+        "loops verified": counts["verified"],
         "loops accepted": _accepted(counts["accepted"], counts["outlier_loops"]),
         **_rejections(counts["rejected"], run.run["rejected_by"]),
         **_heading_drift(run.run["odometry_rot_sigma"]),

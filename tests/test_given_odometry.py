@@ -91,9 +91,11 @@ def test_an_odometry_of_another_body_is_taken_to_the_lidar_by_its_extrinsic(smal
     res = slam_pr_cli("map", small_bag.bag, "--out", tmp_path / "m", "-q", "--odometry", imu,
                       "--odometry-extrinsic", "0.1 0 0.3 0 0 180")
     assert res.returncode == 0, res.stderr
+    run = json.loads((tmp_path / "m" / "run.json").read_text())
+    kind = {"scan": "keyframe scans", "merged": "merged sub-maps"}[run["descriptor_input"]]
+    assert f"spvsoap3d (the shipped default weights) on {kind}" in res.stdout  # what the summary says describes
     _, out = read_tum(tmp_path / "m" / "odometry.tum")
     assert np.allclose(out, _moved(poses), atol=1e-6)
-    run = json.loads((tmp_path / "m" / "run.json").read_text())
     assert np.allclose(run["odometry_extrinsic"], T_imu_lidar, atol=1e-9)
     with pytest.raises(ConfigError, match="given odometry"):
         map_bag(small_bag.bag, tmp_path / "k", odometry_extrinsic=T_imu_lidar)

@@ -40,7 +40,9 @@ class DescriptorParams(StrictModel):
 
 
 class Describer:
-    """The configured model, loaded once: ``describe(cloud) -> (d,) float32 | None``."""
+    """The configured model, loaded once: ``describe(cloud) -> (d,) float32 | None``. ``source``
+    says where its weights came from (a checkpoint's path, the shipped default weights,
+    hand-crafted, untrained)."""
 
     def __init__(self, params: DescriptorParams = DescriptorParams()) -> None:
         from pr_model.checkpoint import PRETRAINED, load_model
@@ -52,13 +54,14 @@ class Describer:
             device = resolve_device(params.device)
             cls = model_class(params.model)
             if params.weights is not None:
-                model = load_model(params.weights, device)
+                model, self.source = load_model(params.weights, device), str(params.weights)
                 if model.name != params.model:
                     raise ConfigError(f"{params.weights}: holds a {model.name} model, not {params.model}")
             elif not cls.trainable or params.untrained:
                 model = build_model(params.model).to(device)
+                self.source = "untrained" if cls.trainable else "hand-crafted"
             elif params.model == "spvsoap3d" and PRETRAINED.is_file():
-                model = load_model(PRETRAINED, device)
+                model, self.source = load_model(PRETRAINED, device), "the shipped default weights"
             else:
                 raise ConfigError(
                     f"descriptor.model {params.model} needs descriptor.weights (a checkpoint from pr-model train)"
@@ -86,8 +89,7 @@ class Describer:
 
     def _checked(self, descriptor: np.ndarray, points: int) -> np.ndarray:
         if not np.isfinite(descriptor).all():
-            source = self.params.weights or ("the shipped default weights" if self.model.trainable else "hand-crafted")
-            raise ConfigError(f"descriptor: {self.params.model} ({source}) gave a non-finite descriptor for a "
+            raise ConfigError(f"descriptor: {self.params.model} ({self.source}) gave a non-finite descriptor for a "
                               f"cloud of {points} points; are the weights intact?")
         return descriptor
 
