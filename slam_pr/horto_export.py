@@ -234,8 +234,13 @@ def _described_cloud(map_dir: Path, first_scan_points: int) -> Literal["scan", "
     """The kind of cloud the map described: ``descriptor_input`` of its ``run.json``; for a map
     that does not record it, ``submaps.descriptor_input`` of its config, applying ``auto``'s rule
     (:class:`slam_pr.mapping.submaps.SubmapParams`) to the first scan."""
-    run_file = map_dir / RUN_INFO
-    kind = json.loads(run_file.read_text(encoding="utf-8")).get("descriptor_input") if run_file.is_file() else None
+    run_file, kind = map_dir / RUN_INFO, None
+    if run_file.is_file():
+        try:
+            run = json.loads(run_file.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise InputError(f"unreadable ({e}): pass --cloud scan or merged", file=run_file) from None
+        kind = run.get("descriptor_input") if isinstance(run, dict) else None
     if kind in ("scan", "merged"):
         return kind
     submaps = _map_config(map_dir).submaps

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from pr_model.horto import read_eval, read_sequence, read_triplets
+from slam_pr.errors import InputError
 from slam_pr.geometry import invert, pose_matrix, rotation_angle_deg, rpy_to_matrix
 from slam_pr.io.tum import read_tum, write_tum
 from slam_pr.sim.config import SensorParams, SimConfig, TrajectoryParams, WorldParams
@@ -224,6 +225,12 @@ def test_the_default_export_holds_the_kind_of_cloud_the_map_described(exported, 
     assert export("rule", None, None)[0]["cloud"] == "merged"
     dense = MapConfig(submaps={"sparse_scan_points": 5_000})  # an OS-16 scan counts as dense under it
     assert export("dense_rule", None, dense)[0]["cloud"] == "scan"
+    (tmp_path / "broken").mkdir()
+    write_tum(tmp_path / "broken" / "trajectory.tum", stamps[:8], poses[:8])
+    (tmp_path / "broken" / "run.json").write_text("{ cut short")
+    with pytest.raises(InputError, match=r"run.json: unreadable .*--cloud scan or merged"):
+        export_horto(sim.bag, tmp_path / "broken", tmp_path / "broken_export", skip_bad=True)
+    assert not (tmp_path / "broken_export").exists()
 
 
 def test_geojson_segments_label_the_export_by_the_bags_gnss(exported, tmp_path) -> None:
