@@ -176,10 +176,12 @@ def in_sensor_frame(ref: Reference, T_body_sensor: np.ndarray) -> Reference:
 
 
 def fix_sigma(fixes) -> np.ndarray:
-    """(N,) m: each fix's reported horizontal standard deviation, the larger of east and north;
-    NaN where the covariance type is unknown."""
-    sigma = np.sqrt(np.maximum(fixes.covariance[:, 0, 0], fixes.covariance[:, 1, 1]))
-    return np.where(fixes.covariance_type > 0, sigma, np.nan)
+    """(N,) m: each fix's reported horizontal standard deviation, as GNSS placement judges it
+    (:func:`slam_pr.io.gnss.horizontal_sigma`); NaN where the covariance type is unknown."""
+    from slam_pr.io.gnss import horizontal_sigma, navsatfix_covariance_enu
+
+    sigma = [horizontal_sigma(navsatfix_covariance_enu(c, int(t))) for c, t in zip(fixes.covariance, fixes.covariance_type)]
+    return np.array([np.nan if s is None else s for s in sigma], dtype=np.float64)
 
 
 def _median(values: np.ndarray) -> float | None:

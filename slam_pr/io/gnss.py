@@ -75,6 +75,15 @@ def navsatfix_covariance_enu(position_covariance: np.ndarray, covariance_type: i
     return 0.5 * (cov + cov.T)  # receivers print rounded values; keep the matrix symmetric
 
 
+def horizontal_sigma(covariance: np.ndarray | None) -> float | None:
+    """A fix's horizontal standard deviation (m): the square root of the largest eigenvalue of
+    its east-north covariance block, the sigma along the worst horizontal direction; None for
+    an unknown covariance."""
+    if covariance is None:
+        return None
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.asarray(covariance, dtype=np.float64)[:2, :2])[-1], 0.0)))
+
+
 def nearest_stamp(sorted_ns: np.ndarray, stamps_ns: np.ndarray) -> np.ndarray:
     """Index into ``sorted_ns`` (ascending, not empty) of the stamp nearest each of
     ``stamps_ns``; of two equally near, the earlier."""

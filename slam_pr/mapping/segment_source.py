@@ -27,6 +27,7 @@ from pr_model.row_boxes import RowBoxes
 from slam_pr.config_io import StrictModel
 from slam_pr.errors import InputError
 from slam_pr.geometry import fit_yaw_translation, spread
+from slam_pr.io.gnss import horizontal_sigma
 from slam_pr.mapping.row_segmenter import RowSegmenter, RowSegmenterParams
 from slam_pr.segments import Segments, read_json
 
@@ -170,8 +171,8 @@ class GnssSegments:
         if k not in self._fixes:
             self._arrays = None
             self._fixes[k] = np.asarray(enu, dtype=np.float64)[:2].copy()
-            horizontal = None if covariance is None else np.linalg.eigvalsh(np.asarray(covariance)[:2, :2])[-1]
-            if horizontal is None or horizontal <= self.params.placement_max_sigma_m**2:
+            horizontal = horizontal_sigma(covariance)
+            if horizontal is None or horizontal <= self.params.placement_max_sigma_m:
                 self._by_fix.add(k)
                 if not self._lever[:2].any():  # the fix is the keypose's own position
                     self._settled[k] = int(self.segments.label(self._fixes[k][None])[0])
