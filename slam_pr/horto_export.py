@@ -124,9 +124,9 @@ def _keypose_indices(positions: np.ndarray, params: SubmapParams) -> np.ndarray:
     return np.asarray(starts, dtype=np.int64)
 
 
-def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segments_file: str | Path | None,
+def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, map_cfg, segments_file: str | Path | None,
             gnss_topic: str) -> tuple[np.ndarray, str]:
-    """Segment id per scan and where they came from."""
+    """Segment id per scan and where they came from (``map_cfg``: the map's settings)."""
     from slam_pr.mapping.segment_source import load_segments_file
     from slam_pr.segments import Segments
 
@@ -137,7 +137,7 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
         if not isinstance(data, Segments):  # HORTO row boxes: applied to the map-frame positions
             return data.label(positions), str(path)
         if data.frame == "enu":
-            labels = _gnss_labels(reader, stamps, poses, data, path, gnss_topic, _map_config(map_dir).gnss)
+            labels = _gnss_labels(reader, stamps, poses, data, path, gnss_topic, map_cfg.gnss)
             return labels, f"{path}, placed by {gnss_topic}"
         T_frame_map = np.eye(4)
         if data.frame != "map":
@@ -151,9 +151,8 @@ def _labels(reader, stamps: np.ndarray, poses: np.ndarray, map_dir: Path, segmen
     # sub-map), here of the optimised trajectory; each scan takes the segment polygon it lies in.
     from slam_pr.mapping.row_segmenter import RowSegmenter
 
-    cfg = _map_config(map_dir)
-    segmenter = RowSegmenter(cfg.segments)
-    for k in _keypose_indices(positions, cfg.submaps):
+    segmenter = RowSegmenter(map_cfg.segments)
+    for k in _keypose_indices(positions, map_cfg.submaps):
         segmenter.add(poses[k])
     return segmenter.segments().label(positions[:, :2]), "derived from the trajectory"
 
@@ -230,7 +229,7 @@ def _matched_scans(reader, stamps_ns: np.ndarray, bag_name: str, trajectory_file
         )
 
 
-def _described_cloud(map_dir: Path, first_scan_points: int) -> Literal["scan", "merged"]:
+def _described_cloud(map_dir: Path, map_cfg, first_scan_points: int) -> Literal["scan", "merged"]:
     """The kind of cloud the map described: ``descriptor_input`` of its ``run.json``; for a map
     that does not record it, ``submaps.descriptor_input`` of its config, applying ``auto``'s rule
     (:class:`slam_pr.mapping.submaps.SubmapParams`) to the first scan."""
@@ -243,7 +242,7 @@ def _described_cloud(map_dir: Path, first_scan_points: int) -> Literal["scan", "
         kind = run.get("descriptor_input") if isinstance(run, dict) else None
     if kind in ("scan", "merged"):
         return kind
-    submaps = _map_config(map_dir).submaps
+    submaps = map_cfg.submaps
     if submaps.descriptor_input != "auto":
         return submaps.descriptor_input
     return "merged" if first_scan_points < submaps.sparse_scan_points else "scan"
@@ -387,9 +386,9 @@ def export_horto(
     if cloud not in ("auto", "scan", "merged"):
         raise ConfigError(f"cloud must be 'auto', 'scan' or 'merged', not {cloud!r}")
     map_dir, out = Path(map_dir), Path(out_dir)
+    map_cfg = _map_config(map_dir)  # the defaults where there is no config.yaml (or no map_dir: an error below)
     if merge is None:
-        submaps = _map_config(map_dir).submaps if map_dir.is_dir() else SubmapParams()
-        merge = MergeParams(max_points=submaps.merge_points, radius=submaps.radius)
+        merge = MergeParams(max_points=map_cfg.submaps.merge_points, radius=map_cfg.submaps.radius)
     if not merge_distance >= 0 or merge.max_points < 1 or merge.radius <= 0 or merge.voxel < 0 or merge.max_window < 0:
         raise ConfigError(f"invalid merge settings: merge_distance={merge_distance}, {merge}")
     if not loop_range > 0:
@@ -409,8 +408,8 @@ def export_horto(
     skipped: list[int] = []
 
     with open_bag(bag, topic=topic, skip_bad=skip_bad) as reader:
-        labels, label_source = _labels(reader, stamps, poses, map_dir, segments_file, gnss_topic)
-        gps, datum = _gps(reader, gnss_topic, stamps, _map_config(map_dir).gnss.time_offset_s)
+        labels, label_source = _labels(reader, stamps, poses, map_dir, map_cfg, segments_file, gnss_topic)
+        gps, datum = _gps(reader, gnss_topic, stamps, map_cfg.gnss.time_offset_s)
         triplets = build_triplets(positions, labels, tuples)
         loops = loop_ground_truth(positions, labels, loop_range, tuples.revisit_gap)
 
@@ -418,7 +417,7 @@ def export_horto(
         scans = _matched_scans(reader, stamps, reader.name, trajectory_file, skip_bad, skipped)
         if cloud == "auto":
             first = next(scans)  # the bag ends before the first pose: an InputError
-            cloud = _described_cloud(map_dir, len(first.points))
+            cloud = _described_cloud(map_dir, map_cfg, len(first.points))
             scans = itertools.chain([first], scans)
         clouds = _deskewed(scans, poses, interpolator)
         if cloud == "merged":
@@ -443,7 +442,7 @@ def export_horto(
             "gps": None if datum is None else {"frame": "ENU at datum (the bag's first fix)", "topic": gnss_topic,
                                                 "datum": datum, "scans_without_fix": int(np.isnan(gps[:, 0]).sum()),
                                                 "max_fix_gap_s": GPS_TXT_GAP_NS / 1e9,
-                                                "time_offset_s": _map_config(map_dir).gnss.time_offset_s,
+                                                "time_offset_s": map_cfg.gnss.time_offset_s,
                                                 "positions": "the antenna's, as fixed (gnss.lever_arm_m not taken off)"},
             "tuples": {**asdict(tuples), "file": tuples.file_name()},
             "eval": {"loop_range_m": loop_range, "revisit_gap": tuples.revisit_gap, "file": eval_name(loop_range)},
