@@ -210,7 +210,8 @@ def evaluate_run(
         notes.append(f"{quality['coarser_left_out']} of the {quality['fixes']} GNSS fixes reported a horizontal sigma "
                      f"over {quality['max_fix_sigma_m']:g} m (max_fix_sigma) and were left out")
     cfg = _map_config(map_dir, notes)
-    after = _after_stages(map_dir)
+    run = _run_info(map_dir)
+    after = _after_stages(run)
     if after != "loop closure":
         notes.append(f"the optimised trajectory (trajectory.tum) is after {after}; odometry.tum is the odometry alone")
     fixes, lever = ref, np.zeros(3)
@@ -239,7 +240,7 @@ def evaluate_run(
         odom_stamps, odom_poses = read_tum(odometry_file)
         odom_positions = odom_poses[:, :3, 3]
     check, warnings = None, []
-    lidar_frame = _run_info(map_dir).get("frame_id", "").lstrip("/")
+    lidar_frame = (run.get("frame_id") or "").lstrip("/")
     if ref.body_frame and lidar_frame and ref.body_frame != lidar_frame:
         warnings.append(f"{ref.path}: topic {ref.topic}: the reference holds poses of {ref.body_frame}, the map of "
                         f"the LiDAR ({lidar_frame}); unless the two coincide, give the LiDAR's pose in "
@@ -328,10 +329,9 @@ def _run_info(map_dir: Path) -> dict:
     return run if isinstance(run, dict) else {}
 
 
-def _after_stages(map_dir: Path) -> str:
+def _after_stages(run: dict) -> str:
     """What trajectory.tum holds besides the odometry: loop closure, and from the map's run.json
-    the rounds of refinement and the smoothing, which the "after" figures measure too."""
-    run = _run_info(map_dir)
+    (``run``) the rounds of refinement and the smoothing, which the "after" figures measure too."""
     stages = ["loop closure"]
     if run.get("refinement"):
         stages.append(f"{len(run['refinement'])} round(s) of refinement")
