@@ -7,11 +7,15 @@ re-checked on any machine:
     python scripts/default_model.py train   --root out/default_model      # pr-model train, committed config
     python scripts/default_model.py compare --root out/default_model      # recall on unseen sequences
 
-``data`` simulates the training sequences (all three worlds, VLP-32 and OS-64, two laps each, so
-every row is revisited in the other direction) and the test sequences (other seeds, hence other
-worlds: other plant shapes, gaps and headland objects) with ``slam-pr simulate --horto``: one
-deskewed scan per pose, the kind of cloud ``slam-pr map`` describes for dense sensors. The bags
-are deleted (the HORTO folders are what training reads).
+``data`` makes the training sequences (all three worlds, VLP-32, OS-64 and OS-16, two laps each,
+so every row is revisited in the other direction) and the test sequences (other seeds, hence other
+worlds: other plant shapes, gaps and headland objects), each of the kind of cloud ``slam-pr map``
+describes for its sensor. A dense sensor's sequence is ``slam-pr simulate --horto``: one deskewed
+scan per true pose. An OS-16's is simulated, mapped and exported as ``slam-pr map BAG
+--segments segments.json --export-horto horto --export-cloud merged``: ON23-style merged clouds
+with the map's loop-closed trajectory as SLAM ground truth, as the authors made their OS-16 data
+(ON23). The OS-16 worlds are small (two rows) to bound the disk: a merged cloud takes about nine
+times a scan's. The bags are deleted (the HORTO folders are what training reads).
 
 ``train`` runs the project's own trainer in two stages, validating on held-out segments of the
 training sequences only: ``pr_model/weights/spvsoap3d_backbone.train.yaml`` (the paper's model,
@@ -38,11 +42,19 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "pr_model" / "weights" / "spvsoap3d_default.train.yaml"
 BACKBONE_CONFIG = ROOT / "pr_model" / "weights" / "spvsoap3d_backbone.train.yaml"
-TRAIN = [("orchard", "vlp32", 11), ("polytunnel", "os64", 12), ("greenhouse", "os64", 13)]
-TEST = [("orchard", "vlp32", 21), ("polytunnel", "os64", 22), ("greenhouse", "os64", 23), ("polytunnel", "vlp32", 24)]
+# (world, sensor, seed, more simulate flags: the world's size)
+SMALL = {"orchard": ("--rows", "2", "--row-length", "30"), "polytunnel": ("--rows", "2", "--row-length", "20"),
+         "greenhouse": ("--rows", "2", "--row-length", "30")}
+TRAIN = [("orchard", "vlp32", 11, ()), ("polytunnel", "os64", 12, ()), ("greenhouse", "os64", 13, ()),
+         ("orchard", "os16", 14, SMALL["orchard"]), ("polytunnel", "os16", 15, SMALL["polytunnel"]),
+         ("greenhouse", "os16", 16, SMALL["greenhouse"])]
+TEST = [("orchard", "vlp32", 21, ()), ("polytunnel", "os64", 22, ()), ("greenhouse", "os64", 23, ()),
+        ("polytunnel", "vlp32", 24, ()), ("orchard", "os16", 25, SMALL["orchard"]),
+        ("polytunnel", "os16", 26, SMALL["polytunnel"])]
+MERGED = {"os16"}  # sensors whose sequences hold merged clouds, as slam-pr map describes them
 
 
-def sequence_dir(root: Path, split: str, world: str, sensor: str, seed: int) -> Path:
+def sequence_dir(root: Path, split: str, world: str, sensor: str, seed: int, size=()) -> Path:
     return root / split / f"{world}_{sensor}_s{seed}"
 
 
@@ -51,25 +63,34 @@ def horto_dirs(root: Path, split: str) -> list[Path]:
     return [sequence_dir(root, split, *spec) / "horto" for spec in specs]
 
 
-def simulate_horto(out: Path, world: str, sensor: str, seed: int, *size: str, keep_bags: bool = False) -> None:
-    """``slam-pr simulate --horto`` of two laps into ``out`` (``size``: more simulate flags), unless
-    ``out/horto`` is already complete; the bag is deleted unless ``keep_bags`` (training and
-    testing read the HORTO folder only)."""
+def slam_pr(*argv: str) -> None:
+    subprocess.run([sys.executable, "-m", "slam_pr.cli", *argv], check=True)
+
+
+def make_sequence(out: Path, world: str, sensor: str, seed: int, size=(), keep_bags: bool = False) -> None:
+    """Two laps of ``world`` into ``out/horto`` (``size``: more simulate flags), unless it is already
+    complete: simulated with ``--horto`` for a dense sensor, simulated, mapped and exported as merged
+    clouds for a sensor in ``MERGED``. The bag is deleted unless ``keep_bags`` (training and testing
+    read the HORTO folder only)."""
     if (out / "horto" / "positions.txt").is_file():
         print(f"{out}: already there")
         return
-    subprocess.run([sys.executable, "-m", "slam_pr.cli", "simulate", "--world", world, "--sensor", sensor,
-                    "--seed", str(seed), "--laps", "2", *size, "--horto", "--out", str(out), "-q"], check=True)
+    merged = sensor in MERGED
+    slam_pr("simulate", "--world", world, "--sensor", sensor, "--seed", str(seed), "--laps", "2", *size,
+            *(() if merged else ("--horto",)), "--out", str(out), "-q")
+    bags = sorted(out.glob("*.bag"))
+    if merged:
+        slam_pr("map", str(bags[0]), "--out", str(out / "map"), "--segments", str(out / "segments.json"),
+                "--export-horto", str(out / "horto"), "--export-cloud", "merged", "--overwrite", "-q")
     if not keep_bags:
-        for bag in out.glob("*.bag"):
+        for bag in bags:
             bag.unlink()
 
 
 def cmd_data(args: argparse.Namespace) -> None:
     for split, specs in (("train", TRAIN), ("test", TEST)):
-        for world, sensor, seed in specs:
-            simulate_horto(sequence_dir(args.root, split, world, sensor, seed), world, sensor, seed,
-                           keep_bags=args.keep_bags)
+        for spec in specs:
+            make_sequence(sequence_dir(args.root, split, *spec), *spec, keep_bags=args.keep_bags)
 
 
 def train_stage(config: Path, extra: dict, data: list[Path], out: Path, resume: bool):
