@@ -3,9 +3,10 @@
 # alone (spvsoap3d_backbone.train.yaml; its weights and BatchNorm statistics, init_backbone):
 #   python scripts/default_model.py data  --root out/default_model    # the simulated sequences
 #   python scripts/default_model.py train --root out/default_model --install
-# (stage 2 is `pr-model train <the three training sequences> --config this file --set
+# (stage 2 is `pr-model train <the six training sequences> --config this file --set
 # init_backbone=<stage 1's best.pt>`). The shipped weights are one run of that `train` command,
-# both stages, on 2026-12-21 (36 minutes on 2 CPU cores). The installed checkpoint is stage 2's
+# both stages, on 2026-12-25 (57 minutes on 2 CPU cores), on single scans of three dense
+# sequences and merged sub-maps of three OS-16 ones. The installed checkpoint is stage 2's
 # best.pt after one epoch (validation recall@1 of both stages in its history beside it).
 # Differences from the paper, all for a 2-core CPU budget or measured on the simulated rows
 # (README, "The default model"): neg_radius 0 (paper 10 m: a scan of the next row, 1.7 m away,
