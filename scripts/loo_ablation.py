@@ -19,12 +19,12 @@ import sys
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from default_model import simulate_horto  # noqa: E402 -- the same simulate-and-convert step
+from default_model import make_sequence  # noqa: E402 -- the same simulate-and-convert step
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "scripts" / "loo_ablation.yaml"
 SEQUENCES = [("orchard", "vlp32", 31), ("polytunnel", "os64", 32), ("greenhouse", "os64", 33), ("orchard", "os64", 34)]
-SIZE = ("--rows", "2", "--row-length", "30")  # two laps, as every simulate_horto sequence
+SIZE = ("--rows", "2", "--row-length", "30")  # two laps, as every make_sequence sequence
 
 
 def horto_dirs(root: Path) -> list[Path]:
@@ -33,7 +33,7 @@ def horto_dirs(root: Path) -> list[Path]:
 
 def cmd_data(args: argparse.Namespace) -> None:
     for (world, sensor, seed), horto in zip(SEQUENCES, horto_dirs(args.root)):
-        simulate_horto(horto.parent, world, sensor, seed, *SIZE, keep_bags=args.keep_bags)
+        make_sequence(horto.parent, world, sensor, seed, SIZE, keep_bags=args.keep_bags)
 
 
 def cmd_run(args: argparse.Namespace) -> None:
