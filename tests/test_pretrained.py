@@ -71,11 +71,12 @@ def test_default_model_recognises_unseen_places(unseen_sequence):
     chance = np.mean([true_revisit(seq.positions, seq.labels, int(q), np.arange(int(q) - WINDOW), R_TH).mean()
                       for q in gt.anchors])
     # Measured on 2026-12-21 with world seeds 0-3 (this test is seed 0): trained 0.917-0.958
-    # (the weights shipped since that afternoon: 0.958, 0.917, 0.927, 0.958), the same network
+    # (the weights shipped that afternoon: 0.958, 0.917, 0.927, 0.958; those of 2026-12-25,
+    # trained on merged OS-16 sub-maps too, 0.958 on seed 0), the same network
     # untrained (the fixed features alone) 0.896-0.969; on 2026-12-18 the paper's model untrained
     # 0.094-0.146 (about chance, 0.10), Scan Context 0.917-0.927. In 12 m rows training neither
-    # gains nor loses much; its gain shows on the four full-size test sequences (README: recall@1
-    # 0.927 against 0.898 untrained), and it is not measured here, where the difference is one
+    # gains nor loses much; its gain shows on the six full-size test sequences (README: recall@1
+    # 0.920 against 0.899 untrained), and it is not measured here, where the difference is one
     # or two queries of 96.
     # Training kept what the fixed features give: had the learned features swamped them (as
     # they do without the small initial gain), recall@1 would fall by about half, below this.
