@@ -55,6 +55,7 @@ MERGED = {"os16"}  # sensors whose sequences hold merged clouds, as slam-pr map 
 
 
 def sequence_dir(root: Path, split: str, world: str, sensor: str, seed: int, size=()) -> Path:
+    """The folder of a spec of TRAIN or TEST (its size flags do not name it)."""
     return root / split / f"{world}_{sensor}_s{seed}"
 
 
@@ -81,7 +82,8 @@ def make_sequence(out: Path, world: str, sensor: str, seed: int, size=(), keep_b
     bags = sorted(out.glob("*.bag"))
     if merged:
         slam_pr("map", str(bags[0]), "--out", str(out / "map"), "--segments", str(out / "segments.json"),
-                "--export-horto", str(out / "horto"), "--export-cloud", "merged", "--overwrite", "-q")
+                "--export-horto", str(out / "horto"), "--export-cloud", "merged",
+                "--overwrite", "-q")  # --overwrite: the map and export of an interrupted run
     if not keep_bags:
         for bag in bags:
             bag.unlink()
