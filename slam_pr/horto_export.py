@@ -231,8 +231,8 @@ def _matched_scans(reader, stamps_ns: np.ndarray, bag_name: str, trajectory_file
 
 def _described_cloud(map_dir: Path, map_cfg, first_scan_points: int) -> Literal["scan", "merged"]:
     """The kind of cloud the map described: ``descriptor_input`` of its ``run.json``; for a map
-    that does not record it, ``submaps.descriptor_input`` of its config, applying ``auto``'s rule
-    (:class:`slam_pr.mapping.submaps.SubmapParams`) to the first scan."""
+    that does not record it, what its config's ``submaps`` give for the first scan
+    (:meth:`slam_pr.mapping.submaps.SubmapParams.described_cloud`)."""
     run_file, kind = map_dir / RUN_INFO, None
     if run_file.is_file():
         try:
@@ -240,12 +240,7 @@ def _described_cloud(map_dir: Path, map_cfg, first_scan_points: int) -> Literal[
         except (OSError, UnicodeDecodeError, ValueError) as e:
             raise InputError(f"unreadable ({e}): pass --cloud scan or merged", file=run_file) from None
         kind = run.get("descriptor_input") if isinstance(run, dict) else None
-    if kind in ("scan", "merged"):
-        return kind
-    submaps = map_cfg.submaps
-    if submaps.descriptor_input != "auto":
-        return submaps.descriptor_input
-    return "merged" if first_scan_points < submaps.sparse_scan_points else "scan"
+    return kind if kind in ("scan", "merged") else map_cfg.submaps.described_cloud(first_scan_points)
 
 
 def _deskewed(scans: Iterator, poses: np.ndarray, trajectory: PoseInterpolator) -> Iterator[np.ndarray]:

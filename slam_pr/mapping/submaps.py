@@ -84,6 +84,13 @@ class SubmapParams(StrictModel):
     split_gap_s: float = Field(0.5, gt=0.0, description="s; a gap this long or longer ends the sub-map, and the odometry settles after it")
     gap_settle_scans: int = Field(5, ge=1, le=1000, description="after such a gap, this many scans make a sub-map that takes part in no loop")
 
+    def described_cloud(self, first_scan_points: int) -> Literal["scan", "merged"]:
+        """What the model describes in a sequence whose first scan has ``first_scan_points``
+        points: ``descriptor_input``, where ``auto`` merges the scans of a sparse sensor."""
+        if self.descriptor_input != "auto":
+            return self.descriptor_input
+        return "merged" if first_scan_points < self.sparse_scan_points else "scan"
+
 
 class Jump(NamedTuple):
     """A scan whose odometry pose departed from the constant-velocity prediction."""
@@ -183,7 +190,7 @@ class SubmapBuilder:
                          settling=split)
             self.submaps.append(sub)
             if self._merge is None:
-                self._merge = len(points) < self.params.sparse_scan_points
+                self._merge = self.params.described_cloud(len(points)) == "merged"
         else:
             sub.gaps_inside_s += gap_s
         rel = invert(sub.keypose) @ pose
