@@ -89,6 +89,7 @@ DEFAULT_SEQUENCES = ("orchard", "greenhouse")
 SEQUENCE_MAP_SETTINGS = {"orchard-foliage": {"odometry": {"mixed_pixels": True}}}
 SYSTEMS = ("kiss-icp", "slam-pr", "slam-pr-derived", "slam-pr-global", "kiss-slam")
 DEFAULT_SYSTEMS = ("kiss-icp", "slam-pr", "kiss-slam")
+SKIPPED_KISS_SLAM = "skipped: kiss-slam not installed (pip install -e '.[peers]')"
 LABELS = {
     "kiss-icp": "kiss-icp (odometry)",
     "slam-pr": "slam-pr",
@@ -484,6 +485,13 @@ def _count(items) -> dict:
 # --- report -----------------------------------------------------------------------------------
 
 
+def kiss_slam_missing(system: str) -> str | None:
+    """``SKIPPED_KISS_SLAM`` for KISS-SLAM where its optional extra is not installed, else None."""
+    import importlib.util
+
+    return SKIPPED_KISS_SLAM if system == "kiss-slam" and importlib.util.find_spec("kiss_slam") is None else None
+
+
 def _f(x, fmt="{:.3f}", none="-"):
     return none if x is None else fmt.format(x)
 
@@ -502,7 +510,8 @@ def sequence_table(seq: dict, results: dict) -> list[str]:
     for name, r in results.items():
         if r.get("status") != "ok":
             error = str(r.get("error", "?")).replace("|", "/")
-            lines.append(f"| {LABELS[name]} | FAILED: {error} | - | - | - | - | - | - | "
+            status = error if r.get("status") == "skipped" else f"FAILED: {error}"
+            lines.append(f"| {LABELS[name]} | {status} | - | - | - | - | - | - | "
                          f"{_f(r.get('process_s'), '{:.0f}')} | {_f(r.get('peak_memory_mb'), '{:.0f}')} | - |")
             continue
         a = r.get("metrics", {}).get("ate", {})
@@ -662,7 +671,9 @@ def main(argv=None) -> int:
         results: dict[str, dict] = {}
         for system in systems:
             print(f"[{name}] running {system} ...", flush=True)
-            r = run_child(system, seq, Path(seq["folder"]) / "runs" / system, args, _map_settings(name, system, seq))
+            skipped = kiss_slam_missing(system)
+            r = {"status": "skipped", "error": skipped} if skipped else \
+                run_child(system, seq, Path(seq["folder"]) / "runs" / system, args, _map_settings(name, system, seq))
             if r["status"] == "ok":
                 try:
                     r["metrics"] = evaluate(system, r, gt_stamps, gt_poses)

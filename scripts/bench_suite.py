@@ -110,7 +110,6 @@ SIZE_KEYS = ("rows", "row_length", "laps", "max_scans")
 DEFAULT_SIZE = {"rows": None, "row_length": None, "laps": 2, "max_scans": None}  # None: the world's default
 QUICK_SIZE = {"rows": 1, "row_length": 10.0, "laps": 2, "max_scans": 120}
 SKIPPED_WEIGHTS = "skipped: default weights missing"
-SKIPPED_KISS_SLAM = "skipped: kiss-slam not installed (pip install -e '.[peers]')"
 
 
 # --- settings ---------------------------------------------------------------------------------
@@ -188,12 +187,11 @@ def map_config(system: str, sequence: str):
 def skip_reason(cfg, system: str = "") -> str | None:
     """Why a run cannot start: the default SPVSoAP3D weights it needs are not installed, or
     KISS-SLAM (an optional extra: ``pip install -e ".[peers]"``) is not."""
-    import importlib.util
-
     from pr_model.checkpoint import PRETRAINED
 
-    if SYSTEMS.get(system, {}).get("child") == "kiss-slam" and importlib.util.find_spec("kiss_slam") is None:
-        return SKIPPED_KISS_SLAM
+    missing = bm.kiss_slam_missing(SYSTEMS.get(system, {}).get("child", ""))
+    if missing:
+        return missing
     if cfg is not None and cfg.descriptor.model == "spvsoap3d" and cfg.descriptor.weights is None \
             and not cfg.descriptor.untrained and not PRETRAINED.is_file():
         return SKIPPED_WEIGHTS

@@ -99,3 +99,16 @@ def test_rejected_rows_keep_the_tests_they_failed(bench):
             loop_row(20, 10, pose(3.0), accepted=1) | {"failed": "", "reason": "accepted"}]
     rejected = bench.loop_errors(rows, gt, accepted=False)
     assert len(rejected) == 1 and rejected[0]["false"] is False and rejected[0]["failed"] == "overlap+rmse"
+
+
+def test_kiss_slam_without_its_extra_is_skipped_with_the_install_command_not_failed(bench, monkeypatch):
+    import importlib.util
+
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "kiss_slam" else find_spec(name, *a))
+    assert bench.kiss_slam_missing("kiss-slam") == bench.SKIPPED_KISS_SLAM
+    assert bench.kiss_slam_missing("slam-pr") is None
+    seq = {"name": "orchard", "world": "orchard", "sensor": "vlp32", "gnss": "rtk", "scans": 10,
+           "path_length_m": 1.0, "duration_s": 1.0}
+    row = bench.sequence_table(seq, {"kiss-slam": {"status": "skipped", "error": bench.kiss_slam_missing("kiss-slam")}})[-1]
+    assert "pip install -e '.[peers]'" in row and "FAILED" not in row
