@@ -114,7 +114,10 @@ class VerificationParams(StrictModel):
         0.5, gt=0.0, description="deg, least rotational standard deviation claimed (loops between sub-maps of "
                                  "headland turns were measured 0.4-1.4 deg off where the Hessian claimed 0.1)",
     )
-    num_threads: int = Field(1, ge=1, le=256, description="threads of small_gicp (more help only on idle cores)")
+    num_threads: int = Field(
+        2, ge=1, le=256, description="threads of small_gicp: the odometry waits while loops are verified, so its cores "
+                                     "are free (two took a third off verifying, 2026-12-25)",
+    )
 
     @model_validator(mode="after")
     def _ordered(self) -> VerificationParams:
