@@ -64,19 +64,6 @@ def test_real_pair_is_recovered_from_a_poor_or_reversed_guess(hdl32, translation
     assert v.seconds > 0.0
 
 
-def test_the_thread_count_does_not_change_the_verdict_or_the_pose(hdl32):
-    """slam-pr verifies on two threads by default (the odometry waits meanwhile), the suite on one:
-    both must decide alike, and register to poses a fraction of a loop's error apart (sums in another order)."""
-    target, source, reference = hdl32
-    guess = moved(reference, (1.2, -0.9, 0.0), 8.0)
-    one, two = (verify(target, source, guess, VerificationParams(num_threads=n)) for n in (1, 2))
-    assert VerificationParams().num_threads == 2
-    assert (one.accepted, one.hypothesis, one.failed) == (two.accepted, two.hypothesis, two.failed)
-    dt, dr = pose_error(one.T_target_source, two.T_target_source)
-    assert dt < 0.005 and dr < 0.05, (dt, dr)  # a tenth of a loop's error (median 2 cm) at most
-    assert two.overlap == pytest.approx(one.overlap, abs=0.01)
-
-
 # -- simulated orchard --------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -129,6 +116,24 @@ def test_different_places_are_not_a_loop(orchard):
     v = verify(clouds[i], clouds[far], np.eye(4), PARAMS)
     assert not v.accepted
     assert "overlap" in v.reason and v.overlap < PARAMS.min_overlap and "overlap" in v.failed
+
+
+def test_the_thread_count_does_not_change_the_verdicts_or_the_pose(orchard):
+    """slam-pr verifies on two threads by default (the odometry waits meanwhile), the suite on
+    one: both accept the revisit driven the other way and reject the far place, and register the
+    revisit to poses a fraction of a loop's error apart (their sums run in another order)."""
+    poses, clouds, i, j, far = orchard
+    truth = invert(poses[i]) @ poses[j]
+    guess = moved(truth, (1.0, -0.5, 0.0), 3.0)
+    assert VerificationParams().num_threads == 2
+    one, two = (verify(clouds[i], clouds[j], guess, PARAMS.model_copy(update={"num_threads": n})) for n in (1, 2))
+    assert one.accepted and two.accepted, (one.reason, two.reason)
+    assert one.hypothesis == two.hypothesis
+    dt, dr = pose_error(one.T_target_source, two.T_target_source)
+    assert dt < 0.005 and dr < 0.05, (dt, dr)  # a loop's error is 2 cm (median)
+    assert two.overlap == pytest.approx(one.overlap, abs=0.01)
+    one, two = (verify(clouds[i], clouds[far], np.eye(4), PARAMS.model_copy(update={"num_threads": n})) for n in (1, 2))
+    assert not one.accepted and not two.accepted and one.failed == two.failed
 
 
 # -- synthetic geometry -------------------------------------------------------------------
