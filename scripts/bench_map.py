@@ -2,7 +2,7 @@
 same simulated bags, in the same run.
 
     python scripts/bench_map.py [--sequences orchard greenhouse] [--systems kiss-icp slam-pr kiss-slam]
-                                [--max-scans N] [--work out/bench_map] [--splitting-distance 20]
+                                [--max-scans N] [--work out/bench_map] [--splitting-distance 20] [--repeats N]
 
 Sequences (simulated once into ``--work`` and reused while their settings do not change):
 
@@ -45,6 +45,10 @@ are its own; ``wait4``'s ``ru_maxrss`` only for a child that died; one that cras
 
 Every time (``time s``) is measured inside the child from opening the bag to the outputs
 written (imports and model download excluded); ``process s`` is the child's whole wall time.
+``--repeats N`` runs the systems N times over, round by round (every system once, then again),
+so that a slower spell of a shared machine falls on all of them alike; the tables give each
+system's median time and the ratio of the medians, the JSON every time (``times_s``). The
+metrics come from the first round (the runs are deterministic but for thread timing).
 
 Metrics against ``ground_truth.tum`` (sensor pose per scan at ``header.stamp``), associated by
 exact stamp: ATE (translation) RMSE and max after SE(3) Umeyama alignment (evo); accepted loops;
@@ -69,6 +73,7 @@ import os
 import platform
 import shlex
 import signal
+import statistics
 import subprocess
 import sys
 import time
@@ -485,6 +490,17 @@ def _count(items) -> dict:
 # --- report -----------------------------------------------------------------------------------
 
 
+def median_time(runs: list[dict]) -> dict:
+    """The first of one system's rounds, with ``time_s`` the median over the rounds and
+    ``times_s`` every round's time; a round that did not finish makes the whole a failure."""
+    first = dict(runs[0])
+    bad = next((r for r in runs if r.get("status") != "ok"), None)
+    if bad is not None:
+        return first if bad is runs[0] else bad | {"error": f"a later round: {bad.get('error', '?')}"}
+    times = [r["time_s"] for r in runs]
+    return first | {"time_s": statistics.median(times), "times_s": times}
+
+
 def kiss_slam_missing(system: str) -> str | None:
     """``SKIPPED_KISS_SLAM`` for KISS-SLAM where its optional extra is not installed, else None."""
     import importlib.util
@@ -568,6 +584,9 @@ def details(results: dict) -> list[str]:
     for name, r in results.items():
         if r.get("status") != "ok":
             continue
+        if len(r.get("times_s", ())) > 1:
+            out.append(f"- {LABELS[name]}: time of each round (s): {', '.join(f'{t:.1f}' for t in r['times_s'])}; "
+                       f"median {r['time_s']:.1f}")
         m = r["metrics"]
         if "run" in r:
             run = r["run"]
@@ -622,6 +641,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-scans", type=int, default=None, help="simulate only this many scans (quick runs)")
     ap.add_argument("--splitting-distance", type=float, default=20.0, help="m, KISS-SLAM local map length")
     ap.add_argument("--timeout", type=float, default=3600.0, help="s per system and sequence")
+    ap.add_argument("--repeats", type=int, default=1,
+                    help="rounds of every system, interleaved; times are the rounds' medians")
     ap.add_argument("--reuse-runs", action="store_true",
                     help="re-evaluate the systems' finished runs in --work instead of running them again (not timed anew)")
     ap.add_argument("--run-system", help=argparse.SUPPRESS)
@@ -630,6 +651,8 @@ def main(argv=None) -> int:
     ap.add_argument("--run-out", help=argparse.SUPPRESS)
     ap.add_argument("--map-config", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.repeats < 1:
+        ap.error(f"--repeats must be at least 1, got {args.repeats}")
     if args.run_system:
         child_main(args)
         return 0
@@ -646,7 +669,7 @@ def main(argv=None) -> int:
                     "platform": platform.platform(), "python": platform.python_version(),
                     "load_average_at_start": [round(x, 2) for x in os.getloadavg()]},
         "versions": _versions(),
-        "settings": {"systems": systems, "max_scans": args.max_scans, "reuse_runs": args.reuse_runs,
+        "settings": {"systems": systems, "max_scans": args.max_scans, "reuse_runs": args.reuse_runs, "repeats": args.repeats,
                      "kiss_slam_splitting_distance_m": args.splitting_distance,
                      "false_loop": f"> {FALSE_TRANSLATION_M} m or > {FALSE_YAW_DEG} deg yaw"},
         "sequences": {},
@@ -668,12 +691,18 @@ def main(argv=None) -> int:
             continue
         print(f"[{name}] {seq['scans']} scans, bag {seq['bag']} ({'reused' if seq['reused'] else 'simulated'})", flush=True)
         gt_stamps, gt_poses = read_tum(seq["ground_truth"])
+        rounds: dict[str, list[dict]] = {system: [] for system in systems}
+        for k in range(args.repeats):
+            for system in systems:
+                print(f"[{name}] running {system}{f' (round {k + 1} of {args.repeats})' if args.repeats > 1 else ''} ...",
+                      flush=True)
+                skipped = kiss_slam_missing(system)
+                out = Path(seq["folder"]) / "runs" / (system if k == 0 else f"{system}-round{k + 1}")
+                rounds[system].append({"status": "skipped", "error": skipped} if skipped else
+                                      run_child(system, seq, out, args, _map_settings(name, system, seq)))
         results: dict[str, dict] = {}
         for system in systems:
-            print(f"[{name}] running {system} ...", flush=True)
-            skipped = kiss_slam_missing(system)
-            r = {"status": "skipped", "error": skipped} if skipped else \
-                run_child(system, seq, Path(seq["folder"]) / "runs" / system, args, _map_settings(name, system, seq))
+            r = median_time(rounds[system])
             if r["status"] == "ok":
                 try:
                     r["metrics"] = evaluate(system, r, gt_stamps, gt_poses)

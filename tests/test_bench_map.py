@@ -112,3 +112,14 @@ def test_kiss_slam_without_its_extra_is_skipped_with_the_install_command_not_fai
            "path_length_m": 1.0, "duration_s": 1.0}
     row = bench.sequence_table(seq, {"kiss-slam": {"status": "skipped", "error": bench.kiss_slam_missing("kiss-slam")}})[-1]
     assert "pip install -e '.[peers]'" in row and "FAILED" not in row
+
+
+def test_repeated_rounds_give_the_median_time_and_a_failed_round_fails_the_system(bench):
+    ok = lambda t: {"status": "ok", "time_s": t, "trajectory": "first.tum"}  # noqa: E731
+    r = bench.median_time([ok(30.0), ok(10.0), ok(12.0)])
+    assert r["time_s"] == 12.0 and r["times_s"] == [30.0, 10.0, 12.0] and r["trajectory"] == "first.tum"
+    assert bench.median_time([ok(5.0)])["time_s"] == 5.0
+    failed = bench.median_time([ok(30.0), {"status": "failed", "error": "exit 1: boom"}])
+    assert failed["status"] == "failed" and "later round" in failed["error"] and "boom" in failed["error"]
+    skipped = {"status": "skipped", "error": bench.SKIPPED_KISS_SLAM}
+    assert bench.median_time([skipped, skipped]) == skipped
