@@ -48,7 +48,7 @@ written (imports and model download excluded); ``process s`` is the child's whol
 ``--repeats N`` runs the systems N times over, round by round (every system once, then again),
 so that a slower spell of a shared machine falls on all of them alike; the tables give each
 system's median time and the ratio of the medians, the JSON every time (``times_s``). The
-metrics come from the first round (runs of one bag differ by a loop at most, as measured).
+metrics come from the first round (runs of one bag measured so far differed by one loop at most).
 
 Metrics against ``ground_truth.tum`` (sensor pose per scan at ``header.stamp``), associated by
 exact stamp: ATE (translation) RMSE and max after SE(3) Umeyama alignment (evo); accepted loops;
