@@ -740,3 +740,22 @@ def test_a_query_prepares_its_cloud_once_for_all_its_candidates(sweeps, small_si
     queries = {loop.query for loop in lc.loops}
     assert len(lc.loops) >= 2 * len(queries) > 0  # several candidates a query
     assert sorted(made) == sorted(f"sub-map {q}" for q in queries)  # one preparation a query
+
+
+def test_one_verification_thread_makes_a_run_reproducible_to_the_bit(sweeps, small_sim) -> None:
+    """SLAM ground truth must be remade exactly from the same bag and config. Verification's
+    parallel sums (small_gicp on two threads) move a loop by a fraction of a millimetre from run to
+    run, which can flip a candidate at a threshold; on one thread, and with poses given (no
+    KISS-ICP, whose own parallel sums differ by 1e-14 m), two runs agree to the bit."""
+    cfg = MapConfig()
+    cfg.verification.num_threads = 1
+    runs = []
+    for _ in range(2):
+        lc, _ = run(sweeps, small_sim, cfg)
+        runs.append((lc.loops, lc.finish()))
+    (loops_a, a), (loops_b, b) = runs
+    assert len(loops_a) == len(loops_b) >= 5
+    for x, y in zip(loops_a, loops_b):
+        assert (x.query, x.match, x.accepted, x.reason) == (y.query, y.match, y.accepted, y.reason)
+        assert np.array_equal(x.T_match_query, y.T_match_query) and (x.fitness, x.overlap) == (y.fitness, y.overlap)
+    assert np.array_equal(a.poses, b.poses)

@@ -116,7 +116,8 @@ class VerificationParams(StrictModel):
     )
     num_threads: int = Field(
         2, ge=1, le=256, description="threads of small_gicp: the odometry waits while loops are verified, so its cores "
-                                     "are free (two took a third off verifying, 2026-12-25)",
+                                     "are free (two took a third off verifying, 2026-12-25). More than one sums in a "
+                                     "varying order, so loops vary by < 1 mm from run to run; 1 repeats them to the bit",
     )
 
     @model_validator(mode="after")
