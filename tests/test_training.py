@@ -345,6 +345,25 @@ def test_evaluation_protocol_oracle_and_chance(sequences, tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_the_sweep_marks_where_a_querys_own_pass_enters_its_database(tmp_path):
+    """One straight pass, 0.5 m a scan, never revisited: below the window's reach (GAP + 1 scans,
+    8 m) it has no queries; past it every scan far enough in becomes a query of its own pass.
+    The sweep reports that reach, so a recall that falls there is read as the protocol's."""
+    from pr_model.eval.protocol import plot_range_sweep, range_sweep
+
+    n = 60
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, 0, 3] = 0.5 * np.arange(n)
+    scans = [np.random.default_rng(i).normal(size=(50, 4)).astype(np.float32) for i in range(n)]
+    seq = write_sequence(tmp_path / "straight", scans, poses, labels=np.zeros(n, dtype=np.int64))
+    desc = np.random.default_rng(0).normal(size=(n, 4))
+    sweep = range_sweep(LookupModel({}, 4), seq, r_ths=[4.0, 7.9, 8.1, 12.0], window=GAP, descriptors=desc)
+    assert sweep["window_reach_m"] == pytest.approx(0.5 * (GAP + 1))
+    assert sweep["queries"][:2] == [0, 0] and sweep["queries"][2] == n - GAP - 1 > 0
+    png = plot_range_sweep({"random": sweep}, tmp_path / "sweep.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_cross_validate_writes_table_iii(sequences, tmp_path):
     from pr_model.eval.protocol import cross_validate
 

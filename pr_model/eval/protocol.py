@@ -259,11 +259,27 @@ def segment_length(positions: np.ndarray, labels: np.ndarray) -> float:
     return best
 
 
+def window_reach(positions: np.ndarray, labels: np.ndarray, window: int) -> float:
+    """m; how far back (2-D) the recent-frame window reaches: the median distance between a scan
+    and the latest scan of its database (``window`` + 1 scans earlier), over the scans that share
+    a segment with it. Past this r_th a scan's own pass counts as a true revisit of it, so the
+    query set takes in scans that were never revisited. NaN where no such pair exists."""
+    xy = np.asarray(positions, dtype=np.float64)[:, :2]
+    labels = np.asarray(labels)
+    q = np.arange(window + 1, len(xy))
+    last = q - window - 1
+    same = (labels[q] == labels[last]) & (labels[q] >= 0)
+    d = np.linalg.norm(xy[q] - xy[last], axis=1)[same]
+    return float(np.median(d)) if len(d) else float("nan")
+
+
 def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] | None = None, window: int = 100, *,
                 steps: int = 20, descriptors: np.ndarray | None = None, batch_size: int = 16,
                 progress: bool | ProgressFn | None = None) -> dict[str, Any]:
     """recall@1 and recall@10 as r_th goes from 1 m to the segment length (``steps`` values),
-    from one description and one ranking of the sequence. The query set grows with r_th."""
+    from one description and one ranking of the sequence. The query set grows with r_th, and
+    past ``window_reach_m`` (:func:`window_reach`) it takes in scans of the query's own pass:
+    recall then falls although the model is the same."""
     seq = _as_sequence(seq)
     n = len(seq)
     labels, positions = sequence_labels(seq), seq.positions
@@ -278,7 +294,7 @@ def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] |
     q_max = loop_ground_truth(positions, labels, max(r_ths), window).anchors
     topk = _topk(model, desc, np.arange(n), n, k, window, q_max)
     out: dict[str, Any] = {"r_th": r_ths, "recall@1": [], "recall@10": [], "queries": [], "segment_length": length,
-                           "window": int(window)}
+                           "window": int(window), "window_reach_m": window_reach(positions, labels, window)}
     for r in r_ths:
         q = loop_ground_truth(positions, labels, r, window).anchors
         rec = recall_at(topk, q, positions, labels, r, (1, 10), window)
@@ -289,23 +305,35 @@ def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] |
 
 
 def plot_range_sweep(results: Mapping[str, Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
-    """PNG of recall@1 and recall@10 against r_th (paper Fig. 5), one line per model."""
+    """PNG of recall@1 and recall@10 against r_th (paper Fig. 5), one line per model, sweeps of one
+    sequence. The number of queries at each r_th is drawn too (grey, right axis), and the
+    window's reach (:func:`window_reach`), past which a query's own pass counts as a revisit."""
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
 
+    first = next(iter(results.values()))
+    reach = first.get("window_reach_m", float("nan"))
     fig = Figure(figsize=(10, 4), dpi=120)
     axes = fig.subplots(1, 2, sharey=True)
     for ax, key in zip(axes, ("recall@1", "recall@10")):
         for name, sweep in results.items():
             ax.plot(sweep["r_th"], sweep[key], marker="o", markersize=3, label=name)
+        if reach is not None and math.isfinite(reach) and reach <= max(first["r_th"]):
+            ax.axvline(reach, color="grey", linestyle=":", label=f"window reach {reach:.1f} m: own pass counts past it")
+        counts = ax.twinx()
+        counts.plot(first["r_th"], first["queries"], color="grey", linestyle="--", linewidth=1, label="queries (right axis)")
+        counts.set_ylim(0, 1.02 * max(1, max(first["queries"])))
+        counts.tick_params(axis="y", colors="grey")
         ax.set_xlabel("r_th (m)")
         ax.set_title(key)
         ax.set_ylim(0, 1.02)
         ax.grid(True, alpha=0.3)
     axes[0].set_ylabel("recall")
-    axes[1].legend(loc="lower right")
+    counts.set_ylabel("queries", color="grey")
+    lines = [h for a in (axes[1], counts) for h in a.get_legend_handles_labels()[0]]
+    axes[1].legend(lines, [h.get_label() for h in lines], loc="lower right", fontsize=8)
     if title:
         fig.suptitle(title)
     fig.tight_layout()
