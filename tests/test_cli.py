@@ -24,6 +24,16 @@ def test_help_imports_nothing_heavy():
     assert run_cli("--help").returncode == 0
 
 
+@pytest.mark.parametrize("module, name", [("slam_pr.cli", "slam-pr"), ("pr_model.cli", "pr-model")])
+def test_both_commands_print_the_installed_version(module, name):
+    """A bug report quotes ``--version``: it must be the version pip installed, not a stale constant."""
+    from importlib.metadata import version
+
+    res = subprocess.run([sys.executable, "-m", module, "--version"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == f"{name} {version('slam-pr')}"
+
+
 def test_simulate_then_info(tmp_path):
     out = tmp_path / "run"
     res = run_cli("simulate", "--out", str(out), "--rows", "2", "--row-length", "10", "--max-scans", "5", "--quiet")
