@@ -144,7 +144,7 @@ def evaluate(
     """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
     from pr_model.eval.protocol import (
         check_protocol, describe_sequence, evaluate_sequence, plot_range_sweep, protocol_queries, range_sweep,
-        write_json,
+        sweep_figure_paths, write_json,
     )
     from pr_model.horto import read_sequence
     from pr_model.train.data import sequence_names
@@ -152,7 +152,7 @@ def evaluate(
     check_protocol(r_th, window)
     net = _load(checkpoint, model, pretrained, device)
     names = sequence_names(data)
-    figures = _sweep_figures(out, names) if sweep else {}
+    figures = sweep_figure_paths(out, names) if sweep else {}
     sequences = [read_sequence(path) for path in data]
     for seq in sequences:  # a sequence without queries fails before any is described
         protocol_queries(seq, r_th, window)
@@ -178,19 +178,6 @@ def evaluate(
     _echo(f"wrote {out / 'evaluation.json'}")
 
 
-def _sweep_figures(out: Path, names: list[str]) -> dict[str, Path]:
-    """OUT/range_sweep_<name>.png for each sequence's report name, flat in OUT: ``a/horto`` (two
-    sequences called horto) draws range_sweep_a_horto.png. Two names that give one file are an error."""
-    figures: dict[str, Path] = {}
-    for name in names:
-        path = out / f"range_sweep_{name.replace('/', '_')}.png"
-        clash = next((other for other, p in figures.items() if p == path), None)
-        if clash is not None:
-            raise _error(f"--sweep: sequences {clash} and {name} would both draw {path}; rename one of their folders")
-        figures[name] = path
-    return figures
-
-
 @app.command("cross-validate")
 def cross_validate(
     data: list[Path] = typer.Argument(..., help="All sequence folders; each is held out once."),
@@ -198,15 +185,20 @@ def cross_validate(
                                 "PATH}), r_th, window; its relative paths are read from its folder."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for folds/, results.csv, results.md."),
     batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass when describing."),
+    sweep: bool = typer.Option(False, "--sweep", help="Also sweep r_th on each held-out sequence: every model's "
+                               "curves in OUT/range_sweep_<sequence>.png (Fig. 5)."),
 ) -> None:
     """Leave-one-out cross-validation (paper Table III); reruns skip the folds already done."""
     from pr_model.eval.protocol import cross_validate as run
     from pr_model.train.config import CrossValidationConfig
 
     cv = CrossValidationConfig.from_yaml(config)
-    result = run(dict(cv.models), data, out, r_th=cv.r_th, window=cv.window, batch_size=batch_size, progress=True)
+    result = run(dict(cv.models), data, out, r_th=cv.r_th, window=cv.window, batch_size=batch_size, sweep=sweep,
+                 progress=True)
     if _main_rank():
         typer.echo(result["markdown"].read_text(encoding="utf-8"))
+        for path in result["figures"].values():
+            typer.echo(f"wrote {path}")
 
 
 @app.command()

@@ -45,9 +45,11 @@ def cmd_run(args: argparse.Namespace) -> None:
     if missing:
         sys.exit(f"missing sequences (run `python scripts/loo_ablation.py data --root {args.root}` first): {missing}")
     out = cross_validate(cfg.models, horto_dirs(args.root), args.out or args.root / "results", r_th=cfg.r_th,
-                         window=cfg.window, progress=True)
+                         window=cfg.window, sweep=args.sweep, progress=True)
     print(Path(out["markdown"]).read_text(encoding="utf-8"))
     print(f"table: {out['markdown']} and {out['csv']}")
+    for path in out["figures"].values():
+        print(f"range sweep: {path}")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -60,6 +62,7 @@ def main(argv: list[str] | None = None) -> None:
     p = sub.add_parser("run", help="leave-one-out training and testing")
     p.add_argument("--root", type=Path, default=Path("out/loo_ablation"))
     p.add_argument("--out", type=Path, default=None, help="results folder (default ROOT/results)")
+    p.add_argument("--sweep", action="store_true", help="also sweep r_th: each sequence's Fig. 5, every model in it")
     p.set_defaults(func=cmd_run)
     args = parser.parse_args(argv)
     args.func(args)

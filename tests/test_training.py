@@ -391,6 +391,30 @@ def test_cross_validate_writes_table_iii(sequences, tmp_path):
     cross_validate(models, [s.root for s in sequences], tmp_path / "cv", window=GAP, progress=events.append)
     assert {e["event"] for e in events} == {"cached"}
 
+    # Fig. 5 asked for later: every fold is swept with the model it trained, none is trained
+    # again, the table stays as it was, and each held-out sequence gets one figure of all models
+    table = (tmp_path / "cv" / "results.csv").read_text()
+    best = tmp_path / "cv" / "folds" / "SEQA" / "spvsoap3d" / "train" / "best.pt"
+    stamp = best.stat().st_mtime_ns
+    events.clear()
+    swept = cross_validate(models, [s.root for s in sequences], tmp_path / "cv", window=GAP, sweep=True,
+                           progress=events.append)
+    assert [e["event"] for e in events] == ["sweep"] * 4 and best.stat().st_mtime_ns == stamp
+    assert (tmp_path / "cv" / "results.csv").read_text() == table
+    assert swept["figures"] == {n: tmp_path / "cv" / f"range_sweep_{n}.png" for n in names}
+    assert all(p.read_bytes()[:4] == b"\x89PNG" for p in swept["figures"].values())
+    for n in names:
+        sweeps = [swept["results"][m][n]["sweep"] for m in models]
+        assert sweeps[0]["r_th"] == sweeps[1]["r_th"] and sweeps[0]["queries"] == sweeps[1]["queries"]
+    events.clear()
+    cross_validate(models, [s.root for s in sequences], tmp_path / "cv", window=GAP, sweep=True, progress=events.append)
+    assert {e["event"] for e in events} == {"cached"}
+    # a fresh run with the sweep gives the same table as one without
+    fresh = cross_validate({"scancontext": models["scancontext"]}, [s.root for s in sequences], tmp_path / "cv2",
+                           window=GAP, sweep=True)
+    assert {n: fresh["results"]["scancontext"][n]["recall@1"] for n in names} == \
+        {n: swept["results"]["scancontext"][n]["recall@1"] for n in names}
+
 
 # --- command line -----------------------------------------------------------------------------
 

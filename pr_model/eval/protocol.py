@@ -304,6 +304,20 @@ def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] |
     return out
 
 
+def sweep_figure_paths(out_dir: str | Path, names: Sequence[str]) -> dict[str, Path]:
+    """OUT/range_sweep_<name>.png for each sequence's report name, flat in OUT: ``a/horto`` (two
+    sequences called horto) draws range_sweep_a_horto.png. Two names that give one file are an error."""
+    figures: dict[str, Path] = {}
+    for name in names:
+        path = Path(out_dir) / f"range_sweep_{name.replace('/', '_')}.png"
+        clash = next((other for other, p in figures.items() if p == path), None)
+        if clash is not None:
+            raise PRModelError(f"range sweep: sequences {clash} and {name} would both draw {path}; "
+                               "rename one of their folders")
+        figures[name] = path
+    return figures
+
+
 def plot_range_sweep(results: Mapping[str, Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
     """PNG of recall@1 and recall@10 against r_th (paper Fig. 5), one line per model, sweeps of one
     sequence. The number of queries at each r_th is drawn too (grey, right axis), and the
@@ -392,7 +406,7 @@ def results_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]], sequen
 
 
 def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], out_dir: str | Path, *,
-                   r_th: float = 10.0, window: int = 100, batch_size: int = 16,
+                   r_th: float = 10.0, window: int = 100, batch_size: int = 16, sweep: bool = False,
                    progress: bool | Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Leave-one-out over ``sequences``: each trainable model is trained (:func:`~pr_model.train.trainer.train`)
     on all sequences but one and evaluated on that one; hand-crafted models (``trainable=False``,
@@ -406,6 +420,11 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
     table that looks complete; all atomically. Model and sequence names must be usable as folder
     names. A fold whose ``evaluation.json`` exists for the same settings is not recomputed; an
     interrupted training run is resumed from its ``last.pt``.
+
+    With ``sweep``, each fold also sweeps r_th (:func:`range_sweep`, in its ``evaluation.json``),
+    and ``range_sweep_<sequence>.png`` draws every model's curves on that held-out sequence (the
+    paper's Fig. 5). A fold done before without its sweep keeps its training and evaluation: its
+    model describes the sequence again for the sweep alone.
     """
     from pr_model.checkpoint import load_model
     from pr_model.models import model_class
@@ -429,7 +448,9 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
         entries[name] = CheckpointEntry(checkpoint=Path(m)) if isinstance(m, (str, Path)) else m
     for path in paths:  # before any fold: each sequence is the test set of one
         protocol_queries(read_sequence(path), r_th, window)
+    figures = sweep_figure_paths(out_dir, names) if sweep else {}
     results: dict[str, dict[str, Any]] = {name: {} for name in entries}
+    verbs = {"cached": "reusing", "fold": "running", "sweep": "sweeping r_th (the fold's result reused)"}
 
     def notify(**event: Any) -> None:
         if callable(progress):
@@ -437,8 +458,15 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
         elif progress is True:
             from rich.console import Console
 
-            verb = "reusing" if event["event"] == "cached" else "running"
-            Console(stderr=True).print(f"fold {event['sequence']} / {event['model']}: {verb}", highlight=False)
+            Console(stderr=True).print(f"fold {event['sequence']} / {event['model']}: {verbs[event['event']]}",
+                                       highlight=False)
+
+    def fold_model(entry: Any, checkpoint: str | Path | None):
+        if isinstance(entry, CheckpointEntry):
+            return load_model(entry.checkpoint, "auto")
+        if not model_class(entry.model).trainable:
+            return entry.build_model()
+        return load_model(checkpoint, entry.device)
 
     for held, held_name in zip(paths, names):
         train_on = [p for p in paths if p != held]
@@ -447,38 +475,46 @@ def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], o
             settings = {"entry": entry.model_dump(mode="json", by_alias=True), "train_on": [str(p) for p in train_on],
                         "r_th": r_th, "window": window}
             cached = fold / "evaluation.json"
+            bar = True if progress is True else None
             if cached.is_file():
                 previous = json.loads(cached.read_text(encoding="utf-8"))
-                if previous.get("settings") == _json_safe(settings):
-                    results[name][held_name] = previous["evaluation"]
+                if previous.get("settings") != _json_safe(settings):
+                    raise PRModelError(f"{fold}: holds a result of other settings; use another output folder")
+                evaluation = previous["evaluation"]
+                if not sweep or "sweep" in evaluation:
+                    results[name][held_name] = evaluation
                     notify(event="cached", model=name, sequence=held_name)
                     continue
-                raise PRModelError(f"{fold}: holds a result of other settings; use another output folder")
-            notify(event="fold", model=name, sequence=held_name)
-            if isinstance(entry, CheckpointEntry):
-                model = load_model(entry.checkpoint, "auto")
-                trained = None
-            elif not model_class(entry.model).trainable:
-                model = entry.build_model()
-                trained = None
+                notify(event="sweep", model=name, sequence=held_name)
+                model = fold_model(entry, evaluation.get("checkpoint"))
+                desc = describe_sequence(model, held, batch_size, bar)
             else:
-                run = fold / "train"
-                trained = train(entry, train_on, run, resume=(run / "last.pt").is_file(), progress=progress)
-                model = load_model(trained.checkpoint, entry.device)
-            evaluation = evaluate_sequence(model, held, r_th, window, batch_size=batch_size,
-                                           progress=True if progress is True else None)
-            if trained is not None:
-                evaluation["checkpoint"] = str(trained.checkpoint)
+                notify(event="fold", model=name, sequence=held_name)
+                checkpoint = None
+                if isinstance(entry, TrainConfig) and model_class(entry.model).trainable:
+                    run = fold / "train"
+                    checkpoint = train(entry, train_on, run, resume=(run / "last.pt").is_file(), progress=progress).checkpoint
+                model = fold_model(entry, checkpoint)
+                desc = describe_sequence(model, held, batch_size, bar)
+                evaluation = evaluate_sequence(model, held, r_th, window, descriptors=desc)
+                if checkpoint is not None:
+                    evaluation["checkpoint"] = str(checkpoint)
+            if sweep:
+                evaluation["sweep"] = range_sweep(model, held, window=window, descriptors=desc)
             write_json(cached, {"settings": settings, "evaluation": evaluation})
             results[name][held_name] = _json_safe(evaluation)
     csv_text, md_text = results_table(results, names)
     atomic_write_text(out_dir / "results.csv", csv_text)
     atomic_write_text(out_dir / "results.md", md_text)
     write_json(out_dir / "results.json", {"sequences": names, "r_th": r_th, "window": window, "results": results})
-    return {"sequences": names, "results": results, "csv": out_dir / "results.csv", "markdown": out_dir / "results.md"}
+    for held_name, path in figures.items():
+        plot_range_sweep({name: results[name][held_name]["sweep"] for name in entries}, path, title=held_name)
+    return {"sequences": names, "results": results, "csv": out_dir / "results.csv", "markdown": out_dir / "results.md",
+            "figures": figures}
 
 
 __all__ = [
     "check_protocol", "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep",
-    "protocol_queries", "range_sweep", "results_table", "segment_length", "uses_euclidean", "write_json",
+    "protocol_queries", "range_sweep", "results_table", "segment_length", "sweep_figure_paths", "uses_euclidean",
+    "window_reach", "write_json",
 ]
