@@ -142,10 +142,8 @@ def evaluate(
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:1, ..."),
 ) -> None:
     """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
-    from pr_model.eval.protocol import (
-        check_protocol, describe_sequence, evaluate_sequence, plot_range_sweep, protocol_queries, range_sweep,
-        sweep_figure_paths, write_json,
-    )
+    from pr_model.eval.protocol import check_protocol, describe_sequence, evaluate_sequence, protocol_queries, write_json
+    from pr_model.eval.range_sweep import plot_range_sweep, range_sweep, sweep_figure_paths
     from pr_model.horto import read_sequence
     from pr_model.train.data import sequence_names
 
@@ -189,7 +187,7 @@ def cross_validate(
                                "curves in OUT/range_sweep_<sequence>.png (Fig. 5)."),
 ) -> None:
     """Leave-one-out cross-validation (paper Table III); reruns skip the folds already done."""
-    from pr_model.eval.protocol import cross_validate as run
+    from pr_model.eval.cross_validation import cross_validate as run
     from pr_model.train.config import CrossValidationConfig
 
     cv = CrossValidationConfig.from_yaml(config)

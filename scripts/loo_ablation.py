@@ -37,7 +37,7 @@ def cmd_data(args: argparse.Namespace) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> None:
-    from pr_model.eval.protocol import cross_validate
+    from pr_model.eval.cross_validation import cross_validate
     from pr_model.train.config import CrossValidationConfig
 
     cfg = CrossValidationConfig.from_yaml(CONFIG)

@@ -365,7 +365,7 @@ def test_model_names_that_are_no_folder_names_are_refused(run, seq, tmp_path, na
     cfg = write_yaml(tmp_path / "cv.yaml", f"models:\n  '{name}': {{model: scancontext}}\n")
     failed(run("cross-validate", seq.root, other.root, "-c", cfg, "-o", tmp_path / "x" / "cv"), cfg, "cannot name")
     assert not (tmp_path / "x").exists() and not (tmp_path / "escaped").exists()
-    from pr_model.eval.protocol import cross_validate
+    from pr_model.eval.cross_validation import cross_validate
 
     with pytest.raises(PRModelError, match="cannot name a folder"):
         cross_validate({name: TrainConfig(model="scancontext")}, [seq.root, other.root], tmp_path / "x" / "cv")
@@ -373,7 +373,7 @@ def test_model_names_that_are_no_folder_names_are_refused(run, seq, tmp_path, na
 
 
 def test_cross_validation_without_models_is_refused(seq, tmp_path):
-    from pr_model.eval.protocol import cross_validate
+    from pr_model.eval.cross_validation import cross_validate
 
     with pytest.raises(PRModelError, match="cv.yaml: models"):
         CrossValidationConfig.parse({"models": {}}, "cv.yaml")

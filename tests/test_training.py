@@ -318,7 +318,8 @@ def _lookup(seq, desc: np.ndarray, cls=LookupModel) -> LookupModel:
 
 def test_evaluation_protocol_oracle_and_chance(sequences, tmp_path):
     from pr_model.eval.metrics import true_revisit
-    from pr_model.eval.protocol import evaluate_sequence, plot_range_sweep, range_sweep
+    from pr_model.eval.protocol import evaluate_sequence
+    from pr_model.eval.range_sweep import plot_range_sweep, range_sweep
 
     seq = sequences[0]
     oracle = np.c_[seq.positions[:, :2], 1000.0 * seq.labels]  # same segment first, then nearest
@@ -349,7 +350,7 @@ def test_the_sweep_marks_where_a_querys_own_pass_enters_its_database(tmp_path):
     """One straight pass, 0.5 m a scan, never revisited: below the window's reach (GAP + 1 scans,
     8 m) it has no queries; past it every scan far enough in becomes a query of its own pass.
     The sweep reports that reach, so a recall that falls there is read as the protocol's."""
-    from pr_model.eval.protocol import plot_range_sweep, range_sweep
+    from pr_model.eval.range_sweep import plot_range_sweep, range_sweep
 
     n = 60
     poses = np.tile(np.eye(4), (n, 1, 1))
@@ -365,7 +366,7 @@ def test_the_sweep_marks_where_a_querys_own_pass_enters_its_database(tmp_path):
 
 
 def test_cross_validate_writes_table_iii(sequences, tmp_path):
-    from pr_model.eval.protocol import cross_validate
+    from pr_model.eval.cross_validation import cross_validate
 
     models = {"scancontext": TrainConfig(model="scancontext"),
               "spvsoap3d": tiny_config(max_tuples_per_epoch=8)}

@@ -1,5 +1,6 @@
-"""The paper's evaluation protocol: recall@1 and recall@1% per sequence (Table III), the range
-sweep of Fig. 5, and leave-one-out cross-validation over sequences.
+"""The paper's evaluation protocol: recall@1 and recall@1% per sequence (Table III). The range
+sweep of Fig. 5 is in :mod:`pr_model.eval.range_sweep`, leave-one-out cross-validation in
+:mod:`pr_model.eval.cross_validation`.
 
 Queries, database and hits are those of :mod:`pr_model.eval.metrics`: the queries of a sequence
 at threshold r_th are its scans with a same-segment scan within r_th (2-D) among the scans more
@@ -14,17 +15,15 @@ distance) through their own ``rank`` (:func:`~pr_model.eval.metrics.earlier_topk
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from pr_model.atomic import atomic_path, atomic_write_text
+from pr_model.atomic import atomic_write_text
 from pr_model.data.tuples import loop_ground_truth
 from pr_model.errors import DatasetError, PRModelError
 from pr_model.eval.metrics import earlier_topk, earlier_topk_euclidean, one_percent_k, recall_at, true_revisit
@@ -246,275 +245,24 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
     return result
 
 
-# --- range sweep (Fig. 5) ---------------------------------------------------------------------
-
-
-def segment_length(positions: np.ndarray, labels: np.ndarray) -> float:
-    """m; the longest segment extent: the largest 2-D bounding-box diagonal of a segment's scans."""
-    xy = np.asarray(positions, dtype=np.float64)[:, :2]
-    best = 0.0
-    for s in np.unique(labels[labels >= 0]):
-        pts = xy[labels == s]
-        best = max(best, float(np.linalg.norm(pts.max(0) - pts.min(0))))
-    return best
-
-
-def window_reach(positions: np.ndarray, labels: np.ndarray, window: int) -> float:
-    """m; how far back (2-D) the recent-frame window reaches: the median distance between a scan
-    and the latest scan of its database (``window`` + 1 scans earlier), over the scans that share
-    a segment with it. Past this r_th a scan's own pass counts as a true revisit of it, so the
-    query set takes in scans that were never revisited. NaN where no such pair exists."""
-    xy = np.asarray(positions, dtype=np.float64)[:, :2]
-    labels = np.asarray(labels)
-    q = np.arange(window + 1, len(xy))
-    last = q - window - 1
-    same = (labels[q] == labels[last]) & (labels[q] >= 0)
-    d = np.linalg.norm(xy[q] - xy[last], axis=1)[same]
-    return float(np.median(d)) if len(d) else float("nan")
-
-
-def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] | None = None, window: int = 100, *,
-                steps: int = 20, descriptors: np.ndarray | None = None, batch_size: int = 16,
-                progress: bool | ProgressFn | None = None) -> dict[str, Any]:
-    """recall@1 and recall@10 as r_th goes from 1 m to the segment length (``steps`` values),
-    from one description and one ranking of the sequence. The query set grows with r_th, and
-    past ``window_reach_m`` (:func:`window_reach`) it takes in scans of the query's own pass:
-    recall then falls although the model is the same."""
-    seq = _as_sequence(seq)
-    n = len(seq)
-    labels, positions = sequence_labels(seq), seq.positions
-    length = segment_length(positions, labels)
-    if r_ths is None:
-        r_ths = np.unique(np.round(np.linspace(1.0, max(1.0, length), steps), 2))
-    r_ths = [float(r) for r in r_ths]
-    for r in r_ths:
-        check_protocol(r, window)
-    desc = describe_sequence(model, seq, batch_size, progress) if descriptors is None else np.asarray(descriptors)
-    k = max(10, one_percent_k(n, window))
-    q_max = loop_ground_truth(positions, labels, max(r_ths), window).anchors
-    topk = _topk(model, desc, np.arange(n), n, k, window, q_max)
-    out: dict[str, Any] = {"r_th": r_ths, "recall@1": [], "recall@10": [], "queries": [], "segment_length": length,
-                           "window": int(window), "window_reach_m": window_reach(positions, labels, window)}
-    for r in r_ths:
-        q = loop_ground_truth(positions, labels, r, window).anchors
-        rec = recall_at(topk, q, positions, labels, r, (1, 10), window)
-        out["recall@1"].append(float(rec["1"]))
-        out["recall@10"].append(float(rec["10"]))
-        out["queries"].append(int(len(q)))
-    return out
-
-
-def sweep_figure_paths(out_dir: str | Path, names: Sequence[str]) -> dict[str, Path]:
-    """OUT/range_sweep_<name>.png for each sequence's report name, flat in OUT: ``a/horto`` (two
-    sequences called horto) draws range_sweep_a_horto.png. Two names that give one file are an error."""
-    figures: dict[str, Path] = {}
-    for name in names:
-        path = Path(out_dir) / f"range_sweep_{name.replace('/', '_')}.png"
-        clash = next((other for other, p in figures.items() if p == path), None)
-        if clash is not None:
-            raise PRModelError(f"range sweep: sequences {clash} and {name} would both draw {path}; "
-                               "rename one of their folders")
-        figures[name] = path
-    return figures
-
-
-def plot_range_sweep(results: Mapping[str, Mapping[str, Any]], path: str | Path, title: str | None = None) -> Path:
-    """PNG of recall@1 and recall@10 against r_th (paper Fig. 5), one line per model, sweeps of one
-    sequence. The number of queries at each r_th is drawn too (grey, right axis), and the
-    window's reach (:func:`window_reach`), past which a query's own pass counts as a revisit."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib.figure import Figure
-
-    first = next(iter(results.values()))
-    reach = first.get("window_reach_m", float("nan"))
-    fig = Figure(figsize=(10, 4), dpi=120)
-    axes = fig.subplots(1, 2, sharey=True)
-    for ax, key in zip(axes, ("recall@1", "recall@10")):
-        for name, sweep in results.items():
-            ax.plot(sweep["r_th"], sweep[key], marker="o", markersize=3, label=name)
-        if reach is not None and math.isfinite(reach) and reach <= max(first["r_th"]):
-            ax.axvline(reach, color="grey", linestyle=":", label=f"window reach {reach:.1f} m: own pass counts past it")
-        counts = ax.twinx()
-        counts.plot(first["r_th"], first["queries"], color="grey", linestyle="--", linewidth=1, label="queries (right axis)")
-        counts.set_ylim(0, 1.02 * max(1, max(first["queries"])))
-        counts.tick_params(axis="y", colors="grey")
-        ax.set_xlabel("r_th (m)")
-        ax.set_title(key)
-        ax.set_ylim(0, 1.02)
-        ax.grid(True, alpha=0.3)
-    axes[0].set_ylabel("recall")
-    counts.set_ylabel("queries", color="grey")
-    lines = [h for a in (axes[1], counts) for h in a.get_legend_handles_labels()[0]]
-    axes[1].legend(lines, [h.get_label() for h in lines], loc="lower right", fontsize=8)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png")
-    return path
-
-
-# --- leave-one-out cross-validation (Table III) -----------------------------------------------
-
-
-def _json_safe(value: Any) -> Any:
+def json_safe(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_json_safe(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, (np.integer, np.floating)):
-        return _json_safe(value.item())
+        return json_safe(value.item())
     return value
 
 
 def write_json(path: str | Path, data: Any) -> None:
     """Atomic, standard JSON (NaN written as null)."""
-    atomic_write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
-
-
-def _fmt(v: Any) -> str:
-    return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.3f}"
-
-
-def results_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]], sequences: Sequence[str]) -> tuple[str, str]:
-    """(CSV, Markdown) of Table III: a row per model, R@1 and R@1% per sequence, then their MEAN
-    over the sequences evaluated. ``results[model][sequence]`` holds recall@1 and recall@1%."""
-    header = ["model"] + [f"{s} {m}" for s in [*sequences, "MEAN"] for m in ("R@1", "R@1%")]
-    rows = []
-    for model, per_seq in results.items():
-        vals = [(per_seq.get(s, {}).get("recall@1"), per_seq.get(s, {}).get("recall@1%")) for s in sequences]
-        means = []
-        for j in (0, 1):
-            xs = [v[j] for v in vals if v[j] is not None and math.isfinite(v[j])]
-            means.append(float(np.mean(xs)) if xs else None)
-        rows.append((model, [*vals, tuple(means)]))
-    buf = io.StringIO()
-    writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(header)
-    for model, vals in rows:
-        writer.writerow([model] + ["" if x is None or not math.isfinite(x) else f"{x:.4f}" for v in vals for x in v])
-    md = ["| Model | " + " | ".join(f"{s} R@1 / R@1%" for s in [*sequences, "MEAN"]) + " |",
-          "|---|" + "---|" * (len(sequences) + 1)]
-    for model, vals in rows:
-        md.append(f"| {model} | " + " | ".join(f"{_fmt(a)} / {_fmt(b)}" for a, b in vals) + " |")
-    return buf.getvalue(), "\n".join(md) + "\n"
-
-
-def cross_validate(models: Mapping[str, Any], sequences: Sequence[str | Path], out_dir: str | Path, *,
-                   r_th: float = 10.0, window: int = 100, batch_size: int = 16, sweep: bool = False,
-                   progress: bool | Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
-    """Leave-one-out over ``sequences``: each trainable model is trained (:func:`~pr_model.train.trainer.train`)
-    on all sequences but one and evaluated on that one; hand-crafted models (``trainable=False``,
-    e.g. Scan Context) and checkpoints are evaluated on every sequence as they are.
-
-    ``models`` maps a row name to a :class:`~pr_model.train.config.TrainConfig`, a
-    :class:`~pr_model.train.config.CheckpointEntry` or a checkpoint path. Writes, in ``out_dir``:
-    ``folds/<sequence>/<model>/`` (the training run and ``evaluation.json``, after each fold), and
-    ``results.csv``, ``results.md``, ``results.json`` (Table III, rows = models, R@1 / R@1% per
-    held-out sequence and their MEAN) once every fold is done, so that a failed run leaves no
-    table that looks complete; all atomically. Model and sequence names must be usable as folder
-    names. A fold whose ``evaluation.json`` exists for the same settings is not recomputed; an
-    interrupted training run is resumed from its ``last.pt``.
-
-    With ``sweep``, each fold also sweeps r_th (:func:`range_sweep`, in its ``evaluation.json``),
-    and ``range_sweep_<sequence>.png`` draws every model's curves on that held-out sequence (the
-    paper's Fig. 5). A fold done before without its sweep keeps its training and evaluation: its
-    model describes the sequence again for the sweep alone.
-    """
-    from pr_model.checkpoint import load_model
-    from pr_model.models import model_class
-    from pr_model.train.config import CheckpointEntry, TrainConfig, check_folder_name
-    from pr_model.train.data import sequence_names
-    from pr_model.train.trainer import train
-
-    check_protocol(r_th, window)
-    if not models:
-        raise PRModelError("no models to cross-validate")
-    out_dir = Path(out_dir)
-    paths = [Path(s) for s in sequences]
-    names = sequence_names(paths)
-    for name in names:
-        check_folder_name(name, "sequence name", nested=True)  # a/horto where two are called horto
-    if len(paths) < 2 and any(isinstance(m, TrainConfig) and model_class(m.model).trainable for m in models.values()):
-        raise PRModelError("leave-one-out training needs at least two sequences")
-    entries: dict[str, Any] = {}
-    for name, m in models.items():
-        check_folder_name(name, "model name")
-        entries[name] = CheckpointEntry(checkpoint=Path(m)) if isinstance(m, (str, Path)) else m
-    for path in paths:  # before any fold: each sequence is the test set of one
-        protocol_queries(read_sequence(path), r_th, window)
-    figures = sweep_figure_paths(out_dir, names) if sweep else {}
-    results: dict[str, dict[str, Any]] = {name: {} for name in entries}
-    verbs = {"cached": "reusing", "fold": "running", "sweep": "sweeping r_th (the fold's result reused)"}
-
-    def notify(**event: Any) -> None:
-        if callable(progress):
-            progress(event)
-        elif progress is True:
-            from rich.console import Console
-
-            Console(stderr=True).print(f"fold {event['sequence']} / {event['model']}: {verbs[event['event']]}",
-                                       highlight=False)
-
-    def fold_model(entry: Any, checkpoint: str | Path | None):
-        if isinstance(entry, CheckpointEntry):
-            return load_model(entry.checkpoint, "auto")
-        if not model_class(entry.model).trainable:
-            return entry.build_model()
-        return load_model(checkpoint, entry.device)
-
-    for held, held_name in zip(paths, names):
-        train_on = [p for p in paths if p != held]
-        for name, entry in entries.items():
-            fold = out_dir / "folds" / held_name / name
-            settings = {"entry": entry.model_dump(mode="json", by_alias=True), "train_on": [str(p) for p in train_on],
-                        "r_th": r_th, "window": window}
-            cached = fold / "evaluation.json"
-            bar = True if progress is True else None
-            if cached.is_file():
-                previous = json.loads(cached.read_text(encoding="utf-8"))
-                if previous.get("settings") != _json_safe(settings):
-                    raise PRModelError(f"{fold}: holds a result of other settings; use another output folder")
-                evaluation = previous["evaluation"]
-                if not sweep or "sweep" in evaluation:
-                    results[name][held_name] = evaluation
-                    notify(event="cached", model=name, sequence=held_name)
-                    continue
-                notify(event="sweep", model=name, sequence=held_name)
-                model = fold_model(entry, evaluation.get("checkpoint"))
-                desc = describe_sequence(model, held, batch_size, bar)
-            else:
-                notify(event="fold", model=name, sequence=held_name)
-                checkpoint = None
-                if isinstance(entry, TrainConfig) and model_class(entry.model).trainable:
-                    run = fold / "train"
-                    checkpoint = train(entry, train_on, run, resume=(run / "last.pt").is_file(), progress=progress).checkpoint
-                model = fold_model(entry, checkpoint)
-                desc = describe_sequence(model, held, batch_size, bar)
-                evaluation = evaluate_sequence(model, held, r_th, window, descriptors=desc)
-                if checkpoint is not None:
-                    evaluation["checkpoint"] = str(checkpoint)
-            if sweep:
-                evaluation["sweep"] = range_sweep(model, held, window=window, descriptors=desc)
-            write_json(cached, {"settings": settings, "evaluation": evaluation})
-            results[name][held_name] = _json_safe(evaluation)
-    csv_text, md_text = results_table(results, names)
-    atomic_write_text(out_dir / "results.csv", csv_text)
-    atomic_write_text(out_dir / "results.md", md_text)
-    write_json(out_dir / "results.json", {"sequences": names, "r_th": r_th, "window": window, "results": results})
-    for held_name, path in figures.items():
-        plot_range_sweep({name: results[name][held_name]["sweep"] for name in entries}, path, title=held_name)
-    return {"sequences": names, "results": results, "csv": out_dir / "results.csv", "markdown": out_dir / "results.md",
-            "figures": figures}
+    atomic_write_text(path, json.dumps(json_safe(data), indent=2) + "\n")
 
 
 __all__ = [
-    "check_protocol", "cross_validate", "describe_sequence", "evaluate_sequence", "plot_range_sweep",
-    "protocol_queries", "range_sweep", "results_table", "segment_length", "sweep_figure_paths", "uses_euclidean",
-    "window_reach", "write_json",
+    "check_protocol", "describe_sequence", "evaluate_sequence", "json_safe", "protocol_queries", "sequence_labels",
+    "uses_euclidean", "write_json",
 ]

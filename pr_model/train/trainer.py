@@ -46,6 +46,7 @@ from pr_model.atomic import atomic_write_text
 from pr_model.checkpoint import load_checkpoint, load_weights, save_checkpoint
 from pr_model.device import resolve_device
 from pr_model.errors import PRModelError
+from pr_model.eval.protocol import evaluate_sequence, json_safe, write_json
 from pr_model.train.config import TrainConfig
 
 RESUMABLE = ("epochs", "device", "workers", "checkpoint_every")
@@ -109,18 +110,6 @@ def _init_distributed(device_setting: str) -> _Dist:
         # Rank 0 validates while the others wait at a barrier: allow long validations.
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo", timeout=timedelta(hours=2))
     return _Dist(dist.get_rank(), dist.get_world_size(), device, owned)
-
-
-def _json_safe(value: Any) -> Any:
-    from pr_model.eval.protocol import _json_safe as safe
-
-    return safe(value)
-
-
-def _write_json(path: Path, data: Any) -> None:
-    import json
-
-    atomic_write_text(path, json.dumps(_json_safe(data), indent=2) + "\n")
 
 
 def _check_resume(config: TrainConfig, saved: dict[str, Any], source: Path) -> None:
@@ -195,8 +184,6 @@ class _Display:
 
 def validate(model, data, config: TrainConfig, batch_size: int) -> dict[str, Any]:
     """Validation recall@1 and recall@1% pooled over the held-out queries of all sequences."""
-    from pr_model.eval.protocol import evaluate_sequence
-
     per_seq, hits1, hits1p, total = {}, 0.0, 0.0, 0
     for s in data.sequences:
         if len(s.val_queries) == 0:
@@ -320,7 +307,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
             t1 = time.perf_counter()
             history["initial"] = {"val": validate(model, data, config, describe_batch),
                                   "val_seconds": time.perf_counter() - t1}
-            _write_json(history_path, history)
+            write_json(history_path, history)
         with _Display(progress, ctx.main) as display:
             if "initial" in history and start == 0:
                 display.initial(history["initial"]["val"])
@@ -375,7 +362,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                     val = validate(model, data, config, describe_batch)
                     entry["val"] = val
                     entry["val_seconds"] = time.perf_counter() - t1
-                    meta = {"train_config": config.to_dict(), "val": _json_safe(val), "sequences": [s.name for s in data.sequences]}
+                    meta = {"train_config": config.to_dict(), "val": json_safe(val), "sequences": [s.name for s in data.sequences]}
                     improved = math.isfinite(val["recall@1"]) and val["recall@1"] > best
                     if improved:
                         best, best_epoch = val["recall@1"], epoch + 1
@@ -386,7 +373,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                     history["best"] = {"epoch": best_epoch, "recall@1": best if math.isfinite(best) else None}
                     if (epoch + 1) % config.checkpoint_every == 0 or epoch + 1 == config.epochs:
                         save_checkpoint(last_path, model, optimizer=optimizer, epoch=epoch + 1, meta=meta)
-                    _write_json(history_path, history)
+                    write_json(history_path, history)
                     plot_history(history, out_dir / "training.png")
                     display.epoch_end(entry)
                 if ctx.world > 1:
