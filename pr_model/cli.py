@@ -169,6 +169,11 @@ def evaluate(
             res["sweep_png"] = str(figures[name])
         report["sequences"][name] = res
         _echo(f"{name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  ({res['queries']} queries)")
+        if res.get("own_pass_queries"):
+            _echo(f"[yellow]warning[/yellow]: {name}: {res['own_pass_queries']} of the {res['queries']} queries have no "
+                  f"revisit but their own pass, where the window of {window} scans reaches back less than r_th = "
+                  f"{r_th:g} m (a median of {res['window_reach_m']:.1f} m here). The paper's protocol counts them; "
+                  "a larger --window leaves them out")
     if sweep:  # the figures, like the report, only once every sequence is done
         for name, res in report["sequences"].items():
             plot_range_sweep({label: res["sweep"]}, res["sweep_png"], title=name)

@@ -365,6 +365,36 @@ def test_the_sweep_marks_where_a_querys_own_pass_enters_its_database(tmp_path):
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_queries_whose_only_revisit_is_their_own_pass_are_counted(tmp_path):
+    """Out along a row and back, 0.5 m a scan, a headland turn between: with a window of GAP
+    scans (8 m) and r_th = 10 m, every outbound query's only "revisit" is its own pass, and every
+    return query has the outbound pass. The evaluation counts the first kind and says how far
+    back the window reaches."""
+    from pr_model.eval.protocol import evaluate_sequence
+
+    out, turn = 0.5 * np.arange(60), 4
+    x = np.r_[out, np.full(turn, out[-1] + 0.5), out[::-1]]
+    y = np.r_[np.zeros(60), np.linspace(0.5, 2.0, turn), np.full(60, 2.5)]
+    labels = np.r_[np.zeros(60), np.ones(turn), np.zeros(60)].astype(np.int64)
+    poses = np.tile(np.eye(4), (len(x), 1, 1))
+    poses[:, 0, 3], poses[:, 1, 3] = x, y
+    scans = [np.random.default_rng(i).normal(size=(50, 4)).astype(np.float32) for i in range(len(x))]
+    seq = write_sequence(tmp_path / "out_and_back", scans, poses, labels=labels)
+    res = evaluate_sequence(LookupModel({}, 4), seq, r_th=10.0, window=GAP,
+                            descriptors=np.random.default_rng(0).normal(size=(len(x), 4)))
+    assert res["own_pass_queries"] == 60 - GAP - 1  # outbound scans 16 or more scans in
+    assert res["queries"] == res["own_pass_queries"] + 60  # every return scan sees the outbound pass
+    assert res["window_reach_m"] == pytest.approx(0.5 * (GAP + 1))
+    # with the window past r_th, the own pass is left out and only true revisits remain
+    wide = evaluate_sequence(LookupModel({}, 4), seq, r_th=10.0, window=40,
+                             descriptors=np.random.default_rng(0).normal(size=(len(x), 4)))
+    assert wide["own_pass_queries"] == 0 and wide["queries"] > 0
+    # and the command line says so
+    cli = _cli("evaluate", str(seq.root), "-m", "scancontext", "--window", str(GAP), "-o", str(tmp_path / "e"))
+    assert cli.returncode == 0, cli.stderr
+    assert f"warning: out_and_back: 44 of the {res['queries']} queries have no revisit but their own pass" in cli.stdout
+
+
 def test_cross_validate_writes_table_iii(sequences, tmp_path):
     from pr_model.eval.cross_validation import cross_validate
 

@@ -62,14 +62,50 @@ def protocol_queries(seq: HortoSequence, r_th: float, window: int) -> np.ndarray
     """The query scans of ``seq``: those with a true revisit among the scans more than ``window``
     earlier. None (no scans, or no revisit) is a :class:`DatasetError` naming the sequence's
     folder, since recall over no query is undefined."""
+    return _ground_truth(seq, r_th, window).anchors
+
+
+def _ground_truth(seq: HortoSequence, r_th: float, window: int):
     check_protocol(r_th, window)
-    queries = loop_ground_truth(seq.positions, sequence_labels(seq), r_th, window).anchors
-    if len(queries) == 0:
+    gt = loop_ground_truth(seq.positions, sequence_labels(seq), r_th, window)
+    if len(gt.anchors) == 0:
         why = "it has no scans" if len(seq) == 0 else (
             f"none of its {len(seq)} scans has a scan of its segment within r_th = {r_th:g} m among the scans more "
             f"than window = {window} earlier")
         raise DatasetError(f"{seq.root}: no queries to evaluate: {why}")
-    return queries
+    return gt
+
+
+def window_reach(positions: np.ndarray, labels: np.ndarray, window: int) -> float:
+    """m; how far back (2-D) the recent-frame window reaches: the median distance between a scan
+    and the latest scan of its database (``window`` + 1 scans earlier), over the scans that share
+    a segment with it. Past this r_th a scan's own pass counts as a true revisit of it, so the
+    query set takes in scans that were never revisited. NaN where no such pair exists."""
+    xy = np.asarray(positions, dtype=np.float64)[:, :2]
+    labels = np.asarray(labels)
+    q = np.arange(window + 1, len(xy))
+    last = q - window - 1
+    same = (labels[q] == labels[last]) & (labels[q] >= 0)
+    d = np.linalg.norm(xy[q] - xy[last], axis=1)[same]
+    return float(np.median(d)) if len(d) else float("nan")
+
+
+def segment_visits(labels: np.ndarray) -> np.ndarray:
+    """(N,) visit number of each scan: it grows by one wherever the segment label changes, so the
+    scans of one pass through a segment share one number and a later revisit has another."""
+    labels = np.asarray(labels)
+    return np.r_[0, np.cumsum(labels[1:] != labels[:-1])].astype(np.int64) if len(labels) else np.zeros(0, np.int64)
+
+
+def own_pass_queries(anchors: np.ndarray, revisits: Sequence[np.ndarray], labels: np.ndarray) -> np.ndarray:
+    """Of the queries ``anchors`` (with their true ``revisits``, :func:`loop_ground_truth`), those
+    whose every true revisit lies on their own pass through the segment, just outside the recent
+    window: where the window reaches back less than r_th (:func:`window_reach`), scans that were
+    never revisited become queries. The paper's protocol counts them; :func:`evaluate_sequence`
+    says how many there are."""
+    visit = segment_visits(labels)
+    own = [q for q, pos in zip(anchors, revisits) if np.all(visit[pos] == visit[q])]
+    return np.asarray(own, dtype=np.int64)
 
 
 # --- descriptors ------------------------------------------------------------------------------
@@ -194,18 +230,23 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
         descriptors: (N, d) descriptors of every scan, if already computed.
 
     Returns a dict with ``recall@1``, ``recall@1%``, ``recall@<k>``, ``queries`` (count),
-    ``scans``, ``r_th``, ``window``. A sequence without queries is a :class:`DatasetError`
+    ``scans``, ``r_th``, ``window``, ``window_reach_m`` (:func:`window_reach`) and, for a labelled
+    sequence, ``own_pass_queries`` (how many of the queries :func:`own_pass_queries` are). A sequence without queries is a :class:`DatasetError`
     (:func:`protocol_queries`); ``queries`` or ``stride`` that leave none give NaN recalls.
     """
     seq = _as_sequence(seq)
-    q_all = protocol_queries(seq, r_th, window)
+    gt = _ground_truth(seq, r_th, window)
+    q_all = gt.anchors
     n = len(seq)
     labels, positions = sequence_labels(seq), seq.positions
     if stride < 1:
         raise ValueError(f"stride must be >= 1, got {stride}")
     q = q_all if queries is None else np.intersect1d(q_all, np.asarray(queries, np.int64))
     ks = sorted({int(k) for k in ks})
-    result: dict[str, Any] = {"scans": n, "r_th": float(r_th), "window": int(window), "labels": seq.labels is not None}
+    result: dict[str, Any] = {"scans": n, "r_th": float(r_th), "window": int(window), "labels": seq.labels is not None,
+                              "window_reach_m": window_reach(positions, labels, window)}
+    if seq.labels is not None:  # without labels a pass cannot be told from a revisit
+        result["own_pass_queries"] = int(np.isin(q, own_pass_queries(gt.anchors, gt.positives, labels)).sum())
     if len(q) == 0:
         result.update({**{f"recall@{k}": math.nan for k in ks}, "recall@1%": math.nan, "queries": 0})
         return result
@@ -263,6 +304,6 @@ def write_json(path: str | Path, data: Any) -> None:
 
 
 __all__ = [
-    "check_protocol", "describe_sequence", "evaluate_sequence", "json_safe", "protocol_queries", "sequence_labels",
-    "uses_euclidean", "write_json",
+    "check_protocol", "describe_sequence", "evaluate_sequence", "json_safe", "own_pass_queries", "protocol_queries",
+    "segment_visits", "sequence_labels", "uses_euclidean", "window_reach", "write_json",
 ]

@@ -14,7 +14,9 @@ from pr_model.atomic import atomic_path
 from pr_model.data.tuples import loop_ground_truth
 from pr_model.errors import PRModelError
 from pr_model.eval.metrics import one_percent_k, recall_at
-from pr_model.eval.protocol import ProgressFn, _as_sequence, _topk, check_protocol, describe_sequence, sequence_labels
+from pr_model.eval.protocol import (
+    ProgressFn, _as_sequence, _topk, check_protocol, describe_sequence, sequence_labels, window_reach,
+)
 from pr_model.horto import HortoSequence
 
 
@@ -26,20 +28,6 @@ def segment_length(positions: np.ndarray, labels: np.ndarray) -> float:
         pts = xy[labels == s]
         best = max(best, float(np.linalg.norm(pts.max(0) - pts.min(0))))
     return best
-
-
-def window_reach(positions: np.ndarray, labels: np.ndarray, window: int) -> float:
-    """m; how far back (2-D) the recent-frame window reaches: the median distance between a scan
-    and the latest scan of its database (``window`` + 1 scans earlier), over the scans that share
-    a segment with it. Past this r_th a scan's own pass counts as a true revisit of it, so the
-    query set takes in scans that were never revisited. NaN where no such pair exists."""
-    xy = np.asarray(positions, dtype=np.float64)[:, :2]
-    labels = np.asarray(labels)
-    q = np.arange(window + 1, len(xy))
-    last = q - window - 1
-    same = (labels[q] == labels[last]) & (labels[q] >= 0)
-    d = np.linalg.norm(xy[q] - xy[last], axis=1)[same]
-    return float(np.median(d)) if len(d) else float("nan")
 
 
 def range_sweep(model, seq: HortoSequence | str | Path, r_ths: Sequence[float] | None = None, window: int = 100, *,
@@ -126,4 +114,4 @@ def plot_range_sweep(results: Mapping[str, Mapping[str, Any]], path: str | Path,
     return path
 
 
-__all__ = ["plot_range_sweep", "range_sweep", "segment_length", "sweep_figure_paths", "window_reach"]
+__all__ = ["plot_range_sweep", "range_sweep", "segment_length", "sweep_figure_paths"]
