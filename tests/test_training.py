@@ -414,6 +414,12 @@ def test_cross_validate_writes_table_iii(sequences, tmp_path):
     md = (tmp_path / "cv" / "results.md").read_text().splitlines()
     assert md[0] == "| Model | SEQA R@1 / R@1% | SEQB R@1 / R@1% | MEAN R@1 / R@1% |"
     assert md[2].startswith("| scancontext | ") and md[3].startswith("| spvsoap3d | ")
+    # under the table: how many queries of each sequence have no revisit but their own pass
+    for n in names:
+        ev = json.loads((tmp_path / "cv" / "folds" / n / "scancontext" / "evaluation.json").read_text())["evaluation"]
+        assert ev["own_pass_queries"] > 0  # a window of GAP scans reaches back less than r_th here
+        note = f"- {n}: {ev['own_pass_queries']} of the {ev['queries']} queries have no revisit but their own pass"
+        assert any(line.startswith(note) for line in md), md
     # each learned model was trained without its test sequence
     fold = json.loads((tmp_path / "cv" / "folds" / "SEQA" / "spvsoap3d" / "evaluation.json").read_text())
     assert fold["settings"]["train_on"] == [str(sequences[1].root)]

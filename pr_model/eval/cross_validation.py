@@ -28,7 +28,9 @@ def _fmt(v: Any) -> str:
 
 def results_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]], sequences: Sequence[str]) -> tuple[str, str]:
     """(CSV, Markdown) of Table III: a row per model, R@1 and R@1% per sequence, then their MEAN
-    over the sequences evaluated. ``results[model][sequence]`` holds recall@1 and recall@1%."""
+    over the sequences evaluated. ``results[model][sequence]`` holds recall@1 and recall@1%. Under
+    the Markdown table, a line for each sequence with queries whose only revisit is their own pass
+    (:func:`~pr_model.eval.protocol.own_pass_queries`), saying how many."""
     header = ["model"] + [f"{s} {m}" for s in [*sequences, "MEAN"] for m in ("R@1", "R@1%")]
     rows = []
     for model, per_seq in results.items():
@@ -47,6 +49,15 @@ def results_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]], sequen
           "|---|" + "---|" * (len(sequences) + 1)]
     for model, vals in rows:
         md.append(f"| {model} | " + " | ".join(f"{_fmt(a)} / {_fmt(b)}" for a, b in vals) + " |")
+    notes = []
+    for s in sequences:  # the queries are the sequence's, whichever model: the first that reports them
+        ev = next((per_seq[s] for per_seq in results.values() if per_seq.get(s, {}).get("own_pass_queries")), None)
+        if ev is not None:
+            notes.append(f"- {s}: {ev['own_pass_queries']} of the {ev['queries']} queries have no revisit but their own "
+                         f"pass (the window of {ev['window']} scans reaches back a median of "
+                         f"{ev['window_reach_m']:.1f} m; r_th {ev['r_th']:g} m)")
+    if notes:
+        md += ["", *notes]
     return buf.getvalue(), "\n".join(md) + "\n"
 
 
