@@ -393,6 +393,10 @@ def test_queries_whose_only_revisit_is_their_own_pass_are_counted(tmp_path):
     cli = _cli("evaluate", str(seq.root), "-m", "scancontext", "--window", str(GAP), "-o", str(tmp_path / "e"))
     assert cli.returncode == 0, cli.stderr
     assert f"warning: out_and_back: 44 of the {res['queries']} queries have no revisit but their own pass" in cli.stdout
+    # beside the paper's figures, recall over the true revisits alone: the return pass's 60
+    report = json.loads((tmp_path / "e" / "evaluation.json").read_text())["sequences"]["out_and_back"]
+    assert report["revisits_only"]["queries"] == 60 and 0.0 <= report["revisits_only"]["recall@1"] <= 1.0
+    assert "Over the 60 true revisits alone: recall@1" in cli.stdout
 
 
 def test_cross_validate_writes_table_iii(sequences, tmp_path):

@@ -108,6 +108,13 @@ def own_pass_queries(anchors: np.ndarray, revisits: Sequence[np.ndarray], labels
     return np.asarray(own, dtype=np.int64)
 
 
+def revisit_queries(seq: HortoSequence, r_th: float, window: int) -> np.ndarray:
+    """The queries of a labelled ``seq`` that are true revisits: :func:`protocol_queries` less
+    :func:`own_pass_queries`."""
+    gt = _ground_truth(seq, r_th, window)
+    return np.setdiff1d(gt.anchors, own_pass_queries(gt.anchors, gt.positives, sequence_labels(seq)))
+
+
 # --- descriptors ------------------------------------------------------------------------------
 
 
@@ -231,8 +238,9 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
 
     Returns a dict with ``recall@1``, ``recall@1%``, ``recall@<k>``, ``queries`` (count),
     ``scans``, ``r_th``, ``window``, ``window_reach_m`` (:func:`window_reach`) and, for a labelled
-    sequence, ``own_pass_queries`` (how many of the queries :func:`own_pass_queries` are). A sequence without queries is a :class:`DatasetError`
-    (:func:`protocol_queries`); ``queries`` or ``stride`` that leave none give NaN recalls.
+    sequence, ``own_pass_queries`` (how many of the queries :func:`own_pass_queries` are). A
+    sequence without queries is a :class:`DatasetError` (:func:`protocol_queries`); ``queries`` or
+    ``stride`` that leave none give NaN recalls.
     """
     seq = _as_sequence(seq)
     gt = _ground_truth(seq, r_th, window)
@@ -305,5 +313,5 @@ def write_json(path: str | Path, data: Any) -> None:
 
 __all__ = [
     "check_protocol", "describe_sequence", "evaluate_sequence", "json_safe", "own_pass_queries", "protocol_queries",
-    "segment_visits", "sequence_labels", "uses_euclidean", "window_reach", "write_json",
+    "revisit_queries", "segment_visits", "sequence_labels", "uses_euclidean", "window_reach", "write_json",
 ]
