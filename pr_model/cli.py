@@ -170,7 +170,6 @@ def evaluate(
         report["sequences"][name] = res
         _echo(f"{name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  ({res['queries']} queries)")
         if res.get("own_pass_queries"):
-            res["revisits_only"] = _revisits_only(net, seq, r_th, window, desc)
             rest = res["revisits_only"]
             _echo(f"[yellow]warning[/yellow]: {name}: {res['own_pass_queries']} of the {res['queries']} queries have no "
                   f"revisit but their own pass, where the window of {window} scans reaches back less than r_th = "
@@ -182,15 +181,6 @@ def evaluate(
             plot_range_sweep({label: res["sweep"]}, res["sweep_png"], title=name)
     write_json(out / "evaluation.json", report)
     _echo(f"wrote {out / 'evaluation.json'}")
-
-
-def _revisits_only(net, seq, r_th: float, window: int, desc) -> dict:
-    """Recall over the queries that are true revisits, not their own pass: evaluation.json's
-    ``revisits_only``, beside the paper's figures."""
-    from pr_model.eval.protocol import evaluate_sequence, revisit_queries
-
-    res = evaluate_sequence(net, seq, r_th, window, queries=revisit_queries(seq, r_th, window), descriptors=desc)
-    return {k: res[k] for k in ("queries", "recall@1", "recall@1%", "recall@5", "recall@10")}
 
 
 @app.command("cross-validate")

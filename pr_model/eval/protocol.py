@@ -108,13 +108,6 @@ def own_pass_queries(anchors: np.ndarray, revisits: Sequence[np.ndarray], labels
     return np.asarray(own, dtype=np.int64)
 
 
-def revisit_queries(seq: HortoSequence, r_th: float, window: int) -> np.ndarray:
-    """The queries of a labelled ``seq`` that are true revisits: :func:`protocol_queries` less
-    :func:`own_pass_queries`."""
-    gt = _ground_truth(seq, r_th, window)
-    return np.setdiff1d(gt.anchors, own_pass_queries(gt.anchors, gt.positives, sequence_labels(seq)))
-
-
 # --- descriptors ------------------------------------------------------------------------------
 
 
@@ -238,7 +231,8 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
 
     Returns a dict with ``recall@1``, ``recall@1%``, ``recall@<k>``, ``queries`` (count),
     ``scans``, ``r_th``, ``window``, ``window_reach_m`` (:func:`window_reach`) and, for a labelled
-    sequence, ``own_pass_queries`` (how many of the queries :func:`own_pass_queries` are). A
+    sequence, ``own_pass_queries`` (how many of the queries :func:`own_pass_queries` are) and,
+    where there are any (``stride`` 1), ``revisits_only``: the recalls over the other queries. A
     sequence without queries is a :class:`DatasetError` (:func:`protocol_queries`); ``queries`` or
     ``stride`` that leave none give NaN recalls.
     """
@@ -253,8 +247,10 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
     ks = sorted({int(k) for k in ks})
     result: dict[str, Any] = {"scans": n, "r_th": float(r_th), "window": int(window), "labels": seq.labels is not None,
                               "window_reach_m": window_reach(positions, labels, window)}
-    if seq.labels is not None:  # without labels a pass cannot be told from a revisit
-        result["own_pass_queries"] = int(np.isin(q, own_pass_queries(gt.anchors, gt.positives, labels)).sum())
+    # without labels a pass cannot be told from a revisit
+    own = own_pass_queries(gt.anchors, gt.positives, labels) if seq.labels is not None else None
+    if own is not None:
+        result["own_pass_queries"] = int(np.isin(q, own).sum())
     if len(q) == 0:
         result.update({**{f"recall@{k}": math.nan for k in ks}, "recall@1%": math.nan, "queries": 0})
         return result
@@ -271,10 +267,16 @@ def evaluate_sequence(model, seq: HortoSequence | str | Path, r_th: float = 10.0
         k_max = max(max(ks), one_percent_k(n, window))
         topk = _topk(model, desc, rows, n, k_max, window, q)
         rec = recall_at(topk, q, positions, labels, r_th, ks, window)
+        if result.get("own_pass_queries"):  # beside the paper's figures, the true revisits alone
+            rest = np.setdiff1d(q, own)
+            result["revisits_only"] = {"queries": int(len(rest)), **{
+                f"recall@{k}": float(v) for k, v in recall_at(topk, rest, positions, labels, r_th, ks, window).items()}}
     else:
         db_sizes = np.searchsorted(rows, q - window)  # described scans with index < q - window
         keep = np.array([true_revisit(positions, labels, int(qq), rows[:m], r_th).any() for qq, m in zip(q, db_sizes)])
         q, db_sizes = q[keep], db_sizes[keep]
+        if own is not None:
+            result["own_pass_queries"] = int(np.isin(q, own).sum())
         if len(q) == 0:
             result.update({**{f"recall@{k}": math.nan for k in ks}, "recall@1%": math.nan, "queries": 0})
             return result
@@ -313,5 +315,5 @@ def write_json(path: str | Path, data: Any) -> None:
 
 __all__ = [
     "check_protocol", "describe_sequence", "evaluate_sequence", "json_safe", "own_pass_queries", "protocol_queries",
-    "revisit_queries", "segment_visits", "sequence_labels", "uses_euclidean", "window_reach", "write_json",
+    "segment_visits", "sequence_labels", "uses_euclidean", "window_reach", "write_json",
 ]
