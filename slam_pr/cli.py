@@ -90,6 +90,10 @@ def simulate(
     row_length: Optional[float] = typer.Option(None, "--row-length", help="m; default per world."),
     row_spacing: Optional[float] = typer.Option(None, "--row-spacing", help="m; default per world."),
     plant_spacing: Optional[float] = typer.Option(None, "--plant-spacing", help="m; default per world."),
+    foliage: Optional[float] = typer.Option(
+        None, "--foliage", min=0.0, max=1.0,
+        help="Fraction of the leaves present (the season): 1 in full leaf (default), 0 leaf-off; the world is otherwise the same.",
+    ),
     max_scans: Optional[int] = typer.Option(None, "--max-scans", min=1, help="Stop after this many scans."),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML SimConfig, or a sequence's simulation.yaml; flags given override it."),
     horto: bool = typer.Option(False, "--horto", help="Also write the sequence in HORTO-3DLM layout (out/horto)."),
@@ -109,6 +113,7 @@ def simulate(
         ("world", "row_length"): ("row_length", row_length),
         ("world", "row_spacing"): ("row_spacing", row_spacing),
         ("world", "plant_spacing"): ("plant_spacing", plant_spacing),
+        ("world", "foliage"): ("foliage", foliage),
         ("world", "seed"): ("seed", seed),
         ("sensor", "name"): ("sensor", sensor.value),
         ("trajectory", "laps"): ("laps", laps),

@@ -48,10 +48,13 @@ def test_simulate_then_info(tmp_path):
 def test_config_file_and_flags(tmp_path):
     cfg = tmp_path / "sim.yaml"
     cfg.write_text(yaml.safe_dump({"world": {"kind": "polytunnel", "rows": 2, "row_length": 8.0}, "max_scans": 3}))
-    res = run_cli("simulate", "--config", str(cfg), "--sensor", "os16", "--out", str(tmp_path / "o"), "-q")
+    res = run_cli("simulate", "--config", str(cfg), "--sensor", "os16", "--foliage", "0.25", "--out", str(tmp_path / "o"), "-q")
     assert res.returncode == 0, res.stderr
     saved = yaml.safe_load((tmp_path / "o" / "simulation.yaml").read_text())["config"]
     assert saved["world"]["kind"] == "polytunnel" and saved["sensor"]["name"] == "os16" and saved["max_scans"] == 3
+    assert saved["world"]["foliage"] == 0.25 and saved["world"]["rows"] == 2
+    bad = run_cli("simulate", "--foliage", "1.5", "--out", str(tmp_path / "bad"), "-q")
+    assert bad.returncode != 0 and "foliage" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_a_sequences_simulation_yaml_reproduces_it(tmp_path):

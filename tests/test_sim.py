@@ -8,7 +8,7 @@ import pytest
 
 from slam_pr.sim.config import SensorParams, SimConfig, WorldParams
 from slam_pr.sim.lidar import SPECS, Lidar
-from slam_pr.sim.mesh import RayCaster
+from slam_pr.sim.mesh import RayCaster, material_id
 from slam_pr.sim.sequence import sensor_spec
 from slam_pr.sim.trajectory import plan, traversals
 from slam_pr.sim.worlds import build_world
@@ -45,6 +45,42 @@ def test_trees_differ_in_shape():
     row = centers[np.abs(centers[:, 1] - y0) < 1.0]
     heights = [row[np.abs(row[:, 0] - x) < 0.4, 2].max() for x in (2.3, 4.3, 6.3)]
     assert np.ptp(heights) > 0.05
+
+
+def _leaf_triangles(mesh) -> set[bytes]:
+    tris = mesh.vertices[mesh.faces[mesh.materials == material_id("leaf")]]
+    return {t.tobytes() for t in tris}
+
+
+@pytest.mark.parametrize("kind", ["orchard", "polytunnel", "greenhouse"])
+def test_the_season_takes_leaves_away_and_leaves_the_rest_of_the_world_as_it_was(kind):
+    """``foliage`` is the fraction of the leaves present. Every other part of the world is the same
+    in every season (the same plants, stems, posts and headlands), so one site can be recorded in
+    leaf and leaf-off; the leaves are nested (one present at a lower foliage is there at every
+    higher one), and their number follows the fraction."""
+    params = SimConfig(world=WorldParams(kind=kind, rows=2, row_length=8.0)).resolved().world
+    meshes = {f: build_world(params.model_copy(update={"foliage": f})).mesh for f in (1.0, 0.7, 0.3, 0.0)}
+    leaf = material_id("leaf")
+    rest = {f: m.vertices[m.faces[m.materials != leaf]] for f, m in meshes.items()}
+    for f in (0.7, 0.3, 0.0):
+        np.testing.assert_array_equal(rest[f], rest[1.0])
+    leaves = {f: _leaf_triangles(m) for f, m in meshes.items()}
+    assert leaves[0.0] <= leaves[0.3] <= leaves[0.7] <= leaves[1.0]
+    bare = len(leaves[0.0])  # the greenhouse's stems (leaf material) stay; the other worlds keep nothing
+    assert (bare > 0) == (kind == "greenhouse")
+    full = len(leaves[1.0]) - bare
+    for f in (0.7, 0.3):
+        assert abs((len(leaves[f]) - bare) / full - f) < 0.03, (f, len(leaves[f]), full)
+
+
+def test_the_season_does_not_change_the_drive(small_sim):
+    """The same seed drives the same path in any season: sequences of one site in leaf and leaf-off
+    have the same true poses, scan for scan."""
+    from slam_pr.sim.sequence import Simulation
+
+    cfg = small_config()
+    leafless = Simulation(cfg.model_copy(update={"world": cfg.world.model_copy(update={"foliage": 0.0})}))
+    np.testing.assert_array_equal(leafless.poses, small_sim.poses)
 
 
 def test_mid_row_scan_sees_through_canopies_into_other_rows(small_sim):

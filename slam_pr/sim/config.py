@@ -31,6 +31,11 @@ class WorldParams(_Strict):
     row_spacing: float | None = Field(None, gt=0.8, le=10.0, description="m, centre to centre")
     plant_spacing: float | None = Field(None, gt=0.1, le=10.0, description="m, along the row")
     extra_rows: int = Field(2, ge=0, le=10)
+    foliage: float = Field(
+        1.0, ge=0.0, le=1.0,
+        description="fraction of the plants' leaves present (the season): 1 in full leaf, 0 leaf-off; every other "
+                    "part of the world (plants, stems, branches, posts, headlands) is the same at any value",
+    )
     seed: int = 0
 
 

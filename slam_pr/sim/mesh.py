@@ -162,6 +162,19 @@ def random_leaves(rng: np.random.Generator, centers: np.ndarray, size: float) ->
     return corners
 
 
+def seasonal_leaves(corners: np.ndarray, foliage: float, seed: int) -> np.ndarray:
+    """The leaves of ``corners`` (T, 3, 3) present at ``foliage`` (the fraction kept, 1 = all).
+
+    Drawn from a generator of their own (``seed`` and a fixed tag), so the world's generator, and
+    with it every other part of the world, is the same whatever the season; a leaf present at a
+    lower foliage is present at every higher one.
+    """
+    if foliage >= 1.0:
+        return corners
+    keep = np.random.default_rng([seed, 0x1EAF]).uniform(size=len(corners)) < foliage
+    return corners[keep]
+
+
 class RayCaster:
     """Open3D (Embree) ray casting against a ``Mesh``; returns range, face material and normal."""
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam_pr.sim.config import WorldParams
-from slam_pr.sim.mesh import MeshBuilder, random_leaves
+from slam_pr.sim.mesh import MeshBuilder, random_leaves, seasonal_leaves
 from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
 from slam_pr.sim.worlds.base import World, lanes_y, plant_rows_y
@@ -45,7 +45,7 @@ def build(params: WorldParams) -> World:
         leaves.append(pts)
         b.cylinders([[0.0, y, 3.5]], [[length, y, 3.5]], 0.004, "wire", sides=3)  # high wire
     b.cylinders(np.concatenate(stems0), np.concatenate(stems1), 0.01, "leaf", sides=4)
-    b.triangles(random_leaves(rng, np.concatenate(leaves), 0.15), "leaf")
+    b.triangles(seasonal_leaves(random_leaves(rng, np.concatenate(leaves), 0.15), params.foliage, params.seed), "leaf")
     for y in lanes_y(params):
         for side in (-0.275, 0.275):
             b.cylinders([[-0.2, y + side, 0.1]], [[length + 0.2, y + side, 0.1]], 0.026, "metal", sides=8)

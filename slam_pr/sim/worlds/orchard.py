@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam_pr.sim.config import WorldParams
-from slam_pr.sim.mesh import MeshBuilder, random_leaves
+from slam_pr.sim.mesh import MeshBuilder, random_leaves, seasonal_leaves
 from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
 from slam_pr.sim.worlds.base import World, plant_rows_y, site_bounds
@@ -79,7 +79,7 @@ def build(params: WorldParams) -> World:
             pts = np.stack([wx, np.full_like(wx, y_row), terrain.height(wx, np.full_like(wx, y_row)) + h - sag], 1)
             b.polyline_tubes(pts, 0.005, "wire", sides=3)
     leaves = np.concatenate(leaf_centers)
-    b.triangles(random_leaves(rng, leaves, LEAF_SIZE), "leaf")
+    b.triangles(seasonal_leaves(random_leaves(rng, leaves, LEAF_SIZE), params.foliage, params.seed), "leaf")
     ys = plant_rows_y(params)
     headlands.populate(b, terrain, rng, "west", -HEADLAND_DEPTH + 1.0, float(ys[0]), float(ys[-1]))
     headlands.populate(b, terrain, rng, "east", length + HEADLAND_DEPTH - 1.0, float(ys[0]), float(ys[-1]))

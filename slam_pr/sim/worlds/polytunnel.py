@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from slam_pr.sim.config import WorldParams
-from slam_pr.sim.mesh import MeshBuilder, random_leaves
+from slam_pr.sim.mesh import MeshBuilder, random_leaves, seasonal_leaves
 from slam_pr.sim.terrain import Terrain
 from slam_pr.sim.worlds import headlands
 from slam_pr.sim.worlds.base import World, plant_rows_y, site_bounds
@@ -51,7 +51,7 @@ def build(params: WorldParams) -> World:
             hang = rng.uniform(-1, 1, (int(rng.integers(4, 9)), 3)) * [0.12, 0.02, 0.15]
             hang += [x, y + rng.choice([-0.2, 0.2]), z - 0.15]
             leaves.append(np.concatenate([top, hang]))
-    b.triangles(random_leaves(rng, np.concatenate(leaves), 0.08), "leaf")
+    b.triangles(seasonal_leaves(random_leaves(rng, np.concatenate(leaves), 0.08), params.foliage, params.seed), "leaf")
     # Tunnel spans between leg lines; hoops every HOOP_SPACING along the rows.
     legs_y = ys[::ROWS_PER_SPAN]
     if legs_y[-1] < ys[-1]:
