@@ -130,6 +130,7 @@ def _error(message: str):
 
 @app.command()
 def evaluate(
+    ctx: typer.Context,
     data: list[Path] = typer.Argument(..., help="Sequence folders to evaluate on."),
     out: Path = typer.Option(..., "--out", "-o", help="Folder for evaluation.json and the sweep PNGs."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-k", help="A trained checkpoint (.pt)."),
@@ -140,6 +141,9 @@ def evaluate(
     sweep: bool = typer.Option(False, "--sweep", help="Also sweep r_th from 1 m to the segment length (Fig. 5)."),
     batch_size: int = typer.Option(16, "--batch-size", "-b", min=1, help="Clouds per forward pass."),
     device: str = typer.Option("auto", "--device", help="auto, cpu, cuda, cuda:1, ..."),
+    database: Optional[Path] = typer.Option(
+        None, "--database", help="Look each sequence's scans up in all of this sequence instead: another day or "
+        "season of the same site, in the same frame and segment numbering (not the paper's protocol; no --window)."),
 ) -> None:
     """Recall@1, @5, @10 and @1% per sequence (paper Table III); --sweep adds Fig. 5."""
     from pr_model.eval.protocol import check_protocol, describe_sequence, evaluate_sequence, protocol_queries, write_json
@@ -148,19 +152,29 @@ def evaluate(
     from pr_model.train.data import sequence_names
 
     check_protocol(r_th, window)
+    if database is not None and sweep:
+        raise _error("--sweep is the paper's Fig. 5, within each sequence; it does not combine with --database")
+    if database is not None and ctx.get_parameter_source("window").name != "DEFAULT":
+        raise _error("--window is the paper's recent-frame window, within a sequence; with --database every scan "
+                     "of the database is searched")
     net = _load(checkpoint, model, pretrained, device)
     names = sequence_names(data)
     figures = sweep_figure_paths(out, names) if sweep else {}
     sequences = [read_sequence(path) for path in data]
-    for seq in sequences:  # a sequence without queries fails before any is described
-        protocol_queries(seq, r_th, window)
     if pretrained:  # reported as the checkpoint it is
         from pr_model.checkpoint import PRETRAINED
 
         checkpoint = PRETRAINED
-    label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
               "r_th": r_th, "window": window, "sequences": {}}
+    if database is not None:
+        _evaluate_across(net, sequences, names, read_sequence(database), report, r_th, batch_size)
+        write_json(out / "evaluation.json", report)
+        _echo(f"wrote {out / 'evaluation.json'}")
+        return
+    for seq in sequences:  # a sequence without queries fails before any is described
+        protocol_queries(seq, r_th, window)
+    label = net.name if checkpoint is None else f"{net.name} ({checkpoint.name})"
     for seq, name in zip(sequences, names):
         desc = describe_sequence(net, seq, batch_size, progress=True)
         res = evaluate_sequence(net, seq, r_th, window, descriptors=desc)
@@ -181,6 +195,22 @@ def evaluate(
             plot_range_sweep({label: res["sweep"]}, res["sweep_png"], title=name)
     write_json(out / "evaluation.json", report)
     _echo(f"wrote {out / 'evaluation.json'}")
+
+
+def _evaluate_across(net, sequences, names, db, report: dict, r_th: float, batch_size: int) -> None:
+    """``pr-model evaluate --database``: each sequence's scans looked up in all of ``db``."""
+    from pr_model.eval.across import across_queries, evaluate_across
+    from pr_model.eval.protocol import describe_sequence
+
+    report.update({"protocol": "across sequences (pr_model.eval.across)", "database": str(db.root), "window": None})
+    for seq in sequences:  # a sequence without queries fails before any is described
+        across_queries(seq, db, r_th)
+    db_desc = describe_sequence(net, db, batch_size, progress=True)
+    for seq, name in zip(sequences, names):
+        res = evaluate_across(net, seq, db, r_th, database_descriptors=db_desc, batch_size=batch_size, progress=True)
+        report["sequences"][name] = res
+        _echo(f"{name} in {db.root.name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  "
+              f"({res['queries']} queries, {res['database_scans']} database scans)")
 
 
 @app.command("cross-validate")
