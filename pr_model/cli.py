@@ -158,7 +158,8 @@ def evaluate(
         raise _error("--window is the paper's recent-frame window, within a sequence; with --database every scan "
                      "of the database is searched")
     net = _load(checkpoint, model, pretrained, device)
-    names = sequence_names(data)
+    names = sequence_names([*data, database] if database is not None else data)  # distinct from the database's
+    db_name = names.pop() if database is not None else None
     figures = sweep_figure_paths(out, names) if sweep else {}
     sequences = [read_sequence(path) for path in data]
     if pretrained:  # reported as the checkpoint it is
@@ -168,7 +169,7 @@ def evaluate(
     report = {"model": net.name, "config": net.config, "checkpoint": str(checkpoint) if checkpoint else None,
               "r_th": r_th, "window": window, "sequences": {}}
     if database is not None:
-        _evaluate_across(net, sequences, names, read_sequence(database), report, r_th, batch_size)
+        _evaluate_across(net, sequences, names, read_sequence(database), db_name, report, r_th, batch_size)
         write_json(out / "evaluation.json", report)
         _echo(f"wrote {out / 'evaluation.json'}")
         return
@@ -197,19 +198,20 @@ def evaluate(
     _echo(f"wrote {out / 'evaluation.json'}")
 
 
-def _evaluate_across(net, sequences, names, db, report: dict, r_th: float, batch_size: int) -> None:
+def _evaluate_across(net, sequences, names, db, db_name: str, report: dict, r_th: float, batch_size: int) -> None:
     """``pr-model evaluate --database``: each sequence's scans looked up in all of ``db``."""
     from pr_model.eval.across import across_queries, evaluate_across
     from pr_model.eval.protocol import describe_sequence
 
-    report.update({"protocol": "across sequences (pr_model.eval.across)", "database": str(db.root), "window": None})
+    report.update({"protocol": "across sequences (pr_model.eval.across)", "database": str(db.root), "database_name": db_name,
+                   "window": None})
     for seq in sequences:  # a sequence without queries fails before any is described
         across_queries(seq, db, r_th)
     db_desc = describe_sequence(net, db, batch_size, progress=True)
     for seq, name in zip(sequences, names):
         res = evaluate_across(net, seq, db, r_th, database_descriptors=db_desc, batch_size=batch_size, progress=True)
         report["sequences"][name] = res
-        _echo(f"{name} in {db.root.name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  "
+        _echo(f"{name} in {db_name}: recall@1 {res['recall@1']:.3f}  recall@1% {res['recall@1%']:.3f}  "
               f"({res['queries']} queries, {res['database_scans']} database scans)")
 
 

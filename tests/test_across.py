@@ -103,8 +103,14 @@ def test_pr_model_evaluate_with_a_database_looks_each_sequence_up_in_it(site, tm
     assert res.returncode == 0, res.stderr
     assert "november in june: recall@1" in res.stdout and f"({2 * N_ROW} queries, {2 * N_ROW} database scans)" in res.stdout
     report = json.loads((out / "evaluation.json").read_text())
-    assert report["database"] == str(db.root) and report["window"] is None
+    assert report["database"] == str(db.root) and report["database_name"] == "june" and report["window"] is None
     assert report["sequences"]["november"]["queries"] == 2 * N_ROW
+    # two folders of one name are told apart in the report, as within sequences
+    jun, _ = _site(tmp_path / "jun" / "horto")
+    nov, _ = _site(tmp_path / "nov" / "horto", shift=0.25)
+    named = _cli("evaluate", str(nov.root), "--database", str(jun.root), "-m", "scancontext", "--r-th", "2", "-o", str(out))
+    assert named.returncode == 0, named.stderr
+    assert "nov/horto in jun/horto: recall@1" in named.stdout
     # the within-sequence settings do not apply: an error, not silently ignored
     for flag in (["--window", "50"], ["--sweep"]):
         bad = _cli("evaluate", str(q.root), "--database", str(db.root), "-m", "scancontext", *flag, "-o", str(out))
