@@ -87,6 +87,9 @@ def evaluate_across(model, queries: HortoSequence | str | Path, database: HortoS
     :class:`DatasetError` (:func:`across_queries`).
     """
     qs, db, labelled, q_xy, q_lab, db_xy, db_lab = _setup(queries, database)
+    for given, seq, what in ((query_descriptors, qs, "query"), (database_descriptors, db, "database")):
+        if given is not None and len(given) != len(seq):
+            raise ValueError(f"{len(given)} {what} descriptors for the {len(seq)} scans of {seq.root}")
     q = across_queries(qs, db, r_th, stride)
     ks = sorted({int(k) for k in ks})
     k1 = max(1, int(round(0.01 * len(db))))
