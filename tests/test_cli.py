@@ -53,6 +53,7 @@ def test_config_file_and_flags(tmp_path):
     saved = yaml.safe_load((tmp_path / "o" / "simulation.yaml").read_text())["config"]
     assert saved["world"]["kind"] == "polytunnel" and saved["sensor"]["name"] == "os16" and saved["max_scans"] == 3
     assert saved["world"]["foliage"] == 0.25 and saved["world"]["rows"] == 2
+    assert "foliage" in res.stdout and "0.25" in res.stdout  # the summary names a season other than full leaf
     bad = run_cli("simulate", "--foliage", "1.5", "--out", str(tmp_path / "bad"), "-q")
     assert bad.returncode != 0 and "foliage" in bad.stderr and "Traceback" not in bad.stderr
 

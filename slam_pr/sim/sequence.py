@@ -53,9 +53,11 @@ class SimResult:
     mean_points: float  # returns per scan
 
     def summary(self) -> dict:
+        season = {} if self.config.world.foliage >= 1.0 else {"foliage": self.config.world.foliage}
         return {
             "bag": str(self.bag),
             "world": self.config.world.kind,
+            **season,
             "sensor": self.config.sensor.name,
             "laps": self.config.trajectory.laps,
             "scans": self.num_scans,
