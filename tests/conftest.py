@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -11,7 +13,15 @@ from slam_pr.sim.config import SimConfig, TrajectoryParams, WorldParams
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # as the CLI does: no spin-waiting threads
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+
+
+def run_pr_model(*args: str) -> subprocess.CompletedProcess:
+    """``pr-model ARGS`` in a subprocess from the repository root, output captured."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
+    return subprocess.run([sys.executable, "-m", "pr_model.cli", *args], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=120)
 
 # The files that take minutes, costliest first (2026-12-23, 2 cores: 400, 300, 245, 220, 210 s).
 # They run first: `make test` passes --no-loadscope-reorder, so pytest-xdist hands out files in

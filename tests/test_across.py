@@ -4,9 +4,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +13,8 @@ from pr_model.errors import DatasetError
 from pr_model.eval.across import across_queries, evaluate_across
 from pr_model.horto import write_sequence
 from pr_model.models.base import PlaceRecognitionModel
+from tests.conftest import run_pr_model
 
-ROOT = Path(__file__).resolve().parents[1]
 STEP, N_ROW = 0.5, 40  # scans 0.5 m apart along two 20 m rows, 3.5 m apart
 
 
@@ -90,16 +87,10 @@ def test_queries_follow_the_stride_and_sequences_that_do_not_overlap_are_an_erro
         across_queries(far, db, r_th=10.0)
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
-    return subprocess.run([sys.executable, "-m", "pr_model.cli", *args], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=120)
-
-
 def test_pr_model_evaluate_with_a_database_looks_each_sequence_up_in_it(site, tmp_path):
     db, _, q, _ = site
     out = tmp_path / "e"
-    res = _cli("evaluate", str(q.root), "--database", str(db.root), "-m", "scancontext", "--r-th", "2", "-o", str(out))
+    res = run_pr_model("evaluate", str(q.root), "--database", str(db.root), "-m", "scancontext", "--r-th", "2", "-o", str(out))
     assert res.returncode == 0, res.stderr
     assert "november in june: recall@1" in res.stdout and f"({2 * N_ROW} queries, {2 * N_ROW} database scans)" in res.stdout
     report = json.loads((out / "evaluation.json").read_text())
@@ -108,10 +99,10 @@ def test_pr_model_evaluate_with_a_database_looks_each_sequence_up_in_it(site, tm
     # two folders of one name are told apart in the report, as within sequences
     jun, _ = _site(tmp_path / "jun" / "horto")
     nov, _ = _site(tmp_path / "nov" / "horto", shift=0.25)
-    named = _cli("evaluate", str(nov.root), "--database", str(jun.root), "-m", "scancontext", "--r-th", "2", "-o", str(out))
+    named = run_pr_model("evaluate", str(nov.root), "--database", str(jun.root), "-m", "scancontext", "--r-th", "2", "-o", str(out))
     assert named.returncode == 0, named.stderr
     assert "nov/horto in jun/horto: recall@1" in named.stdout
     # the within-sequence settings do not apply: an error, not silently ignored
     for flag in (["--window", "50"], ["--sweep"]):
-        bad = _cli("evaluate", str(q.root), "--database", str(db.root), "-m", "scancontext", *flag, "-o", str(out))
+        bad = run_pr_model("evaluate", str(q.root), "--database", str(db.root), "-m", "scancontext", *flag, "-o", str(out))
         assert bad.returncode == 1 and flag[0] in bad.stderr and "Traceback" not in bad.stderr

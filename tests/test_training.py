@@ -24,6 +24,7 @@ from pr_model.errors import PRModelError
 from pr_model.horto import write_sequence
 from pr_model.models.base import PlaceRecognitionModel
 from pr_model.train.config import TrainConfig
+from tests.conftest import run_pr_model
 
 ROOT = Path(__file__).resolve().parents[1]
 SPACING = 1.0  # m between scans
@@ -390,7 +391,7 @@ def test_queries_whose_only_revisit_is_their_own_pass_are_counted(tmp_path):
                              descriptors=np.random.default_rng(0).normal(size=(len(x), 4)))
     assert wide["own_pass_queries"] == 0 and wide["queries"] > 0
     # and the command line says so
-    cli = _cli("evaluate", str(seq.root), "-m", "scancontext", "--window", str(GAP), "-o", str(tmp_path / "e"))
+    cli = run_pr_model("evaluate", str(seq.root), "-m", "scancontext", "--window", str(GAP), "-o", str(tmp_path / "e"))
     assert cli.returncode == 0, cli.stderr
     assert f"warning: out_and_back: 44 of the {res['queries']} queries have no revisit but their own pass" in cli.stdout
     # beside the paper's figures, recall over the true revisits alone: the return pass's 60
@@ -460,15 +461,9 @@ def test_cross_validate_writes_table_iii(sequences, tmp_path):
 # --- command line -----------------------------------------------------------------------------
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "COLUMNS": "200"}
-    return subprocess.run([sys.executable, "-m", "pr_model.cli", *args], capture_output=True, text=True, env=env,
-                          cwd=ROOT, timeout=120)
-
-
 def test_cli_help_and_a_clear_error_for_an_unknown_setting(sequences, tmp_path):
-    assert _cli("--help").returncode == 0
-    bad = _cli("train", str(sequences[0].root), "--out", str(tmp_path / "run"), "--set", "epoch=3")
+    assert run_pr_model("--help").returncode == 0
+    bad = run_pr_model("train", str(sequences[0].root), "--out", str(tmp_path / "run"), "--set", "epoch=3")
     assert bad.returncode == 1, bad.stderr
     assert "epoch: unknown setting" in bad.stderr and "did you mean 'epochs'" in bad.stderr
     assert "Traceback" not in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
