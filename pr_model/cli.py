@@ -69,6 +69,9 @@ def train(
     epochs: Optional[int] = typer.Option(None, "--epochs", "-e", min=1, help="Number of epochs."),
     mode: Optional[Mode] = typer.Option(None, "--mode", help="lazy (the paper's tuples) or batch_hard (in-batch negatives)."),
     resume: bool = typer.Option(False, "--resume", "-r", help="Continue from OUT/last.pt (same config; --epochs may grow)."),
+    site: list[str] = typer.Option([], "--site", help="DIR,DIR[,...]: training sequences that record one site in one "
+                                   "frame with one segment numbering (another day, another season); their tuples also "
+                                   "pair scans across them. Repeat for each site."),
 ) -> None:
     """Train a model; validation on held-out segments of the training sequences."""
     from pr_model.train.config import TrainConfig, apply_assignments, read_yaml
@@ -90,12 +93,25 @@ def train(
     if mode is not None:
         base["mode"] = mode.value
     cfg = TrainConfig.parse(base, str(config) if config else "settings")
+    sites = [_site(value, data) for value in site]
 
     from pr_model.train.trainer import train as run
 
-    result = run(cfg, data, out, resume=resume, progress=True)
+    result = run(cfg, data, out, sites=sites, resume=resume, progress=True)
     best = "-" if result.best_recall is None else f"{result.best_recall:.3f}"
     _echo(f"trained {cfg.model} for {result.epochs} epochs; best validation recall@1 {best}; checkpoint {result.checkpoint}")
+
+
+def _site(value: str, data: list[Path]) -> list[int]:
+    """``--site DIR,DIR``: the indices of those folders among the training sequences."""
+    resolved = [p.resolve() for p in data]
+    members = []
+    for part in (v.strip() for v in value.split(",")):
+        path = Path(part).resolve()
+        if path not in resolved:
+            raise _error(f"--site {value}: {part} is not one of the training sequences given")
+        members.append(resolved.index(path))
+    return members
 
 
 PRETRAINED_HELP = "The default SPVSoAP3D shipped with pr_model (pr_model.load_pretrained())."

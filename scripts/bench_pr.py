@@ -404,7 +404,7 @@ def train_worker(job: dict[str, Any]) -> dict[str, Any]:
     lazy = cfg.mode == "lazy"
     dataset = TupleDataset(data, model, lazy=lazy, num_negatives=cfg.num_negatives,
                            augment_rotation=cfg.augment_rotation, seed=cfg.seed)
-    sampler = TupleBatchSampler([t.seq for t in tuples], cfg.batch_size, seed=cfg.seed)
+    sampler = TupleBatchSampler(data.tuple_frames, cfg.batch_size, seed=cfg.seed)
     loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=TupleCollate(model), num_workers=0)
     model.train()
     baseline = current_rss_mb()

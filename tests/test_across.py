@@ -87,6 +87,21 @@ def test_queries_follow_the_stride_and_sequences_that_do_not_overlap_are_an_erro
         across_queries(far, db, r_th=10.0)
 
 
+def test_a_subset_of_queries_in_every_nth_database_scan_as_training_validates(site):
+    """Validation on a budget: the queries of row 1 alone, looked up among every 4th June scan.
+    A query is kept only if a June scan within r_th remains, and its 1 % is of those scans."""
+    db, db_xy, q, q_xy = site
+    row1 = np.arange(N_ROW, 2 * N_ROW)
+    res = evaluate_across(Given(), q, db, r_th=0.3, subset=row1, database_stride=4, query_descriptors=q_xy,
+                          database_descriptors=db_xy)
+    kept = [i for i in row1 if np.min(np.linalg.norm(db_xy[::4] - q_xy[i], axis=1)) <= 0.3]
+    assert res["database_scans"] == 2 * N_ROW // 4 and res["queries"] == len(kept) < N_ROW
+    assert res["recall@1"] == 1.0
+    none = evaluate_across(Given(), q, db, r_th=0.3, subset=[2 * N_ROW + 1], query_descriptors=q_xy,
+                           database_descriptors=db_xy)  # a scan 100 m away is no query
+    assert none["queries"] == 0 and np.isnan(none["recall@1"])
+
+
 def test_pr_model_evaluate_with_a_database_looks_each_sequence_up_in_it(site, tmp_path):
     db, _, q, _ = site
     out = tmp_path / "e"

@@ -86,13 +86,15 @@ def _scan(world: np.ndarray, xy: np.ndarray, yaw: float, rng: np.random.Generato
     return (local + np.r_[rng.normal(0, 0.02, 3), 0]).astype(np.float32)
 
 
-def make_sequence(root: Path, seed: int):
+def make_sequence(root: Path, seed: int, *, recording: int = 0, shift: float = 0.0):
+    """A sequence of world ``seed``; another ``recording`` of it samples other points and other
+    noise (another day); ``shift`` (m, along x) moves the whole recording, world and path."""
     xy, yaw = _path()
     world = _world(seed, xy)
-    rng = np.random.default_rng(seed + 1000)
+    rng = np.random.default_rng(seed + 1000 if recording == 0 else [seed + 1000, recording])
     poses = np.tile(np.eye(4), (len(xy), 1, 1))
     poses[:, 0, 0], poses[:, 0, 1], poses[:, 1, 0], poses[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
-    poses[:, :2, 3] = xy
+    poses[:, :2, 3] = xy + [shift, 0.0]
     scans = [_scan(world, p, a, rng) for p, a in zip(xy, yaw)]
     return write_sequence(root, scans, poses, labels=_labels(xy))
 
@@ -207,6 +209,97 @@ def test_one_batch_holds_anchors_positives_then_each_tuples_negatives(sequences)
 
     cloud = np.array([[1.0, 0.0, 0.5, 0.3]], np.float32)
     assert np.allclose(rotate_z90(cloud, 1), [[0.0, 1.0, 0.5, 0.3]]) and np.allclose(rotate_z90(cloud, 4), cloud)
+
+
+@pytest.fixture(scope="module")
+def site(sequences, tmp_path_factory):
+    """SEQA recorded again on another day (other points, other noise), in SEQA's frame."""
+    return make_sequence(tmp_path_factory.mktemp("site") / "SEQA_AGAIN", 1, recording=1)
+
+
+def test_a_site_pairs_scans_of_its_two_recordings_and_holds_out_the_same_places_in_both(sequences, site):
+    from pr_model.models import build_model
+    from pr_model.train.data import TupleCollate, TupleDataset, load_training_data, negative_mask
+
+    cfg = tiny_config()
+    paths = [sequences[0].root, sequences[1].root, site.root]
+    data = load_training_data(paths, cfg.tuple_params(), val_fraction=0.25, seed=3, sites=[[0, 2]])
+    first, other, again = data.sequences
+    assert first.frame == again.frame != other.frame and first.site == ["SEQA_AGAIN"] and not other.site
+    # the site's held-out places are the same in both recordings (none reaches training through the other)
+    assert (first.val_segments == again.val_segments).all() and len(first.val_segments) == 1
+    for s in data.sequences:
+        for t in s.tuples:
+            p = s if t.positive_seq is None else data.sequences[t.positive_seq]
+            assert not np.isin(np.r_[s.labels[t.anchor], p.labels[t.positive], s.labels[t.negatives]], s.val_segments).any()
+            assert p.labels[t.positive] == s.labels[t.anchor]
+            assert np.linalg.norm(p.seq.positions[t.positive, :2] - s.seq.positions[t.anchor, :2]) <= cfg.pos_radius
+    across = [t for t in first.tuples if t.positive_seq is not None]
+    assert across and {t.positive_seq for t in across} == {2} and first.summary()["tuples_across"] == len(across)
+    assert not any(t.positive_seq is not None for t in other.tuples)
+    # an across tuple's positive is read from the other recording, and the batch is one frame
+    model = build_model("spvsoap3d", **TINY)
+    dataset = TupleDataset(data, model, lazy=False, num_negatives=2, augment_rotation=False, seed=0)
+    ids = [i for i, t in enumerate(dataset.tuples) if t.seq == 0 and t.positive_seq == 2][::4]
+    ids += [i for i, t in enumerate(dataset.tuples) if t.seq == 2 and t.positive_seq is None][::4]
+    t = dataset.tuples[ids[0]]
+    whole = build_model("spvsoap3d", **{**TINY, "num_points": 10_000})  # samples every point: no draw
+    item = TupleDataset(data, whole, lazy=False, num_negatives=2, augment_rotation=False, seed=0)[ids[0]]
+    assert np.allclose(item["xy"][1], site.positions[t.positive, :2])
+    voxels = lambda cloud: np.unique(cloud[0].numpy(), axis=0)  # noqa: E731
+    assert np.array_equal(voxels(item["items"][1]), voxels(whole.preprocess(site.read_scan(t.positive))))
+    assert not np.array_equal(voxels(item["items"][1]), voxels(whole.preprocess(sequences[0].read_scan(t.positive))))
+    batch = TupleCollate(model)([dataset[i] for i in ids])
+    assert (batch["frame"] == first.frame).all()
+    mask = negative_mask(batch, cfg.neg_radius)
+    b = batch["size"]
+    n_first = sum(dataset.tuples[i].seq == 0 for i in ids)
+    assert mask[:n_first, n_first:b].any()  # a scan of the other recording is a negative of this one's anchors
+    # the sampler never mixes frames
+    from pr_model.train.data import TupleBatchSampler
+
+    frames = np.array(data.tuple_frames)
+    for plan in TupleBatchSampler(data.tuple_frames, 8, seed=0).plan(0):
+        assert len(set(frames[plan])) == 1
+
+
+def test_recordings_that_do_not_share_a_frame_are_not_a_site(sequences, tmp_path):
+    from pr_model.errors import DatasetError
+    from pr_model.train.data import load_training_data
+
+    params = tiny_config().tuple_params()
+    away = make_sequence(tmp_path / "SEQA_ELSEWHERE", 1, recording=1, shift=500.0)
+    with pytest.raises(DatasetError, match="share one frame"):
+        load_training_data([sequences[0].root, away.root], params, sites=[[0, 1]])
+    with pytest.raises(PRModelError, match="at least two"):
+        load_training_data([sequences[0].root, away.root], params, sites=[[0, 0]])
+    with pytest.raises(PRModelError, match="two sites"):
+        load_training_data([sequences[0].root, sequences[1].root, away.root], params, sites=[[0, 1], [1, 2]])
+
+
+def test_training_a_site_validates_each_recording_in_the_other(sequences, site, tmp_path):
+    run = tmp_path / "run"
+    done = run_pr_model("train", str(sequences[0].root), str(site.root), "--out", str(run), "--set", "model=spvsoap3d",
+                        *[f"--set=model_config.{k}={v}" for k, v in TINY.items()], "--set", f"revisit_gap={GAP}",
+                        "--set", "max_tuples_per_epoch=16", "--set", "val_stride=3", "--set", "device=cpu",
+                        "--mode", "batch_hard", "--epochs", "1", "--site", f"{sequences[0].root},{site.root}")
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "(across recordings" in done.stderr  # the console reports it beside the pooled recall
+    history = json.loads((run / "history.json").read_text())
+    val = history["epochs"][0]["val"]
+    assert set(val["across"]) == {"SEQA in SEQA_AGAIN", "SEQA_AGAIN in SEQA"}
+    assert all(r["queries"] > 0 and 0 <= r["recall@1"] <= 1 for r in val["across"].values())
+    within = sum(r["queries"] for r in val["sequences"].values())
+    assert val["queries"] == within + sum(r["queries"] for r in val["across"].values())
+    assert [d["site"] for d in history["data"]] == [["SEQA_AGAIN"], ["SEQA"]]
+    assert all(d["tuples_across"] > 0 for d in history["data"])
+    # a resume must name the same site; a folder that is not trained on is refused
+    again = run_pr_model("train", str(sequences[0].root), str(site.root), "--out", str(run), "--resume", "--epochs", "2")
+    assert again.returncode == 1 and "sites" in again.stderr, again.stderr[-2000:]
+    bad = run_pr_model("train", str(sequences[0].root), "--out", str(tmp_path / "bad"), "--site",
+                       f"{sequences[0].root},{site.root}")
+    assert bad.returncode == 1 and "is not one of the training sequences" in bad.stderr
+    assert "Traceback" not in bad.stderr
 
 
 def test_resume_continues_from_the_last_epoch(sequences, tmp_path):

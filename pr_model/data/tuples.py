@@ -10,6 +10,10 @@ Negatives are scans in another segment AND farther than ``neg_radius`` (10 m) fr
 farthest (hard and easy ones, as the reference spreads them), which is deterministic.
 Scans outside every segment (label -1) are never anchors, positives or negatives.
 
+Across recordings (:func:`build_cross_triplets`, not in the paper): where two sequences record
+one site in one frame with one segment numbering, an anchor of one takes its positives from the
+other, so that training pairs two days or two seasons of the same place.
+
 Loop ground truth for evaluation (``loop_ground_truth``): a query is a scan that has a
 same-segment scan within ``loop_range`` (10 m) among the scans more than ``revisit_gap``
 earlier; its positives are all of those.
@@ -60,9 +64,34 @@ def earlier_neighbours(positions: np.ndarray, labels: np.ndarray, radius: float,
 
 def build_triplets(positions: np.ndarray, labels: np.ndarray, params: TupleParams = TupleParams()) -> Triplets:
     """Tuples (anchor, positives sorted nearest first, negatives) for one sequence."""
-    xy = _xy(positions)
-    labels = np.asarray(labels)
     candidates = earlier_neighbours(positions, labels, params.pos_radius, params.revisit_gap)
+    return _assemble(_xy(positions), np.asarray(labels), candidates, _xy(positions), params)
+
+
+def build_cross_triplets(positions: np.ndarray, labels: np.ndarray, other_positions: np.ndarray,
+                         other_labels: np.ndarray, params: TupleParams = TupleParams()) -> Triplets:
+    """Tuples of one sequence whose positives come from ``other``, another recording of the same
+    site in the same frame and with the same segment ids (another day, another season).
+
+    Anchor i of this sequence, spaced as in :func:`build_triplets`; its positives are the scans
+    of ``other`` within ``pos_radius`` (2-D) in its segment, nearest first (indices into
+    ``other``; no revisit gap: the other recording is the revisit); its negatives come from this
+    sequence, as in :func:`build_triplets`."""
+    xy, lab = _xy(positions), np.asarray(labels)
+    oxy, olab = _xy(other_positions), np.asarray(other_labels)
+    candidates = []
+    for i in range(len(xy)):
+        if lab[i] < 0:
+            candidates.append(np.zeros(0, dtype=np.int64))
+            continue
+        d = np.linalg.norm(oxy - xy[i], axis=1)
+        candidates.append(np.flatnonzero((d <= params.pos_radius) & (olab == lab[i])))
+    return _assemble(xy, lab, candidates, oxy, params)
+
+
+def _assemble(xy: np.ndarray, labels: np.ndarray, candidates: list[np.ndarray], positive_xy: np.ndarray,
+              params: TupleParams) -> Triplets:
+    """Spaced anchors with positive ``candidates`` (indices into ``positive_xy``) and negatives."""
     anchors, positives, negatives = [], [], []
     last = None
     for i, pos in enumerate(candidates):
@@ -77,7 +106,7 @@ def build_triplets(positions: np.ndarray, labels: np.ndarray, params: TupleParam
         pool = pool[np.argsort(d[pool], kind="stable")]
         pick = np.unique(np.linspace(0, len(pool) - 1, min(params.num_negatives, len(pool))).round().astype(int))
         anchors.append(i)
-        positives.append(pos[np.argsort(d[pos], kind="stable")])
+        positives.append(pos[np.argsort(np.linalg.norm(positive_xy[pos] - xy[i], axis=1), kind="stable")])
         negatives.append(pool[pick])
         last = i
     return Triplets(np.asarray(anchors, dtype=np.int64), positives, negatives)

@@ -24,14 +24,23 @@ with the run's seed, preferring segments that hold validation queries. Then:
   :mod:`pr_model.eval.metrics` (it holds training-segment scans too: the query must not retrieve
   them, and in deployment it would not be able to avoid them either).
 
+Sites (``sites``: groups of sequences recording one site in one frame with one segment
+numbering, e.g. the same rows in June and in November). Within a site each sequence also gets
+tuples whose positive comes from another of its recordings
+(:func:`pr_model.data.tuples.build_cross_triplets`), the held-out segments are drawn once for the
+whole site (so no held-out place is seen in training through another recording), and validation
+adds, for each ordered pair of its recordings, the held-out scans of one looked up among the
+scans of the other (:func:`pr_model.eval.across.evaluate_across`).
+
 Batches. :class:`TupleDataset` returns the preprocessed clouds of one tuple (anchor, positive,
 and in lazy mode ``num_negatives`` negatives) after augmentation (rotation about z by a random
 multiple of 90 degrees, drawn independently per cloud), with the segment label and 2-D position
 of each cloud. :class:`TupleCollate` stacks all clouds of a batch into ONE model batch, ordered
 anchors (B), positives (B), negatives (B x K, tuple by tuple), so the network runs once per step.
-:class:`TupleBatchSampler` draws every batch from one sequence, because positions and segment
-ids are only comparable within a sequence: the in-batch negatives of ``batch_hard`` mode are the
-other clouds of the batch in another segment AND farther than ``neg_radius`` (:func:`negative_mask`).
+:class:`TupleBatchSampler` draws every batch from one frame (a sequence, or a site), because
+positions and segment ids are only comparable within it: the in-batch negatives of
+``batch_hard`` mode are the other clouds of the batch in another segment AND farther than
+``neg_radius`` (:func:`negative_mask`).
 """
 
 from __future__ import annotations
@@ -46,7 +55,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset, Sampler
 
-from pr_model.data.tuples import TupleParams, build_triplets, loop_ground_truth
+from pr_model.data.tuples import TupleParams, build_cross_triplets, build_triplets, loop_ground_truth
 from pr_model.errors import DatasetError, PRModelError
 from pr_model.horto import HortoSequence, Triplets, read_sequence, read_triplets
 
@@ -81,8 +90,11 @@ class TrainTuple:
     seq: int
     anchor: int
     positive: int
-    """The closest positive (2-D) outside the held-out segments."""
+    """The closest positive (2-D) outside the held-out segments, a scan of ``positive_seq``."""
     negatives: np.ndarray
+    positive_seq: int | None = None
+    """The sequence the positive comes from: None for ``seq`` itself, else another recording of
+    its site."""
 
 
 @dataclass
@@ -97,13 +109,20 @@ class TrainingSequence:
     val_segments: np.ndarray
     val_queries: np.ndarray
     tuples: list[TrainTuple] = field(default_factory=list)
+    frame: int = 0
+    """Sequences with the same frame share positions and segment ids: its own index, or the
+    first index of its site."""
+    site: list[str] = field(default_factory=list)
+    """The names of the other recordings of its site (none outside a site)."""
 
     def summary(self) -> dict[str, Any]:
         segments = np.unique(self.labels[self.labels >= 0])
+        cross = sum(t.positive_seq is not None for t in self.tuples)
         return {
             "name": self.name, "path": str(self.seq.root), "scans": len(self.seq), "segments": segments.tolist(),
             "val_segments": self.val_segments.tolist(), "tuples_total": int(len(self.triplets.anchors)),
             "tuples_train": len(self.tuples), "val_queries": int(len(self.val_queries)), "tuple_source": self.tuple_source,
+            "site": self.site, "tuples_across": cross,
         }
 
 
@@ -114,6 +133,15 @@ class TrainingData:
     @property
     def tuples(self) -> list[TrainTuple]:
         return [t for s in self.sequences for t in s.tuples]
+
+    @property
+    def tuple_frames(self) -> list[int]:
+        """The frame of each of :attr:`tuples`: batches are drawn from one frame."""
+        return [s.frame for s in self.sequences for _ in s.tuples]
+
+    def site_pairs(self) -> list[tuple[TrainingSequence, TrainingSequence]]:
+        """Every ordered pair of two recordings of one site."""
+        return [(a, b) for a in self.sequences for b in self.sequences if a is not b and a.frame == b.frame]
 
     def summary(self) -> list[dict[str, Any]]:
         return [s.summary() for s in self.sequences]
@@ -159,44 +187,94 @@ def choose_validation_segments(labels: np.ndarray, query_labels: np.ndarray, fra
 
 
 def split_tuples(index: int, triplets: Triplets, positions: np.ndarray, labels: np.ndarray,
-                 val_segments: np.ndarray, neg_radius: float | None = None) -> list[TrainTuple]:
+                 val_segments: np.ndarray, neg_radius: float | None = None, *,
+                 positives_from: tuple[int, np.ndarray, np.ndarray] | None = None) -> list[TrainTuple]:
     """Training tuples with no cloud in ``val_segments`` (see the module docstring).
 
     Positives outside the anchor's segment, and negatives inside it or within ``neg_radius``
-    (2-D), are dropped too: a no-op for built tuples, a guard for shipped files."""
+    (2-D), are dropped too: a no-op for built tuples, a guard for shipped files.
+    ``positives_from``: (index, positions, labels) of the sequence the positives index into,
+    when it is another recording of the site."""
     xy = np.asarray(positions, dtype=np.float64)[:, :2]
     usable = (labels >= 0) & ~np.isin(labels, val_segments)
+    pos_seq, pos_xy, pos_labels, pos_usable = None, xy, labels, usable
+    if positives_from is not None:
+        pos_seq, pos_positions, pos_labels = positives_from
+        pos_xy = np.asarray(pos_positions, dtype=np.float64)[:, :2]
+        pos_usable = (pos_labels >= 0) & ~np.isin(pos_labels, val_segments)
     out = []
     for a, pos, neg in zip(triplets.anchors, triplets.positives, triplets.negatives):
         if not usable[a]:
             continue
-        pos = pos[usable[pos] & (labels[pos] == labels[a])]
+        pos = pos[pos_usable[pos] & (pos_labels[pos] == labels[a])]
         keep = usable[neg] & (labels[neg] != labels[a])
         if neg_radius is not None:
             keep &= np.linalg.norm(xy[neg] - xy[a], axis=1) > neg_radius
         neg = neg[keep]
         if len(pos) == 0 or len(neg) == 0:
             continue
-        closest = pos[np.argmin(np.linalg.norm(xy[pos] - xy[a], axis=1))]
-        out.append(TrainTuple(index, int(a), int(closest), np.asarray(neg, np.int64)))
+        closest = pos[np.argmin(np.linalg.norm(pos_xy[pos] - xy[a], axis=1))]
+        out.append(TrainTuple(index, int(a), int(closest), np.asarray(neg, np.int64), pos_seq))
     return out
 
 
+def _site_frames(count: int, sites: Sequence[Sequence[int]]) -> list[int]:
+    """The frame of each of ``count`` sequences given ``sites`` (groups of their indices)."""
+    frames = list(range(count))
+    seen: set[int] = set()
+    for site in sites:
+        members = sorted({int(i) for i in site})
+        if len(set(members)) < 2:
+            raise PRModelError(f"a site needs at least two different sequences, got {members}")
+        for i in members:
+            if not 0 <= i < count:
+                raise PRModelError(f"site {members}: no training sequence {i} (there are {count})")
+            if i in seen:
+                raise PRModelError(f"sequence {i} is in two sites: a sequence has one frame")
+            seen.add(i)
+            frames[i] = min(members)
+    return frames
+
+
 def load_training_data(data_dirs: Sequence[str | Path], params: TupleParams, *, val_fraction: float = 0.2,
-                       val_r_th: float = 10.0, seed: int = 0) -> TrainingData:
-    """Open each sequence, get its tuples and split its segments into training and validation."""
+                       val_r_th: float = 10.0, seed: int = 0, sites: Sequence[Sequence[int]] = ()) -> TrainingData:
+    """Open each sequence, get its tuples and split its segments into training and validation.
+
+    ``sites``: groups of indices into ``data_dirs`` that record one site (see the module
+    docstring); each sequence is in one site at most."""
+    names = sequence_names(data_dirs)
+    frames = _site_frames(len(data_dirs), sites)
+    seqs = [read_sequence(path) for path in data_dirs]
+    labels = [sequence_labels(seq) for seq in seqs]
+    queries = [loop_ground_truth(seq.positions, lab, val_r_th, params.revisit_gap).anchors
+               for seq, lab in zip(seqs, labels)]
+    # The split of a sequence depends on the seed and its position in the list only; a site's on
+    # the seed and the position of its first sequence.
+    val_segments = {}
+    for frame in sorted(set(frames)):
+        members = [i for i, f in enumerate(frames) if f == frame]
+        rng = np.random.default_rng([seed, frame])
+        all_labels = np.concatenate([labels[i] for i in members])
+        query_labels = np.concatenate([labels[i][queries[i]] for i in members])
+        val_segments[frame] = choose_validation_segments(all_labels, query_labels, val_fraction, rng)
     sequences = []
-    for index, (path, name) in enumerate(zip(data_dirs, sequence_names(data_dirs))):
-        seq = read_sequence(path)
-        labels = sequence_labels(seq)
+    for index, (seq, name) in enumerate(zip(seqs, names)):
+        held = val_segments[frames[index]]
         triplets, source = sequence_tuples(seq, params)
-        queries = loop_ground_truth(seq.positions, labels, val_r_th, params.revisit_gap).anchors
-        # The split of a sequence depends on the seed and its position in the list only.
-        rng = np.random.default_rng([seed, index])
-        val_segments = choose_validation_segments(labels, labels[queries], val_fraction, rng)
-        val_queries = queries[np.isin(labels[queries], val_segments)]
-        ts = TrainingSequence(name, seq, labels, triplets, source, val_segments, val_queries)
-        ts.tuples = split_tuples(index, triplets, seq.positions, labels, val_segments, params.neg_radius)
+        val_queries = queries[index][np.isin(labels[index][queries[index]], held)]
+        ts = TrainingSequence(name, seq, labels[index], triplets, source, held, val_queries, frame=frames[index])
+        ts.tuples = split_tuples(index, triplets, seq.positions, labels[index], held, params.neg_radius)
+        for other in (i for i, f in enumerate(frames) if f == frames[index] and i != index):
+            ts.site.append(names[other])
+            cross = build_cross_triplets(seq.positions, labels[index], seqs[other].positions, labels[other], params)
+            found = split_tuples(index, cross, seq.positions, labels[index], held, params.neg_radius,
+                                 positives_from=(other, seqs[other].positions, labels[other]))
+            if not found:
+                raise DatasetError(f"{seq.root} and {seqs[other].root} are given as one site, but no scan of the first "
+                                   f"has a scan of the second within pos_radius = {params.pos_radius:g} m in its "
+                                   "segment (outside the held-out segments): do the two share one frame and one "
+                                   "segment numbering?")
+            ts.tuples += found
         sequences.append(ts)
     return TrainingData(sequences)
 
@@ -246,31 +324,34 @@ class TupleDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, Any]:
         t = self.tuples[i]
         rng = np.random.default_rng([self.seed, self.epoch, i])
-        scans = [t.anchor, t.positive]
-        if self.lazy:
-            scans += self.negatives_of(t, rng).tolist()
         s = self.data.sequences[t.seq]
+        p = s if t.positive_seq is None else self.data.sequences[t.positive_seq]
+        scans = [(s, t.anchor), (p, t.positive)]
+        if self.lazy:
+            scans += [(s, int(j)) for j in self.negatives_of(t, rng)]
         items = []
-        for j in scans:
-            points = s.seq.read_scan(j)
+        for src, j in scans:
+            points = src.seq.read_scan(j)
             if self.augment_rotation:
                 points = rotate_z90(points, rng.integers(4))
             items.append(self.model.preprocess(points, train=True, rng=rng))
-        idx = np.asarray(scans, np.int64)
-        return {"items": items, "seq": t.seq, "labels": s.labels[idx], "xy": s.seq.positions[idx, :2]}
+        labels = np.array([src.labels[j] for src, j in scans], np.int64)
+        xy = np.array([src.seq.positions[j, :2] for src, j in scans], np.float64)
+        return {"items": items, "frame": s.frame, "labels": labels, "xy": xy}
 
 
 class TupleBatchSampler(Sampler[list[int]]):
-    """Batches of ``batch_size`` tuple indices, each from ONE sequence, in a random order per epoch.
+    """Batches of ``batch_size`` tuple indices, each from ONE frame (``tuple_frames``: a sequence,
+    or a site), in a random order per epoch.
 
     ``max_tuples`` caps the tuples drawn per epoch (a random subset). Under torchrun each rank
     takes every ``world_size``-th batch; the list is padded by repetition to a multiple of
     ``world_size`` so that every rank takes the same number of steps (DDP needs that).
     """
 
-    def __init__(self, tuple_seqs: Sequence[int], batch_size: int, *, seed: int = 0, max_tuples: int | None = None,
+    def __init__(self, tuple_frames: Sequence[int], batch_size: int, *, seed: int = 0, max_tuples: int | None = None,
                  rank: int = 0, world_size: int = 1) -> None:
-        self.tuple_seqs = np.asarray(tuple_seqs, np.int64)
+        self.tuple_frames = np.asarray(tuple_frames, np.int64)
         self.batch_size, self.seed, self.max_tuples = batch_size, seed, max_tuples
         self.rank, self.world_size = rank, world_size
         self.epoch = 0
@@ -280,12 +361,12 @@ class TupleBatchSampler(Sampler[list[int]]):
 
     def plan(self, epoch: int) -> list[list[int]]:
         rng = np.random.default_rng([self.seed, epoch, 7])
-        chosen = rng.permutation(len(self.tuple_seqs))
+        chosen = rng.permutation(len(self.tuple_frames))
         if self.max_tuples is not None:
             chosen = chosen[: self.max_tuples]
         batches = []
-        for s in np.unique(self.tuple_seqs[chosen]):
-            mine = chosen[self.tuple_seqs[chosen] == s]
+        for f in np.unique(self.tuple_frames[chosen]):
+            mine = chosen[self.tuple_frames[chosen] == f]
             batches += [mine[i : i + self.batch_size].tolist() for i in range(0, len(mine), self.batch_size)]
         batches = [batches[i] for i in rng.permutation(len(batches))]
         if self.world_size > 1 and batches:
@@ -302,10 +383,10 @@ class TupleBatchSampler(Sampler[list[int]]):
 
 
 class TupleCollate:
-    """Items -> one model batch: ``{"clouds", "size" (B), "negatives" (K), "seq", "labels", "xy"}``.
+    """Items -> one model batch: ``{"clouds", "size" (B), "negatives" (K), "frame", "labels", "xy"}``.
 
     ``clouds`` are ordered anchors, positives, then the K negatives of each tuple in turn;
-    ``seq``, ``labels`` and ``xy`` (m, 2-D) are per cloud in the same order.
+    ``frame``, ``labels`` and ``xy`` (m, 2-D) are per cloud in the same order.
     """
 
     def __init__(self, model) -> None:
@@ -319,7 +400,7 @@ class TupleCollate:
             "clouds": self.model.collate([items[i]["items"][c] for i, c in order]),
             "size": b,
             "negatives": k,
-            "seq": torch.tensor([items[i]["seq"] for i, _ in order], dtype=torch.long),
+            "frame": torch.tensor([items[i]["frame"] for i, _ in order], dtype=torch.long),
             "labels": torch.tensor(np.array([items[i]["labels"][c] for i, c in order]), dtype=torch.long),
             "xy": torch.tensor(np.array([items[i]["xy"][c] for i, c in order]), dtype=torch.float64),
         }
@@ -327,13 +408,13 @@ class TupleCollate:
 
 def negative_mask(batch: dict[str, Any], neg_radius: float) -> torch.Tensor:
     """(B, 2B) True where cloud j of [anchors; positives] is a valid negative of anchor i: same
-    sequence, both in a segment, different segments and farther than ``neg_radius`` (2-D)."""
+    frame, both in a segment, different segments and farther than ``neg_radius`` (2-D)."""
     b = batch["size"]
-    seq, labels, xy = batch["seq"][: 2 * b], batch["labels"][: 2 * b], batch["xy"][: 2 * b]
+    frame, labels, xy = batch["frame"][: 2 * b], batch["labels"][: 2 * b], batch["xy"][: 2 * b]
     far = torch.cdist(xy[:b], xy) > neg_radius
     other = labels[:b, None] != labels[None, :]
-    same_seq = seq[:b, None] == seq[None, :]
-    return far & other & same_seq & (labels[None, :] >= 0) & (labels[:b, None] >= 0)
+    same_frame = frame[:b, None] == frame[None, :]
+    return far & other & same_frame & (labels[None, :] >= 0) & (labels[:b, None] >= 0)
 
 
 __all__ = [

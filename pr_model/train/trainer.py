@@ -6,13 +6,14 @@ held-out TEST sequence and kept the checkpoint that scored best there, so its re
 recall was selected on the test data (a leak). Here validation uses only the training
 sequences: a fraction of each one's segments is held out (no cloud of them is trained on, see
 :mod:`pr_model.train.data`) and recall@1 / recall@1% are measured on their loop queries against
-the whole earlier sequence. ``best.pt`` is chosen by that validation recall@1; the test
+the whole earlier sequence; for sequences given as one site, also the held-out scans of each
+looked up among the scans of the others. ``best.pt`` is chosen by that validation recall@1; the test
 sequence is touched only by the evaluation (:mod:`pr_model.eval.protocol`).
 
 Modes. ``lazy`` is the paper's LazyTriplet: each tuple is an anchor, its closest positive and
 ``num_negatives`` (20) negatives, and only the hardest negative counts (2 + 20 forwards per
 tuple). ``batch_hard`` is a cheaper variant: a step holds ``batch_size`` (anchor, positive) pairs
-from one sequence and the hardest negative of each anchor is taken among the other clouds of the
+from one sequence (or site) and the hardest negative of each anchor is taken among the other clouds of the
 step that are valid negatives (another segment and farther than ``neg_radius``): 2 forwards per
 tuple, but the negatives are whatever else the batch holds, not 20 chosen per tuple.
 
@@ -40,6 +41,7 @@ from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from pr_model.atomic import atomic_write_text
@@ -165,7 +167,7 @@ class _Display:
     def initial(self, val: dict[str, Any]) -> None:
         r1 = val.get("recall@1")
         if self.console is not None and r1 is not None and math.isfinite(r1):
-            self.console.print(f"before training: val R@1 {r1:.3f}", highlight=False)
+            self.console.print(f"before training: val R@1 {r1:.3f}{_across(val)}", highlight=False)
         if self.fn is not None:
             self.fn({"event": "initial", "val": val})
 
@@ -176,33 +178,63 @@ class _Display:
             self.bar.update(self.task, val=self.val)
         if self.console is not None:
             self.console.print(
-                f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, val R@1 {self.val}, "
+                f"epoch {entry['epoch']}: loss {entry['loss']:.4f}, val R@1 {self.val}{_across(entry.get('val', {}))}, "
                 f"{entry['tuples_per_s']:.1f} tuples/s", highlight=False)
         if self.fn is not None:
             self.fn({"event": "epoch", **entry})
 
 
+def _across(val: dict[str, Any]) -> str:
+    r = val.get("across_recall@1")
+    return "" if r is None or not math.isfinite(r) else f" (across recordings {r:.3f})"
+
+
 def validate(model, data, config: TrainConfig, batch_size: int) -> dict[str, Any]:
-    """Validation recall@1 and recall@1% pooled over the held-out queries of all sequences."""
-    per_seq, hits1, hits1p, total = {}, 0.0, 0.0, 0
-    for s in data.sequences:
-        if len(s.val_queries) == 0:
-            continue
-        r = evaluate_sequence(model, s.seq, config.val_r_th, config.revisit_gap, (1,), queries=s.val_queries,
-                              stride=config.val_stride, batch_size=batch_size)
-        per_seq[s.name] = {"recall@1": r["recall@1"], "recall@1%": r["recall@1%"], "queries": r["queries"]}
+    """Validation recall@1 and recall@1% pooled over the held-out queries of all sequences, and
+    over those looked up in another recording of their site (``across``, keyed "QUERIES in DB")."""
+    from pr_model.eval.across import evaluate_across
+
+    per_seq, across, hits1, hits1p, total = {}, {}, 0.0, 0.0, 0
+
+    def add(r: dict[str, Any]) -> dict[str, Any]:
+        nonlocal hits1, hits1p, total
         if r["queries"]:
             hits1 += r["recall@1"] * r["queries"]
             hits1p += r["recall@1%"] * r["queries"]
             total += r["queries"]
-    if total == 0:
-        return {"recall@1": math.nan, "recall@1%": math.nan, "queries": 0, "sequences": per_seq}
-    return {"recall@1": hits1 / total, "recall@1%": hits1p / total, "queries": total, "sequences": per_seq}
+        return {"recall@1": r["recall@1"], "recall@1%": r["recall@1%"], "queries": r["queries"]}
+
+    for s in data.sequences:
+        if len(s.val_queries):
+            per_seq[s.name] = add(evaluate_sequence(model, s.seq, config.val_r_th, config.revisit_gap, (1,),
+                                                    queries=s.val_queries, stride=config.val_stride,
+                                                    batch_size=batch_size))
+    for a, b in data.site_pairs():
+        held = np.flatnonzero(np.isin(a.labels, a.val_segments))
+        if len(held):
+            across[f"{a.name} in {b.name}"] = add(evaluate_across(
+                model, a.seq, b.seq, config.val_r_th, (1,), stride=config.val_stride, subset=held,
+                database_stride=config.val_stride, batch_size=batch_size))
+    out: dict[str, Any] = {"recall@1": math.nan, "recall@1%": math.nan, "queries": 0}
+    if total:
+        out = {"recall@1": hits1 / total, "recall@1%": hits1p / total, "queries": total}
+    out["sequences"] = per_seq
+    if across:
+        out["across"] = across
+        n = sum(r["queries"] for r in across.values())
+        out["across_recall@1"] = (sum(r["recall@1"] * r["queries"] for r in across.values() if r["queries"]) / n
+                                  if n else math.nan)
+    return out
 
 
 def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path], out_dir: str | Path, *,
-          resume: bool = False, progress: bool | Progress | None = None) -> TrainResult:
+          sites: Sequence[Sequence[int]] = (), resume: bool = False,
+          progress: bool | Progress | None = None) -> TrainResult:
     """Train ``config.model`` on the sequences in ``data_dirs``; results in ``out_dir``.
+
+    ``sites``: groups of indices into ``data_dirs`` that record one site in one frame with one
+    segment numbering; their tuples also pair a scan of one with a scan of another
+    (:mod:`pr_model.train.data`, "Sites").
 
     ``resume=True`` continues from ``out_dir/last.pt`` (same config except :data:`RESUMABLE`;
     raising ``epochs`` trains longer). Without it an ``out_dir`` that already holds a run is an
@@ -238,14 +270,18 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
     try:
         device = ctx.device
         data = load_training_data(data_dirs, config.tuple_params(), val_fraction=config.val_fraction,
-                                  val_r_th=config.val_r_th, seed=config.seed)
+                                  val_r_th=config.val_r_th, seed=config.seed, sites=sites)
         tuples = data.tuples
+        site_names = _site_names(data)
         if ckpt is not None:
             before = ckpt.get("meta", {}).get("sequences")
             now = [s.name for s in data.sequences]
             if before is not None and list(before) != now:
                 raise PRModelError(f"{last_path}: was trained on {', '.join(before)}, not {', '.join(now)}; "
                                    "resume with the same sequences, or start a new run")
+            if ckpt.get("meta", {}).get("sites", []) != site_names:
+                raise PRModelError(f"{last_path}: was trained with sites {ckpt['meta'].get('sites', [])}, not "
+                                   f"{site_names}; resume with the same sites, or start a new run")
         if not tuples:
             raise PRModelError("no training tuples: the sequences have no revisit within pos_radius in the same "
                                "segment with a negative outside the held-out segments")
@@ -289,7 +325,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
         clouds_per_tuple = 2 + (config.num_negatives if lazy else 0)
         dataset = TupleDataset(data, model, lazy=lazy, num_negatives=config.num_negatives,
                                augment_rotation=config.augment_rotation, seed=config.seed)
-        sampler = TupleBatchSampler([t.seq for t in tuples], config.batch_size, seed=config.seed,
+        sampler = TupleBatchSampler(data.tuple_frames, config.batch_size, seed=config.seed,
                                     max_tuples=config.max_tuples_per_epoch, rank=ctx.rank, world_size=ctx.world)
         loader = DataLoader(dataset, batch_sampler=sampler, collate_fn=TupleCollate(model),
                             num_workers=config.workers, pin_memory=device.type == "cuda")
@@ -362,7 +398,8 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
                     val = validate(model, data, config, describe_batch)
                     entry["val"] = val
                     entry["val_seconds"] = time.perf_counter() - t1
-                    meta = {"train_config": config.to_dict(), "val": json_safe(val), "sequences": [s.name for s in data.sequences]}
+                    meta = {"train_config": config.to_dict(), "val": json_safe(val),
+                            "sequences": [s.name for s in data.sequences], "sites": site_names}
                     improved = math.isfinite(val["recall@1"]) and val["recall@1"] > best
                     if improved:
                         best, best_epoch = val["recall@1"], epoch + 1
@@ -388,6 +425,12 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
             import torch.distributed as dist
 
             dist.destroy_process_group()
+
+
+def _site_names(data) -> list[list[str]]:
+    """The sites as lists of sequence names, in the order of the sequences."""
+    frames = sorted({s.frame for s in data.sequences if s.site})
+    return [[s.name for s in data.sequences if s.frame == f] for f in frames]
 
 
 __all__ = ["RESUMABLE", "TrainResult", "train", "validate"]
