@@ -151,8 +151,10 @@ def cmd_compare(args: argparse.Namespace) -> None:
     from pr_model.models import build_model
 
     models = {}
-    if "spvsoap3d" in args.models:
-        models["default SPVSoAP3D"] = trained = load_model(args.checkpoint)
+    trained = load_model(args.checkpoint)
+    if "default" in args.models:
+        models["default SPVSoAP3D"] = trained
+    if "untrained" in args.models:
         torch.manual_seed(0)  # any initialisation is "untrained"; this one is reproducible
         models["untrained SPVSoAP3D"] = build_model(trained.name, **trained.config).eval()
     if "scancontext" in args.models:
@@ -196,8 +198,10 @@ def main() -> None:
     p.add_argument("--root", type=Path, default=Path("out/default_model"))
     p.add_argument("--checkpoint", type=Path, default=ROOT / "pr_model" / "weights" / "spvsoap3d_default.pt")
     p.add_argument("--out", type=Path, default=Path("out/default_model/compare"))
-    p.add_argument("--models", nargs="+", default=["spvsoap3d", "scancontext"], choices=["spvsoap3d", "scancontext"],
-                   help="spvsoap3d: the default model and the same network untrained")
+    p.add_argument("--models", nargs="+", default=["default", "untrained", "scancontext"],
+                   choices=["default", "untrained", "scancontext"],
+                   help="default: --checkpoint; untrained: its network at its initial weights (seed 0); models "
+                        "left out keep their figures from an earlier compare.json in --out")
     args = parser.parse_args()
     {"data": cmd_data, "train": cmd_train, "compare": cmd_compare}[args.step](args)
 
