@@ -139,6 +139,11 @@ class TrainingData:
         """The frame of each of :attr:`tuples`: batches are drawn from one frame."""
         return [s.frame for s in self.sequences for _ in s.tuples]
 
+    def site_names(self) -> list[list[str]]:
+        """The sites as lists of sequence names, in the order of the sequences."""
+        frames = sorted({s.frame for s in self.sequences if s.site})
+        return [[s.name for s in self.sequences if s.frame == f] for f in frames]
+
     def site_pairs(self) -> list[tuple[TrainingSequence, TrainingSequence]]:
         """Every ordered pair of two recordings of one site."""
         return [(a, b) for a in self.sequences for b in self.sequences if a is not b and a.frame == b.frame]
@@ -224,7 +229,7 @@ def _site_frames(count: int, sites: Sequence[Sequence[int]]) -> list[int]:
     seen: set[int] = set()
     for site in sites:
         members = sorted({int(i) for i in site})
-        if len(set(members)) < 2:
+        if len(members) < 2:
             raise PRModelError(f"a site needs at least two different sequences, got {members}")
         for i in members:
             if not 0 <= i < count:

@@ -272,7 +272,7 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
         data = load_training_data(data_dirs, config.tuple_params(), val_fraction=config.val_fraction,
                                   val_r_th=config.val_r_th, seed=config.seed, sites=sites)
         tuples = data.tuples
-        site_names = _site_names(data)
+        site_names = data.site_names()
         if ckpt is not None:
             before = ckpt.get("meta", {}).get("sequences")
             now = [s.name for s in data.sequences]
@@ -425,12 +425,6 @@ def train(config: TrainConfig | dict[str, Any], data_dirs: Sequence[str | Path],
             import torch.distributed as dist
 
             dist.destroy_process_group()
-
-
-def _site_names(data) -> list[list[str]]:
-    """The sites as lists of sequence names, in the order of the sequences."""
-    frames = sorted({s.frame for s in data.sequences if s.site})
-    return [[s.name for s in data.sequences if s.frame == f] for f in frames]
 
 
 __all__ = ["RESUMABLE", "TrainResult", "train", "validate"]
