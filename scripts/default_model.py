@@ -151,7 +151,7 @@ def cmd_compare(args: argparse.Namespace) -> None:
     from pr_model.models import build_model
 
     models = {}
-    trained = load_model(args.checkpoint)
+    trained = load_model(args.checkpoint) if {"default", "untrained"} & set(args.models) else None
     if "default" in args.models:
         models["default SPVSoAP3D"] = trained
     if "untrained" in args.models:
